@@ -245,6 +245,33 @@ class ScienceConfig:
         _check(s, "psf_every_steps", self.psf_every_steps, ge=1, le=100000, integer=True)
 
 
+#: Simulation fidelities (run.fidelity).
+FIDELITIES = ("physical", "fast")
+
+
+@dataclass(frozen=True)
+class FastConfig:
+    """The approximations of the fast path (``run.fidelity = "fast"``; docs/FASTPATH.md).
+
+    Ignored by the physical path."""
+
+    # The stage-2 pyramid sees the residual OPD sampled on a pupil b times coarser (its cost
+    # scales as n^3: b = 2 is 8x cheaper); its own calibration on the coarse pupil.
+    pyramid_binning: int = 2
+    # One science PSF every this many stage-2 steps (physical: science.psf_every_steps).
+    psf_every_steps: int = 8
+    # Detector pixels whose expected count is at least this [e-] get Gaussian photon noise
+    # N(lambda, lambda) instead of Poisson(lambda) (0 disables the approximation).
+    gaussian_photon_noise_above_e: float = 30.0
+
+    def __post_init__(self):
+        s = "fast"
+        _check(s, "pyramid_binning", self.pyramid_binning, ge=1, le=8, integer=True)
+        _check(s, "psf_every_steps", self.psf_every_steps, ge=1, le=100000, integer=True)
+        _check(s, "gaussian_photon_noise_above_e", self.gaussian_photon_noise_above_e,
+               ge=0, le=1e9)
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Run length, burn-in, seed and which stages are active."""
@@ -257,9 +284,15 @@ class RunConfig:
     # A loop whose residual RMS over the last 20 stage-1 frames is at least this multiple of
     # the turbulence RMS does not correct: it is stopped and reported "diverged".
     divergence_factor: float = 1.0
+    # "physical": the diffractive reference path; "fast": the approximations of [fast]
+    # (docs/FASTPATH.md), only acceptable within the tolerances tests/test_fastpath.py checks.
+    fidelity: str = "physical"
 
     def __post_init__(self):
         s = "run"
+        if self.fidelity not in FIDELITIES:
+            raise ConfigError(f"run.fidelity: must be one of {', '.join(FIDELITIES)}, "
+                              f"got {self.fidelity!r}")
         _check(s, "duration_s", self.duration_s, gt=0, le=3600)
         _check(s, "burn_in_s", self.burn_in_s, ge=0, lt=self.duration_s)
         _check(s, "seed", self.seed, ge=0, le=2 ** 63 - 1, integer=True)
@@ -279,6 +312,7 @@ class SystemConfig:
     stage2: StageConfig = field(default_factory=_stage2_default)
     science: ScienceConfig = field(default_factory=ScienceConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    fast: FastConfig = field(default_factory=FastConfig)
 
     def __post_init__(self):
         self.stage1.validate("stage1")
@@ -291,6 +325,15 @@ class SystemConfig:
             if st.detector_px % st.n_subap and st.wfs == "shack-hartmann":
                 raise ConfigError(f"{name}.detector_px: must be a multiple of {name}.n_subap "
                                   f"= {st.n_subap}, got {st.detector_px}")
+        if self.run.fidelity == "fast":
+            b = self.fast.pyramid_binning
+            px2 = self.telescope.pupil_px // self.stage2.n_subap
+            if px2 % b:
+                raise ConfigError(f"fast.pyramid_binning: must divide the stage-2 pixels per "
+                                  f"subaperture ({px2}), got {b}")
+            if self.stage2.optical_gain_compensation:
+                raise ConfigError("stage2.optical_gain_compensation: not available with "
+                                  "run.fidelity = \"fast\" (use the physical path)")
         ratio = self.stage2.rate_hz / self.stage1.rate_hz
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ConfigError(f"stage2.rate_hz: must be an integer multiple of stage1.rate_hz "

@@ -118,7 +118,9 @@ def _build_wfs(cfg: SystemConfig, pupil: Pupil, i: int):
                                    min_illumination=st.min_illumination,
                                    threshold_e=st.sh_threshold_e
                                    if st.sh_threshold_e >= 0 else None), lam
-    return make_pyramid(pupil, st.n_subap, lam, gap_px=st.pyramid_gap_px,
+    # the gap is given at the full sampling: scaled on a binned pupil (the fast path)
+    gap = st.pyramid_gap_px * pupil.n // cfg.telescope.pupil_px
+    return make_pyramid(pupil, st.n_subap, lam, gap_px=gap,
                         min_illumination=st.min_illumination), lam
 
 
@@ -145,6 +147,79 @@ def reconstructor(interaction: np.ndarray, rcond: float = RECONSTRUCTOR_RCOND) -
     return np.linalg.pinv(interaction, rcond=rcond)
 
 
+def _calibrate_stage(cfg: SystemConfig, i: int, pupil: Pupil, cached: dict | None,
+                     arrays: dict) -> StageCalibration:
+    """Stage ``i`` on ``pupil``: from the ``cached`` arrays if given, else measured (the
+    module docstring's method), its arrays added to ``arrays`` for the cache."""
+    st = cfg.stage(i)
+    dm = make_dm(pupil, st.n_act, coupling=st.dm_coupling)
+    wfs, lam = _build_wfs(cfg, pupil, i)
+    if cached is not None:
+        basis = ModalBasis(commands=cached[f"s{i}_commands"],
+                           variances_rad2=cached[f"s{i}_variances"],
+                           r0_m=KL_REFERENCE_R0_M, L0_m=cfg.atmosphere.L0_m)
+        D = cached[f"s{i}_interaction"]
+        R = cached[f"s{i}_reconstructor"]
+    else:
+        zonal = interaction_matrix(wfs, dm, np.eye(dm.n_valid), pupil, lam)
+        seen, _ = sensed_subspace(zonal, SENSED_RCOND)
+        n_sensed = seen.shape[1] - 1                 # piston is not a mode
+        if st.n_modes > n_sensed:
+            raise ValueError(f"stage{i}.n_modes: at most {n_sensed} modes are sensed "
+                             f"by this WFS/DM geometry, got {st.n_modes}")
+        full = kl_basis(pupil, dm, n_sensed, KL_REFERENCE_R0_M, cfg.atmosphere.L0_m,
+                        subspace=seen)
+        D_full = interaction_matrix(wfs, dm, full.commands, pupil, lam)
+        # reconstruct on every sensed mode, control the first n_modes (modal filtering):
+        # the sensed but uncontrolled modes then do not alias into the controlled ones
+        R = reconstructor(D_full)[:st.n_modes]
+        D = D_full[:, :st.n_modes]
+        basis = ModalBasis(commands=full.commands[:, :st.n_modes],
+                           variances_rad2=full.variances_rad2[:st.n_modes],
+                           r0_m=full.r0_m, L0_m=full.L0_m)
+        arrays.update({f"s{i}_commands": basis.commands,
+                       f"s{i}_variances": basis.variances_rad2,
+                       f"s{i}_interaction": D, f"s{i}_reconstructor": R})
+    return StageCalibration(dm=dm, basis=basis, wfs=wfs, interaction=D,
+                            reconstructor=R, wavelength_m=lam)
+
+
+def _load_cached(path: Path, use_cache: bool) -> dict | None:
+    if use_cache and path.exists():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
+        except (OSError, ValueError):
+            return None                       # corrupted cache: rebuild
+    return None
+
+
+def coarse_stage2_key(cfg: SystemConfig) -> str:
+    """Cache key of the fast path's binned-pupil stage 2 (:func:`calibrate_coarse_stage2`)."""
+    d = dict(calibration_inputs(cfg), coarse_stage2_binning=cfg.fast.pyramid_binning)
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def calibrate_coarse_stage2(cfg: SystemConfig, cache_dir: Path | None = None,
+                            use_cache: bool = True) -> StageCalibration:
+    """Stage 2 calibrated on the pupil binned by ``fast.pyramid_binning`` (the fast path,
+    docs/FASTPATH.md): the same DM actuators (positions in metres), WFS, KL method and
+    reconstructor, sampled on ``pupil_px / b`` pixels; cached like :func:`calibrate`."""
+    tel = cfg.telescope
+    b = cfg.fast.pyramid_binning
+    pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px // b)
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = cache_dir / f"calib-{coarse_stage2_key(cfg)}.npz"
+    cached = _load_cached(path, use_cache)
+    arrays: dict = {}
+    stage = _calibrate_stage(cfg, 2, pupil, cached, arrays)
+    if cached is None and use_cache:
+        arrays["inputs_json"] = np.array(json.dumps(
+            dict(calibration_inputs(cfg), coarse_stage2_binning=b), sort_keys=True))
+        atomic_write(path, lambda fh: np.savez(fh, **arrays))
+    return stage
+
+
 def calibrate(cfg: SystemConfig, cache_dir: Path | None = None,
               use_cache: bool = True) -> Calibration:
     """Calibrate both stages for ``cfg``, loading from / saving to the cache."""
@@ -154,47 +229,11 @@ def calibrate(cfg: SystemConfig, cache_dir: Path | None = None,
     key = calibration_key(cfg)
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     path = cache_dir / f"calib-{key}.npz"
-    cached = None
-    if use_cache and path.exists():
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                cached = {k: z[k] for k in z.files}
-        except (OSError, ValueError):
-            cached = None                     # corrupted cache: rebuild
+    cached = _load_cached(path, use_cache)
     stages = []
     arrays = {}
     for i in (1, 2):
-        st = cfg.stage(i)
-        dm = make_dm(pupil, st.n_act, coupling=st.dm_coupling)
-        wfs, lam = _build_wfs(cfg, pupil, i)
-        if cached is not None:
-            basis = ModalBasis(commands=cached[f"s{i}_commands"],
-                               variances_rad2=cached[f"s{i}_variances"],
-                               r0_m=KL_REFERENCE_R0_M, L0_m=cfg.atmosphere.L0_m)
-            D = cached[f"s{i}_interaction"]
-            R = cached[f"s{i}_reconstructor"]
-        else:
-            zonal = interaction_matrix(wfs, dm, np.eye(dm.n_valid), pupil, lam)
-            seen, _ = sensed_subspace(zonal, SENSED_RCOND)
-            n_sensed = seen.shape[1] - 1                 # piston is not a mode
-            if st.n_modes > n_sensed:
-                raise ValueError(f"stage{i}.n_modes: at most {n_sensed} modes are sensed "
-                                 f"by this WFS/DM geometry, got {st.n_modes}")
-            full = kl_basis(pupil, dm, n_sensed, KL_REFERENCE_R0_M, cfg.atmosphere.L0_m,
-                            subspace=seen)
-            D_full = interaction_matrix(wfs, dm, full.commands, pupil, lam)
-            # reconstruct on every sensed mode, control the first n_modes (modal filtering):
-            # the sensed but uncontrolled modes then do not alias into the controlled ones
-            R = reconstructor(D_full)[:st.n_modes]
-            D = D_full[:, :st.n_modes]
-            basis = ModalBasis(commands=full.commands[:, :st.n_modes],
-                               variances_rad2=full.variances_rad2[:st.n_modes],
-                               r0_m=full.r0_m, L0_m=full.L0_m)
-            arrays.update({f"s{i}_commands": basis.commands,
-                           f"s{i}_variances": basis.variances_rad2,
-                           f"s{i}_interaction": D, f"s{i}_reconstructor": R})
-        stages.append(StageCalibration(dm=dm, basis=basis, wfs=wfs, interaction=D,
-                                       reconstructor=R, wavelength_m=lam))
+        stages.append(_calibrate_stage(cfg, i, pupil, cached, arrays))
     if cached is None and use_cache:
         arrays["inputs_json"] = np.array(json.dumps(calibration_inputs(cfg), sort_keys=True))
         atomic_write(path, lambda fh: np.savez(fh, **arrays))

@@ -7,7 +7,8 @@ keys are documented in docs/SWEEPS.md; summary:
     [sweep]   name (str, [A-Za-z0-9_.-]), seed (int >= 0), duration_s (> 0), burn_in_s (>= 0,
               < duration_s), description (str), gain_search1 / gain_search2 (lists of gains
               for the individual optimum, used with gain factors), outputs (list of extra
-              per-job outputs: "speckle", "optical_gains"), fidelity ("physical")
+              per-job outputs: "speckle", "optical_gains"), fidelity ("physical" or
+              "fast", docs/FASTPATH.md)
     [system]  configuration overrides: dotted keys or nested tables (stage2.rate_hz = 1000)
     [axes]    mag, r0, split (grey fraction to stage 1), beam ("dichroic" or grey fractions),
               gain1, gain2, gain1_factor, gain2_factor, stages (1 or 2)
@@ -22,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from caosweep.config import ConfigError, SystemConfig, apply_overrides
+from caosweep.config import FIDELITIES, ConfigError, SystemConfig, apply_overrides
 
 #: Axis name -> (description of allowed values, validator)
 AXES_ORDER = ("mag", "r0", "split", "beam", "gain1", "gain2", "gain1_factor", "gain2_factor",
@@ -137,16 +138,20 @@ def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:
         raise SpecError(f"{where}: sweep.outputs: must be a list of {sorted(OUTPUTS)}, "
                         f"got {outputs!r}")
     fidelity = sw.get("fidelity", "physical")
-    if fidelity != "physical":
-        raise SpecError(f"{where}: sweep.fidelity: must be 'physical', got {fidelity!r}")
+    if fidelity not in FIDELITIES:
+        raise SpecError(f"{where}: sweep.fidelity: must be one of "
+                        f"{', '.join(repr(f) for f in FIDELITIES)}, got {fidelity!r}")
 
     system_tbl = doc.get("system", {})
     if not isinstance(system_tbl, dict):
         raise SpecError(f"{where}: system: must be a table of configuration overrides")
     system: dict[str, Any] = {}
     _flatten("", system_tbl, system)
+    if system.get("run.fidelity", fidelity) != fidelity:
+        raise SpecError(f"{where}: system.run.fidelity: set the fidelity with sweep.fidelity "
+                        f"only, got {system['run.fidelity']!r} beside {fidelity!r}")
     try:
-        base = apply_overrides(SystemConfig(), system)
+        base = apply_overrides(SystemConfig(), dict(system, **{"run.fidelity": fidelity}))
     except ConfigError as exc:
         raise SpecError(f"{where}: system.{exc}") from None
 

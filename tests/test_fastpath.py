@@ -1,0 +1,121 @@
+"""Batches (jobs sharing one turbulence) and the fast path (run.fidelity = "fast").
+
+The fast path is only acceptable within the tolerances of issue 8: WFE within 5 % and raw
+contrast within 20 % over 2-15 lambda/D of the physical path on the same seeds, for a bright
+and a faint star and both splittings (``test_fast_path_matches_physical``, full size, slow).
+"""
+
+import numpy as np
+import pytest
+
+from caosweep.config import ConfigError, SystemConfig, apply_overrides
+from caosweep.engine.loop import simulate, simulate_batch, turbulence_group
+from caosweep.optics.pupil import make_pupil, sampling_operator
+
+
+def _same(a, b):
+    for name in ("status", "wfe_nm", "wfe_stage1_nm", "wfe_stage2_nm", "wfe_turbulence_nm",
+                 "contrast_40mas", "n_psf", "stage1_frames", "diverged_at_s"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x == y or (isinstance(x, float) and np.isnan(x) and np.isnan(y)), name
+    for name in ("contrast", "psf", "coronagraphic_psf", "wfe_series_nm"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None and y is None) or np.array_equal(x, y, equal_nan=True), name
+
+
+def test_batch_gives_each_job_its_solo_numbers_bit_for_bit(small_cfg, cache_dir):
+    """Sharing the atmosphere changes nothing: magnitude, stages, gains, a diverging member
+    and a fast member in one batch each give exactly what they give alone."""
+    cfgs = [apply_overrides(small_cfg, o) for o in
+            ({}, {"run.stages": 1}, {"star.mag_I": 11.0, "beam.mode": "dichroic"},
+             {"stage1.gain": 1.9}, {"run.fidelity": "fast"})]
+    assert len({turbulence_group(c) for c in cfgs}) == 1
+    solo = [simulate(c, cache_dir=cache_dir) for c in cfgs]
+    batch = simulate_batch(cfgs, cache_dir=cache_dir)
+    assert solo[3].status == "diverged" and solo[0].status == "ok"
+    for a, b in zip(solo, batch):
+        _same(a, b)
+    # and the batch's order does not matter
+    for a, b in zip(solo[::-1], simulate_batch(cfgs[::-1], cache_dir=cache_dir)):
+        _same(a, b)
+
+
+def test_batch_refuses_jobs_with_different_turbulence(small_cfg, cache_dir):
+    other = apply_overrides(small_cfg, {"run.seed": small_cfg.run.seed + 1})
+    assert turbulence_group(other) != turbulence_group(small_cfg)
+    with pytest.raises(ValueError, match="share one turbulence"):
+        simulate_batch([small_cfg, other], cache_dir=cache_dir)
+
+
+def test_sampling_operator_takes_the_block_centre_pixel():
+    fine, coarse = make_pupil(8.0, 1.16, 72), make_pupil(8.0, 1.16, 36)
+    S = sampling_operator(fine, coarse)
+    assert S.shape == (coarse.n_valid, fine.n_valid)
+    assert np.allclose(S @ np.full(fine.n_valid, 3.0), 3.0)      # every coarse pixel lit
+    rng = np.random.default_rng(0)
+    m = np.zeros(fine.mask.shape)
+    m[fine.mask] = rng.normal(size=fine.n_valid)
+    out = np.zeros(coarse.mask.shape)
+    out[coarse.mask] = S @ m[fine.mask]
+    centre = fine.mask[1::2, 1::2] & coarse.mask               # offset (b//2, b//2) lit
+    assert centre.sum() > 0.9 * coarse.n_valid
+    assert np.array_equal(out[centre], m[1::2, 1::2][centre])
+    # a coarse pixel whose centre sample is dark takes a lit pixel of its own block
+    for yc, xc in zip(*np.nonzero(coarse.mask & ~centre)):
+        block = m[2 * yc:2 * yc + 2, 2 * xc:2 * xc + 2][fine.mask[2 * yc:2 * yc + 2,
+                                                                  2 * xc:2 * xc + 2]]
+        assert out[yc, xc] in block
+    with pytest.raises(ValueError, match="divide"):
+        sampling_operator(fine, make_pupil(8.0, 1.16, 50))
+
+
+def test_fast_config_is_validated():
+    with pytest.raises(ConfigError, match="fast.pyramid_binning"):
+        apply_overrides(SystemConfig(), {"run.fidelity": "fast", "fast.pyramid_binning": 5})
+    with pytest.raises(ConfigError, match="optical_gain_compensation"):
+        apply_overrides(SystemConfig(), {"run.fidelity": "fast",
+                                         "stage2.optical_gain_compensation": True})
+    with pytest.raises(ConfigError, match="run.fidelity"):
+        apply_overrides(SystemConfig(), {"run.fidelity": "quick"})
+
+
+def test_fast_path_runs_and_samples_psfs_at_its_cadence(small_cfg, cache_dir):
+    phys = simulate(small_cfg, cache_dir=cache_dir)
+    fast = simulate(apply_overrides(small_cfg, {"run.fidelity": "fast",
+                                                "fast.psf_every_steps": 16}),
+                    cache_dir=cache_dir)
+    assert fast.status == "ok"
+    assert fast.n_psf == phys.n_psf // 4
+    assert fast.wfe_turbulence_nm == phys.wfe_turbulence_nm        # the same turbulence
+    assert fast.wfe_nm == pytest.approx(phys.wfe_nm, rel=0.15)     # tiny system, 0.1 s
+
+
+FAST_CASES = {
+    "bright-grey": {"star.mag_I": 5.0, "beam.mode": "grey", "beam.split": 0.5},
+    "bright-dichroic": {"star.mag_I": 5.0, "beam.mode": "dichroic"},
+    "faint-grey": {"star.mag_I": 9.0, "beam.mode": "grey", "beam.split": 0.5,
+                   "stage1.gain": 0.3, "stage2.gain": 0.4},
+    "faint-dichroic": {"star.mag_I": 9.0, "beam.mode": "dichroic", "stage1.gain": 0.3,
+                       "stage2.gain": 0.4},
+}
+
+
+@pytest.mark.slow
+def test_fast_path_matches_physical(cache_dir):
+    """Issue 8's acceptance test, at the default (paper) sampling: physical and fast on the
+    same seeds; WFE within 5 %, raw contrast within 20 % at every separation in
+    2-15 lambda/D, bright (I = 5) and faint (I = 9) star, grey 50/50 and dichroic."""
+    base = {"run.duration_s": 1.0, "run.burn_in_s": 0.1, "run.seed": 5,
+            "atmosphere.r0_m": 0.157}
+    phys = [apply_overrides(SystemConfig(), dict(base, **o)) for o in FAST_CASES.values()]
+    fast = [apply_overrides(c, {"run.fidelity": "fast"}) for c in phys]
+    P = [simulate(c, cache_dir=cache_dir) for c in phys]
+    F = simulate_batch(fast, cache_dir=cache_dir)
+    for name, p, f in zip(FAST_CASES, P, F):
+        assert p.status == f.status == "ok", name
+        assert f.wfe_nm == pytest.approx(p.wfe_nm, rel=0.05), name
+        assert f.wfe_stage1_nm == pytest.approx(p.wfe_stage1_nm, rel=0.05), name
+        sel = (p.separation_lambda_d >= 2) & (p.separation_lambda_d <= 15)
+        assert np.array_equal(p.separation_lambda_d, f.separation_lambda_d)
+        ratio = f.contrast[sel] / p.contrast[sel]
+        assert np.all(np.abs(ratio - 1) <= 0.20), (name, ratio.round(2))
