@@ -84,8 +84,14 @@ def register(app: typer.Typer) -> None:
                                              "sweeps/default.toml."),
         out: str = typer.Option(None, "--out", help="Results file (default results/<name>.h5)."),
         jobs: int = typer.Option(2, "--jobs", "-j", min=1, help="Parallel worker processes."),
-        backend: str = typer.Option("loky", "--backend", help="joblib backend: loky or "
-                                    "sequential."),
+        backend: str = typer.Option("loky", "--backend", help="Where jobs run: loky "
+                                    "(worker processes here), sequential, or dask (a "
+                                    "LocalCluster of --jobs workers, or --scheduler; needs "
+                                    "the 'dask' extra)."),
+        scheduler: str = typer.Option(None, "--scheduler", metavar="ADDRESS",
+                                      help="With --backend dask: connect to this running "
+                                           "dask scheduler (e.g. tcp://host:8786) instead of "
+                                           "starting a LocalCluster; see docs/SWEEPS.md."),
         dry_run: bool = typer.Option(False, "--dry-run", help="List the jobs; run nothing."),
         select: str = typer.Option(None, "--select", help="Run only grid jobs matching a "
                                    "pandas query, e.g. 'mag < 5 and stages == 2'."),
@@ -97,15 +103,15 @@ def register(app: typer.Typer) -> None:
 
         Example: cao-sweep run sweeps/default.toml --jobs 2
         """
+        from caosweep.sweep.backends import check_backend
         from caosweep.sweep.executor import SweepRunner
 
-        if backend not in ("loky", "sequential"):
-            raise SpecError(f"--backend: must be loky or sequential, got {backend!r}")
+        check_backend(backend, scheduler)
         spec = load_spec(spec_path or DEFAULT_SPEC)
         out_path = Path(out) if out else Path("results") / f"{spec.name}.h5"
         printer = ProgressPrinter(quiet)
         runner = SweepRunner(spec, out_path, n_jobs=jobs, backend=backend, select=select,
-                             on_event=printer, force_new=force_new)
+                             on_event=printer, force_new=force_new, scheduler=scheduler)
         if dry_run:
             _dry_run(runner, out_path)
             return

@@ -25,6 +25,7 @@ from caosweep.store import hdf5
 from caosweep.store.heatmaps import write_heatmaps
 from caosweep.store.parts import list_parts, parts_dir, read_part, write_part
 from caosweep.store.provenance import provenance, text_hash
+from caosweep.sweep.backends import job_pool
 from caosweep.sweep.expand import (
     Job,
     flux_point,
@@ -145,12 +146,13 @@ class SweepRunner:
     def __init__(self, spec: SweepSpec, out: Path, n_jobs: int = 2, backend: str = "loky",
                  select: str | None = None, cache_dir: str | None = None,
                  on_event: Callable[[str, dict], None] | None = None,
-                 force_new: bool = False):
+                 force_new: bool = False, scheduler: str | None = None):
         self.spec = spec
         self.out = Path(out)
         self.parts = parts_dir(self.out)
         self.n_jobs = max(1, int(n_jobs))
         self.backend = backend
+        self.scheduler = scheduler              # dask only: a running scheduler's address
         self.select = select
         self.cache_dir = cache_dir
         self.on_event = on_event or (lambda kind, info: None)
@@ -263,14 +265,7 @@ class SweepRunner:
         self._precalibrate(todo)
         args = [(j.config.to_json(), j.key, self.cache_dir, tuple(self.spec.outputs))
                 for j in todo]
-        if self.n_jobs == 1 or self.backend == "sequential" or len(todo) == 1:
-            results = (run_job(*a) for a in args)
-        else:
-            from joblib import Parallel, delayed
-
-            par = Parallel(n_jobs=self.n_jobs, backend=self.backend,
-                           return_as="generator_unordered")
-            results = par(delayed(run_job)(*a) for a in args)
+        results = self._pool.imap_unordered(run_job, args)      # as they finish
         for rec in results:
             write_part(self.parts, rec)
             with self._writing():
@@ -318,6 +313,11 @@ class SweepRunner:
         return [j for j in jobs if j.index in keep or j.kind != "grid"]
 
     def run(self) -> SweepProgress:
+        # one pool (one dask cluster or connection) for all phases (sweep/backends.py)
+        with job_pool(self.backend, self.n_jobs, self.scheduler, self.cache_dir) as self._pool:
+            return self._run_phases()
+
+    def _run_phases(self) -> SweepProgress:
         # one BLAS / numba thread per worker: set before the workers start (they inherit it)
         _set_worker_threads()
         spec = self.spec
