@@ -156,14 +156,15 @@ def test_corrupted_results_file_is_rebuilt_from_parts(tmp_path, env_cache):
 def test_a_job_that_raises_is_recorded_and_others_finish(tmp_path, env_cache, monkeypatch):
     import caosweep.engine.loop as loop
 
-    real = loop.simulate
+    real = loop.simulate_batch
 
-    def flaky(cfg, **kw):
-        if cfg.star.mag_I == 9.0 and cfg.run.stages == 2:
+    def flaky(cfgs, **kw):
+        if any(cfg.star.mag_I == 9.0 and cfg.run.stages == 2 for cfg in cfgs):
             raise RuntimeError("boom")
-        return real(cfg, **kw)
+        return real(cfgs, **kw)
 
-    monkeypatch.setattr(loop, "simulate", flaky)
+    # the failing job's batch fails; its jobs are then run alone and only it fails
+    monkeypatch.setattr(loop, "simulate_batch", flaky)
     spec = parse_spec_text(small_spec_text(), str(tmp_path / "s.toml"))
     out = tmp_path / "r.h5"
     SweepRunner(spec, out, n_jobs=1).run()
@@ -247,14 +248,14 @@ def test_factor_sweep_without_any_stable_search_falls_back_to_lowest_gain(tmp_pa
                                                                           monkeypatch):
     import caosweep.engine.loop as loop
 
-    real = loop.simulate
+    real = loop.simulate_batch
 
-    def no_stage1_alone(cfg, **kw):
-        if cfg.run.stages == 1:
+    def no_stage1_alone(cfgs, **kw):
+        if any(cfg.run.stages == 1 for cfg in cfgs):
             raise RuntimeError("unstable")
-        return real(cfg, **kw)
+        return real(cfgs, **kw)
 
-    monkeypatch.setattr(loop, "simulate", no_stage1_alone)
+    monkeypatch.setattr(loop, "simulate_batch", no_stage1_alone)
     spec = parse_spec_text(small_spec_text(axes="mag = [5.0]\ngain1_factor = [1.0]\n"
                                                 "stages = [2]",
                                            extra_sweep="gain_search1 = [0.2, 0.4]"),
@@ -266,3 +267,46 @@ def test_factor_sweep_without_any_stable_search_falls_back_to_lowest_gain(tmp_pa
     assert len(grid) == 1 and grid["status"].iloc[0] == "ok"
     assert grid["gain1"].iloc[0] == pytest.approx(0.2)
     assert (t[t["kind"] == "search1"]["status"] == "failed").all()
+
+
+def test_batches_change_no_number_and_group_by_turbulence(tmp_path, env_cache):
+    """--batch 4 (jobs sharing a turbulence run in lock step) gives the file --batch 1
+    gives, bit for bit; batches never mix turbulences."""
+    from caosweep.engine.loop import turbulence_group
+    from caosweep.sweep.executor import make_batches
+
+    spec = parse_spec_text(small_spec_text(axes="mag = [4.0, 9.0]\nr0 = [0.1, 0.157]\n"
+                                                "stages = [1, 2]"), str(tmp_path / "s.toml"))
+    runner = SweepRunner(spec, tmp_path / "x.h5")
+    jobs = runner.planned_jobs()
+    batches = make_batches(jobs, 4, 1)
+    assert sorted(len(b) for b in batches) == [4, 4]
+    assert all(len({turbulence_group(j.config) for j in b}) == 1 for b in batches)
+    assert max(len(b) for b in make_batches(jobs, 4, 8)) == 1      # keep 8 workers busy
+    files = {}
+    for n in (1, 4):
+        files[n] = tmp_path / f"b{n}.h5"
+        SweepRunner(spec, files[n], n_jobs=1, batch_size=n).run()
+    with h5py.File(files[1]) as a, h5py.File(files[4]) as b:
+        ka, kb = list(a["results/key"][:]), list(b["results/key"][:])
+        ia, ib = np.argsort(ka), np.argsort(kb)
+        assert sorted(ka) == sorted(kb) and len(ka) == 8
+        for name in ("wfe_nm", "wfe_stage1_nm", "contrast", "psf", "wfe_series_nm"):
+            assert np.array_equal(a["results"][name][:][ia], b["results"][name][:][ib],
+                                  equal_nan=True), name
+
+
+def test_fast_fidelity_sweep_runs_end_to_end(tmp_path, env_cache):
+    spec = parse_spec_text(small_spec_text(axes="mag = [4.0]\nstages = [2]",
+                                           extra_sweep='fidelity = "fast"'),
+                           str(tmp_path / "s.toml"))
+    assert spec.base.run.fidelity == "fast"
+    out = tmp_path / "f.h5"
+    SweepRunner(spec, out, n_jobs=1).run()
+    t = read_table(out)
+    assert list(t["status"]) == ["ok"]
+    from caosweep.store.hdf5 import read_attrs
+
+    assert read_attrs(out)["fidelity"] == "fast"
+    with pytest.raises(SpecError, match="sweep.fidelity"):
+        parse_spec_text(small_spec_text(extra_sweep='fidelity = "quick"'), "s.toml")

@@ -92,6 +92,10 @@ def register(app: typer.Typer) -> None:
                                       help="With --backend dask: connect to this running "
                                            "dask scheduler (e.g. tcp://host:8786) instead of "
                                            "starting a LocalCluster; see docs/SWEEPS.md."),
+        batch: int = typer.Option(4, "--batch", min=1, help="Jobs sharing a turbulence (same "
+                                  "r0, seed, duration) run together in one worker, up to "
+                                  "this many: the atmosphere is computed once for them; "
+                                  "their numbers do not change (1: one job per task)."),
         dry_run: bool = typer.Option(False, "--dry-run", help="List the jobs; run nothing."),
         select: str = typer.Option(None, "--select", help="Run only grid jobs matching a "
                                    "pandas query, e.g. 'mag < 5 and stages == 2'."),
@@ -111,7 +115,8 @@ def register(app: typer.Typer) -> None:
         out_path = Path(out) if out else Path("results") / f"{spec.name}.h5"
         printer = ProgressPrinter(quiet)
         runner = SweepRunner(spec, out_path, n_jobs=jobs, backend=backend, select=select,
-                             on_event=printer, force_new=force_new, scheduler=scheduler)
+                             on_event=printer, force_new=force_new, scheduler=scheduler,
+                             batch_size=batch)
         if dry_run:
             _dry_run(runner, out_path)
             return

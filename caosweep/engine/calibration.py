@@ -29,6 +29,7 @@ import json
 import os
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,7 @@ import numpy as np
 from caosweep.atomic import atomic_write
 from caosweep.config import BANDS_M, SystemConfig
 from caosweep.optics.dm import DeformableMirror, make_dm
+from caosweep.optics.kernels import MatVec32
 from caosweep.optics.modes import ModalBasis, kl_basis, sensed_subspace
 from caosweep.optics.pupil import Pupil, make_pupil
 from caosweep.optics.pyramid import make_pyramid
@@ -74,6 +76,25 @@ class StageCalibration:
     reconstructor: np.ndarray        # (n_modes, n_meas)
     wavelength_m: float
 
+    @cached_property
+    def _reconstructor32(self) -> MatVec32:
+        return MatVec32(self.reconstructor)
+
+    @cached_property
+    def _commands32(self) -> MatVec32:
+        return MatVec32(self.basis.commands)
+
+    def reconstruct(self, signal: np.ndarray) -> np.ndarray:
+        """Modal coefficients ``reconstructor @ signal`` (n_modes,), the matrix held in
+        float32 (:class:`caosweep.optics.kernels.MatVec32`: float64 arithmetic, ~4e-8
+        relative; 2x faster than the float64 BLAS mat-vec, which is memory-bound)."""
+        return self._reconstructor32(signal)
+
+    def commands(self, modal: np.ndarray) -> np.ndarray:
+        """DM actuator commands ``basis.commands @ modal`` (n_act_valid,), the matrix held
+        in float32 like :meth:`reconstruct`."""
+        return self._commands32(modal)
+
 
 @dataclass(frozen=True)
 class Calibration:
@@ -107,6 +128,16 @@ def calibration_inputs(cfg: SystemConfig) -> dict:
 def calibration_key(cfg: SystemConfig) -> str:
     blob = json.dumps(calibration_inputs(cfg), sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def cache_files(cfg: SystemConfig) -> dict[str, str]:
+    """{key: file name in the cache folder} of the calibrations a job of ``cfg`` loads: the
+    two stages, and for a fast-path CAO job its coarse stage 2."""
+    out = {calibration_key(cfg): f"calib-{calibration_key(cfg)}.npz"}
+    if cfg.run.fidelity == "fast" and cfg.run.stages == 2:
+        k = coarse_stage2_key(cfg)
+        out[k] = f"calib-{k}.npz"
+    return out
 
 
 def _build_wfs(cfg: SystemConfig, pupil: Pupil, i: int):
@@ -209,7 +240,7 @@ def calibrate_coarse_stage2(cfg: SystemConfig, cache_dir: Path | None = None,
     b = cfg.fast.pyramid_binning
     pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px // b)
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    path = cache_dir / f"calib-{coarse_stage2_key(cfg)}.npz"
+    path = cache_dir / cache_files(cfg)[coarse_stage2_key(cfg)]
     cached = _load_cached(path, use_cache)
     arrays: dict = {}
     stage = _calibrate_stage(cfg, 2, pupil, cached, arrays)
@@ -228,7 +259,7 @@ def calibrate(cfg: SystemConfig, cache_dir: Path | None = None,
     pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px)
     key = calibration_key(cfg)
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    path = cache_dir / f"calib-{key}.npz"
+    path = cache_dir / cache_files(cfg)[key]
     cached = _load_cached(path, use_cache)
     stages = []
     arrays = {}

@@ -73,19 +73,21 @@ def numba_cache_dir() -> str | None:
 
 
 def _calibration_files(args: list[tuple], cache_dir) -> dict[str, Path]:
-    """{calibration key: file in the parent's cache} of the jobs ``args`` (run_job's
-    argument tuples: configuration JSON first); only files that exist (a geometry that
-    failed to calibrate fails in its jobs, with the message)."""
+    """{calibration key: file in the parent's cache} of the jobs ``args`` (the argument
+    tuples of run_job, configuration JSON first, or of run_batch, a tuple of them first);
+    only files that exist (a geometry that failed to calibrate fails in its jobs, with the
+    message)."""
     from caosweep.config import config_from_dict
-    from caosweep.engine.calibration import calibration_key
+    from caosweep.engine.calibration import cache_files
 
     root = _cache_root(cache_dir)
     out = {}
     for a in args:
-        key = calibration_key(config_from_dict(json.loads(a[0])))
-        path = root / f"calib-{key}.npz"
-        if key not in out and path.exists():
-            out[key] = path
+        for cfg_json in (a[0] if isinstance(a[0], (list, tuple)) else [a[0]]):
+            for key, name in cache_files(config_from_dict(json.loads(cfg_json))).items():
+                path = root / name
+                if key not in out and path.exists():
+                    out[key] = path
     return out
 
 

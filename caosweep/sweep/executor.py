@@ -5,12 +5,18 @@ writes it as a part file (atomic), then appends it to the .h5 and flushes.  On s
 not yet in the .h5 are appended; a results file that cannot be opened, or whose tables are
 inconsistent, is rebuilt from the parts.  A job that raises becomes a "failed" record and the
 sweep goes on; a diverged loop is an "diverged" record.
+
+Jobs that share one turbulence (engine.loop.turbulence_group: same r0, seed, duration...)
+are sent to a worker together, up to ``batch_size`` at a time (``--batch``), and run in lock
+step (engine.loop.simulate_batch): the atmosphere is computed once per step for the batch,
+and each job's numbers are exactly those it gives alone, whatever its batch.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import time
 import traceback
@@ -55,6 +61,38 @@ def _set_worker_threads() -> None:
         os.environ.setdefault(var, "1")
 
 
+def _record(cfg, key: str, res, observer, cache_dir, outputs: tuple[str, ...]) -> dict:
+    """The stored record of one finished simulation, with the optional outputs."""
+    rec = hdf5.record_from_result(key, res)
+    if observer is not None and res.status == "ok":
+        from caosweep.engine.speckle import speckle_arrays
+
+        arr = speckle_arrays(observer.result())
+        rec["speckle_corr"] = arr["speckle_corr"]
+        rec["decorrelation_time_s"] = arr["decorrelation_time_s"]
+        rec["speckle_lag_s"] = arr["speckle_lag_s"]
+    if "optical_gains" in outputs and cfg.run.stages == 2 and res.status == "ok":
+        from caosweep.engine.optical_gains import estimate_optical_gains
+
+        og = estimate_optical_gains(cfg, cache_dir=cache_dir)
+        rec["optical_gains"] = np.asarray(og.gains, float)
+        rec["optical_gain_mean"] = float(og.mean)
+    return rec
+
+
+def _observer(cfg, outputs: tuple[str, ...]):
+    if "speckle" not in outputs:
+        return None
+    from caosweep.engine.speckle import make_speckle_observer
+
+    return make_speckle_observer(cfg)
+
+
+def _failed(key: str, exc: Exception) -> dict:
+    tb = traceback.format_exc(limit=3).strip().splitlines()
+    return hdf5.failed_record(key, f"{type(exc).__name__}: {exc} | {' / '.join(tb[-3:])}")
+
+
 def run_job(cfg_json: str, key: str, cache_dir: str | None,
             outputs: tuple[str, ...] = ()) -> dict:
     """Worker entry point: run one job from its configuration JSON; never raises.
@@ -70,30 +108,48 @@ def run_job(cfg_json: str, key: str, cache_dir: str | None,
         from caosweep.engine.loop import simulate
 
         cfg = config_from_dict(json.loads(cfg_json))
-        observer = None
-        if "speckle" in outputs:
-            from caosweep.engine.speckle import make_speckle_observer
-
-            observer = make_speckle_observer(cfg)
+        observer = _observer(cfg, outputs)
         res = simulate(cfg, cache_dir=cache_dir, observer=observer)
-        rec = hdf5.record_from_result(key, res)
-        if observer is not None and res.status == "ok":
-            from caosweep.engine.speckle import speckle_arrays
-
-            arr = speckle_arrays(observer.result())
-            rec["speckle_corr"] = arr["speckle_corr"]
-            rec["decorrelation_time_s"] = arr["decorrelation_time_s"]
-            rec["speckle_lag_s"] = arr["speckle_lag_s"]
-        if "optical_gains" in outputs and cfg.run.stages == 2 and res.status == "ok":
-            from caosweep.engine.optical_gains import estimate_optical_gains
-
-            og = estimate_optical_gains(cfg, cache_dir=cache_dir)
-            rec["optical_gains"] = np.asarray(og.gains, float)
-            rec["optical_gain_mean"] = float(og.mean)
-        return rec
+        return _record(cfg, key, res, observer, cache_dir, outputs)
     except Exception as exc:                          # recorded, the sweep goes on
-        tb = traceback.format_exc(limit=3).strip().splitlines()
-        return hdf5.failed_record(key, f"{type(exc).__name__}: {exc} | {' / '.join(tb[-3:])}")
+        return _failed(key, exc)
+
+
+def run_batch(cfg_jsons: tuple[str, ...], keys: tuple[str, ...], cache_dir: str | None,
+              outputs: tuple[str, ...] = ()) -> list[dict]:
+    """Worker entry point for jobs that share one turbulence (engine.loop.turbulence_group):
+    run them in lock step (engine.loop.simulate_batch; each job's numbers are those it gives
+    alone) and return their records; never raises.  If the batch fails as a whole, each job
+    is run alone, so one bad job fails alone."""
+    if len(cfg_jsons) == 1:
+        return [run_job(cfg_jsons[0], keys[0], cache_dir, outputs)]
+    _set_worker_threads()
+    try:
+        from caosweep.config import config_from_dict
+        from caosweep.engine.loop import simulate_batch
+
+        cfgs = [config_from_dict(json.loads(c)) for c in cfg_jsons]
+        observers = [_observer(c, outputs) for c in cfgs]
+        results = simulate_batch(cfgs, cache_dir=cache_dir, observers=observers)
+        return [_record(c, k, r, o, cache_dir, outputs)
+                for c, k, r, o in zip(cfgs, keys, results, observers)]
+    except Exception:
+        return [run_job(c, k, cache_dir, outputs) for c, k in zip(cfg_jsons, keys)]
+
+
+def make_batches(jobs: list[Job], batch_size: int, n_workers: int) -> list[list[Job]]:
+    """Group jobs that share a turbulence into batches of at most ``batch_size`` (smaller
+    when there are too few jobs to keep ``n_workers`` busy), in the jobs' order."""
+    from caosweep.engine.loop import turbulence_group
+
+    size = max(1, min(int(batch_size), math.ceil(len(jobs) / max(1, n_workers))))
+    groups: dict[str, list[Job]] = {}
+    for j in jobs:
+        groups.setdefault(turbulence_group(j.config), []).append(j)
+    out = []
+    for g in groups.values():
+        out.extend(g[i:i + size] for i in range(0, len(g), size))
+    return out
 
 
 @dataclass
@@ -146,13 +202,15 @@ class SweepRunner:
     def __init__(self, spec: SweepSpec, out: Path, n_jobs: int = 2, backend: str = "loky",
                  select: str | None = None, cache_dir: str | None = None,
                  on_event: Callable[[str, dict], None] | None = None,
-                 force_new: bool = False, scheduler: str | None = None):
+                 force_new: bool = False, scheduler: str | None = None,
+                 batch_size: int = 4):
         self.spec = spec
         self.out = Path(out)
         self.parts = parts_dir(self.out)
         self.n_jobs = max(1, int(n_jobs))
         self.backend = backend
         self.scheduler = scheduler              # dask only: a running scheduler's address
+        self.batch_size = max(1, int(batch_size))   # jobs sharing a turbulence per task
         self.select = select
         self.cache_dir = cache_dir
         self.on_event = on_event or (lambda kind, info: None)
@@ -239,17 +297,27 @@ class SweepRunner:
 
     # ---- execution -------------------------------------------------------------------
     def _precalibrate(self, jobs: list[Job]) -> None:
-        """Build each distinct calibration once in the parent (workers then load it)."""
-        from caosweep.engine.calibration import calibrate, calibration_key
+        """Build each distinct calibration once in the parent (workers then load it): both
+        stages, and the coarse stage 2 of fast-path CAO jobs."""
+        from caosweep.engine.calibration import (
+            cache_files,
+            calibrate,
+            calibrate_coarse_stage2,
+            calibration_key,
+        )
 
         seen = set()
         for j in jobs:
-            k = calibration_key(j.config)
-            if k not in seen:
+            for k in cache_files(j.config):
+                if k in seen:
+                    continue
                 seen.add(k)
                 self.on_event("calibrate", {"key": k})
                 try:
-                    calibrate(j.config, cache_dir=self.cache_dir)
+                    if k == calibration_key(j.config):
+                        calibrate(j.config, cache_dir=self.cache_dir)
+                    else:
+                        calibrate_coarse_stage2(j.config, cache_dir=self.cache_dir)
                 except Exception:   # the jobs will fail one by one with the message
                     pass
 
@@ -263,10 +331,12 @@ class SweepRunner:
         if not todo:
             return
         self._precalibrate(todo)
-        args = [(j.config.to_json(), j.key, self.cache_dir, tuple(self.spec.outputs))
-                for j in todo]
-        results = self._pool.imap_unordered(run_job, args)      # as they finish
-        for rec in results:
+        batches = make_batches(todo, self.batch_size, self.n_jobs)
+        args = [(tuple(j.config.to_json() for j in b), tuple(j.key for j in b),
+                 self.cache_dir, tuple(self.spec.outputs)) for b in batches]
+        records = (rec for recs in self._pool.imap_unordered(run_batch, args)  # as they finish
+                   for rec in recs)
+        for rec in records:
             write_part(self.parts, rec)
             with self._writing():
                 hdf5.append_records(self.out, [rec])
