@@ -2,8 +2,12 @@
 
 Measures, at the default sampling (216 px pupil, 36x36 SH, 18x18 pyramid):
 - each hot kernel against its numpy reference (speed-up ratio),
-- wall ms per simulated stage-1 frame for stage 1 alone and for the CAO
-  (4 turbulence steps + 4 pyramid frames + 1 SH frame + PSFs at 1 kHz),
+- wall ms per simulated stage-1 frame of three loops: stage 1 alone single-rate, like
+  for like with an OOPAO-style loop (``stages = 1``, ``stage2.rate_hz = 1000``: one
+  turbulence step per SH frame; issue 3's target is 10x faster than the ~60 ms per frame
+  of OOPAO-style numpy code, i.e. <= 6 ms), stage 1 alone with the paper's 4 kHz
+  turbulence (4 atmosphere steps per SH frame), and the CAO (4 turbulence steps +
+  4 pyramid frames + 1 SH frame + PSFs at 1 kHz),
 - calibration time cold (empty cache) and cached,
 - peak resident memory of each measurement (run in its own process).
 
@@ -41,7 +45,10 @@ def kernels() -> dict:
     import numpy as np
 
     from caosweep.config import SystemConfig
-    from caosweep.optics.atmosphere import make_atmosphere
+    from caosweep.optics.atmosphere import make_atmosphere, pupil_runs
+    from caosweep.optics.detector import add_detector_noise, add_detector_noise_reference
+    from caosweep.optics.dm import make_dm
+    from caosweep.optics.kernels import MatVec32
     from caosweep.optics.pupil import make_pupil
     from caosweep.optics.pyramid import make_pyramid
     from caosweep.optics.science import make_science_camera
@@ -60,6 +67,23 @@ def kernels() -> dict:
     out["sh_spots_ms"] = 1e3 * _best(lambda: sh.spots(opd))
     out["sh_spots_numpy_ms"] = 1e3 * _best(lambda: sh.spots_reference(opd), 5)
     out["sh_measure_noisy_ms"] = 1e3 * _best(lambda: sh.measure(opd, 1000.0, rng, 0.5))
+    lam = 265.0 * sh.spots(opd)                 # a mag-5 stage-1 SH frame [e-]
+    out["detector_noise_ms"] = 1e3 * _best(lambda: add_detector_noise(lam, 0.5, rng))
+    out["detector_noise_numpy_ms"] = 1e3 * _best(
+        lambda: add_detector_noise_reference(lam, 0.5, rng))
+    dm = make_dm(p, 37)
+    cmd = rng.normal(size=dm.n_valid) * 1e-8
+    out["dm_surface_ms"] = 1e3 * _best(lambda: dm.surface_m(cmd))
+    out["dm_surface_numpy_ms"] = 1e3 * _best(lambda: dm.influence @ cmd)
+    recon = rng.normal(size=(800, 2 * sh.n_valid))
+    rec32 = MatVec32(recon)
+    slopes = rng.normal(size=2 * sh.n_valid)
+    out["reconstructor_ms"] = 1e3 * _best(lambda: rec32(slopes))
+    out["reconstructor_numpy_ms"] = 1e3 * _best(lambda: recon @ slopes)
+    runs = pupil_runs(p.mask)
+    phi = np.empty(p.n_valid)
+    out["atmosphere_pupil_ms"] = 1e3 * _best(lambda: atm.opd_pupil_m(0.001, runs, out=phi))
+    out["atmosphere_pupil_numpy_ms"] = out["atmosphere_numpy_ms"]
     pyr = make_pyramid(p, 18, 790e-9)
     out["pyramid_images_ms"] = 1e3 * _best(lambda: pyr.images(opd))
     out["pyramid_images_numpy_fft_ms"] = 1e3 * _best(lambda: pyr.images_reference(opd), 3)
@@ -67,24 +91,47 @@ def kernels() -> dict:
     cam = make_science_camera(p, 760e-9, 2.0, 20.0)
     out["science_images_ms"] = 1e3 * _best(lambda: cam.images(opd))
     out["science_images_numpy_ms"] = 1e3 * _best(lambda: cam.reference_images(opd), 5)
-    for name in ("atmosphere", "sh_spots", "pyramid_images", "science_images"):
-        ref = [k for k in out if k.startswith(name) and "numpy" in k][0]
-        fast = f"{name}_numba_ms" if f"{name}_numba_ms" in out else f"{name}_ms"
-        out[f"{name}_speedup"] = out[ref] / out[fast]
+    for name in KERNELS:
+        out[f"{name}_speedup"] = out[_ref_key(out, name)] / out[_fast_key(out, name)]
     return out
 
 
-def loop(stages: int, duration_s: float, cache: str) -> dict:
+#: Kernels timed against a numpy reference, in the order printed.
+KERNELS = ("atmosphere", "atmosphere_pupil", "sh_spots", "detector_noise", "dm_surface",
+           "reconstructor", "pyramid_images", "science_images")
+
+
+def _fast_key(d: dict, name: str) -> str:
+    return f"{name}_numba_ms" if f"{name}_numba_ms" in d else f"{name}_ms"
+
+
+def _ref_key(d: dict, name: str) -> str:
+    return [k for k in d if k.startswith(name + "_numpy")][0]
+
+
+#: The loops timed by :func:`loop`: label -> configuration overrides.
+LOOPS = {
+    "single-rate stage 1": {"run.stages": 1, "stage2.rate_hz": 1000.0},
+    "stage 1, 4 kHz turbulence": {"run.stages": 1},
+    "CAO (2 stages)": {"run.stages": 2},
+}
+#: ms per frame of OOPAO-style numpy code at the same sampling (issue 3).
+OOPAO_MS_PER_FRAME = 60.0
+
+
+def loop(label: str, duration_s: float, cache: str, repeat: int = 3) -> dict:
+    """The loop ``LOOPS[label]`` at mag 5: best of ``repeat`` runs (after a jit warm-up)."""
     from caosweep.config import SystemConfig, apply_overrides
     from caosweep.engine.calibration import calibrate
     from caosweep.engine.loop import simulate
 
-    cfg = apply_overrides(SystemConfig(), {"run.stages": stages, "run.duration_s": duration_s,
-                                           "run.burn_in_s": 0.0, "star.mag_I": 5.0})
+    cfg = apply_overrides(SystemConfig(), dict(LOOPS[label], **{
+        "run.duration_s": duration_s, "run.burn_in_s": 0.0, "star.mag_I": 5.0}))
     cal = calibrate(cfg, cache_dir=cache)
-    simulate(apply_overrides(cfg, {"run.duration_s": 0.004}), cal)          # warm-up (jit)
-    r = simulate(cfg, cal)
-    return {"stages": stages, "simulated_s": duration_s, "loop_wall_s": r.loop_wall_s,
+    simulate(apply_overrides(cfg, {"run.duration_s": 0.004}), cal, cache_dir=cache)  # jit
+    r = min((simulate(cfg, cal, cache_dir=cache) for _ in range(repeat)),
+            key=lambda res: res.loop_wall_s)
+    return {"loop": label, "simulated_s": duration_s, "loop_wall_s": r.loop_wall_s,
             "ms_per_stage1_frame": 1e3 * r.loop_wall_s / r.stage1_frames,
             "projected_wall_per_simulated_s": r.loop_wall_s / duration_s,
             "job_wall_s": r.wall_s, "wfe_nm": r.wfe_nm}
@@ -123,19 +170,23 @@ def main() -> None:
               f"{cal['calibration_cached_s']:.2f} s, peak {cal['peak_rss_mb']:.0f} MB")
         k = _child("kernels")
         print("kernels [ms per call] and speed-up over the numpy reference:")
-        for name in ("atmosphere", "sh_spots", "pyramid_images", "science_images"):
-            fast = k.get(f"{name}_numba_ms", k.get(f"{name}_ms"))
-            ref = [v for kk, v in k.items() if kk.startswith(name) and "numpy" in kk][0]
+        for name in KERNELS:
+            fast, ref = k[_fast_key(k, name)], k[_ref_key(k, name)]
             print(f"  {name:16s} {fast:7.2f} ms  (numpy reference {ref:7.2f} ms, "
                   f"x{k[name + '_speedup']:.1f})")
         print(f"  sh_measure (photon + read noise)      {k['sh_measure_noisy_ms']:7.2f} ms")
         print(f"  pyramid_measure (photon + read noise) {k['pyramid_measure_noisy_ms']:7.2f} ms")
-        for stages in (1, 2):
-            r = _child("loop", stages, dur, cache)
-            label = "stage 1 alone" if stages == 1 else "CAO (2 stages)"
-            print(f"{label:15s}: {r['ms_per_stage1_frame']:6.2f} ms per stage-1 frame, "
+        print("loops [wall ms per simulated stage-1 frame, best of 3]:")
+        for label in LOOPS:
+            r = _child("loop", label, dur, cache)
+            ms = r["ms_per_stage1_frame"]
+            extra = (f"  -> x{OOPAO_MS_PER_FRAME / ms:.1f} vs OOPAO-style numpy "
+                     f"({OOPAO_MS_PER_FRAME:g} ms; issue 3 target x10: "
+                     f"{'met' if ms <= OOPAO_MS_PER_FRAME / 10 else 'NOT met'})"
+                     if label == "single-rate stage 1" else "")
+            print(f"  {label:26s} {ms:6.2f} ms, "
                   f"{r['projected_wall_per_simulated_s']:5.1f} s per simulated second, "
-                  f"peak {r['peak_rss_mb']:.0f} MB")
+                  f"peak {r['peak_rss_mb']:.0f} MB{extra}")
     print(f"(peak RSS of this driver: "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)")
 

@@ -119,3 +119,19 @@ def test_fast_path_matches_physical(cache_dir):
         assert np.array_equal(p.separation_lambda_d, f.separation_lambda_d)
         ratio = f.contrast[sel] / p.contrast[sel]
         assert np.all(np.abs(ratio - 1) <= 0.20), (name, ratio.round(2))
+
+
+def test_gaussian_photon_noise_above_threshold_keeps_mean_and_variance():
+    from caosweep.optics.detector import add_detector_noise
+
+    lam = np.concatenate([np.full(200_000, 100.0), np.full(200_000, 3.0)])
+    a = add_detector_noise(lam, 0.0, np.random.default_rng(1), gaussian_above_e=30.0)
+    hi, lo = a[:200_000], a[200_000:]
+    assert hi.mean() == pytest.approx(100.0, abs=0.1)             # 5 sigma: 0.11
+    assert hi.var() == pytest.approx(100.0, rel=0.02)
+    assert np.any(hi != np.round(hi))                             # Gaussian: not integers
+    assert np.all(lo == np.round(lo)) and lo.var() == pytest.approx(3.0, rel=0.03)
+    # threshold 0 is the physical path: Poisson everywhere, the same draws as by default
+    b = add_detector_noise(lam, 0.5, np.random.default_rng(2), gaussian_above_e=0.0)
+    c = add_detector_noise(lam, 0.5, np.random.default_rng(2))
+    assert np.array_equal(b, c)

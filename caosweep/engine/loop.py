@@ -54,6 +54,8 @@ from caosweep.engine.calibration import (
 )
 from caosweep.engine.result import JobResult
 from caosweep.engine.screens import cached_atmosphere
+from caosweep.optics.atmosphere import pupil_runs
+from caosweep.optics.kernels import MatVec32, add_std, add_std_accumulate, pupil_std
 from caosweep.optics.photometry import photons_per_subap_frame
 from caosweep.optics.pupil import make_pupil, sampling_operator
 from caosweep.optics.science import (
@@ -168,18 +170,19 @@ def simulate_batch(cfgs: list[SystemConfig], calibrations: list | None = None,
     atm = cached_atmosphere(cfg0.atmosphere, pupil.n, pupil.pixel_m, rng_atm,
                             screens_cache_dir(cache_dir)) \
         if (turbulence and disturbance is None) else None
-    turb_map = np.zeros(mask.shape)
+    runs = pupil_runs(mask)
+    phi_buf = np.empty(pupil.n_valid)
     wfe_turb = np.zeros(n_steps)
     t_loop = time.perf_counter()
     active = list(members)
     for k in range(n_steps):
         if atm is not None:
-            phi = atm.opd_m(k * dt, out=turb_map)[mask]
+            phi = atm.opd_pupil_m(k * dt, runs, out=phi_buf)
         elif disturbance is not None:
             phi = np.asarray(disturbance(k * dt))[mask]
         else:
             phi = np.zeros(pupil.n_valid)
-        wfe_turb[k] = phi.std()
+        wfe_turb[k] = pupil_std(phi)
         active = [m for m in active if m.step(k, phi, wfe_turb)]
         if not active:
             break
@@ -239,13 +242,12 @@ class _Job:
             if self.dm2_fine.n_valid != self.s2.dm.n_valid:
                 raise RuntimeError("fast path: the binned-pupil DM2 has a different set of "
                                    "valid actuators")
-        self.M1 = s1.basis.commands
-        self.M2 = self.s2.basis.commands
         self.ctl1 = DelayedIntegrator(s1.basis.n_modes, cfg.stage1.gain,
                                       cfg.stage1.delay_frames)
         self.ctl2 = DelayedIntegrator(self.s2.basis.n_modes, cfg.stage2.gain,
                                       cfg.stage2.delay_frames)
         self.R2 = self.s2.reconstructor
+        self.R2mv = None
         self.og_used = None
         if self.two and cfg.stage2.optical_gain_compensation:
             from caosweep.engine.optical_gains import (
@@ -256,6 +258,7 @@ class _Job:
                 if optical_gains is not None \
                 else estimate_optical_gains(cfg, calibration=cal).gains
             self.R2 = compensated_reconstructor(self.s2.reconstructor, self.og_used)
+            self.R2mv = MatVec32(self.R2)
         self.dm1 = np.zeros(pupil.n_valid)
         self.dm2 = np.zeros(pupil.n_valid)
         self.acc1 = np.zeros(pupil.n_valid)
@@ -264,6 +267,7 @@ class _Job:
                                        cfg.science.sampling_px_per_lambda_d,
                                        cfg.science.field_lambda_d)
         self.psf_every = cfg.fast.psf_every_steps if self.fast else cfg.science.psf_every_steps
+        self.gauss_e = cfg.fast.gaussian_photon_noise_above_e if self.fast else 0.0
         self.psf_sum = None
         self.coro_sum = None
         self.n_psf = 0
@@ -278,35 +282,36 @@ class _Job:
         s2 = self.s2
         if not self.fast:
             self.opd_map[self.mask] = r2
-            return self.R2 @ s2.wfs.measure(self.opd_map, self.ph2, self.rng2, self.ron2)
+            sig = s2.wfs.measure(self.opd_map, self.ph2, self.rng2, self.ron2, self.gauss_e)
+            return s2.reconstruct(sig) if self.R2mv is None else self.R2mv(sig)
         # fast path: the residual sampled on the pupil binned by b (optics.pupil)
         self.opd_c[self.mask_c] = self.sample_op @ r2
-        return self.R2 @ s2.wfs.measure(self.opd_c, self.ph2, self.rng2, self.ron2)
+        return s2.reconstruct(s2.wfs.measure(self.opd_c, self.ph2, self.rng2, self.ron2,
+                                             self.gauss_e))
 
     def step(self, k: int, phi: np.ndarray, wfe_turb: np.ndarray) -> bool:
         """Advance by step ``k`` with the turbulence ``phi`` (pupil pixels); False once the
         job has stopped (diverged)."""
         n_sub = self.n_sub
-        r1 = phi + self.dm1
+        r1 = np.empty(phi.size)
+        self.wfe_1[k] = add_std_accumulate(phi, self.dm1, r1, self.acc1)
         if self.want_r1 and k >= self.burn_steps:
             self.observer.stage1_residual(k, r1)
-        self.acc1 += r1
-        self.wfe_1[k] = r1.std()
         final = r1
         if self.two:
-            r2 = r1 + self.dm2
-            self.wfe_2[k] = r2.std()
+            r2 = np.empty(r1.size)
+            self.wfe_2[k] = add_std(r1, self.dm2, r2)
             final = r2
             u2 = self.ctl2.step(self._stage2_signal(r2))
-            dm2_commands = self.M2 @ u2
+            dm2_commands = self.s2.commands(u2)
             self.dm2 = self.dm2_fine.surface_m(dm2_commands) if self.fast \
                 else self.s2.dm.surface_m(dm2_commands)
         if k % n_sub == n_sub - 1:                   # end of a stage-1 frame
             self.opd_map[self.mask] = self.acc1 / n_sub
-            m1 = self.s1.reconstructor @ self.s1.wfs.measure(self.opd_map, self.ph1,
-                                                             self.rng1, self.ron1)
+            m1 = self.s1.reconstruct(self.s1.wfs.measure(self.opd_map, self.ph1,
+                                                         self.rng1, self.ron1, self.gauss_e))
             u1 = self.ctl1.step(m1)
-            self.dm1 = self.s1.dm.surface_m(self.M1 @ u1)
+            self.dm1 = self.s1.dm.surface_m(self.s1.commands(u1))
             self.acc1[:] = 0.0
             if not self._check_divergence(k, wfe_turb):
                 return False

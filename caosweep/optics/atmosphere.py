@@ -28,7 +28,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, uint64
 from scipy import special
 
 from caosweep.config import R0_REFERENCE_WAVELENGTH_M, AtmosphereConfig, ConfigError
@@ -468,6 +468,53 @@ def _frozen_flow_kernel(screens, iy, ix, fy, fx, out):
             prev, cur = cur, prev
 
 
+def pupil_runs(mask: np.ndarray) -> np.ndarray:
+    """The True pixels of a 2-D ``mask`` as row runs, ``(n_runs, 4)`` int64 rows of
+    ``(row, first column, last column + 1, offset)``, in row-major order: run ``q`` is
+    ``mask[row, c0:c1]`` and lands at ``offset:offset + c1 - c0`` of the 1-D
+    ``array[mask]`` order (the input of :func:`_frozen_flow_pupil_kernel`)."""
+    m = np.asarray(mask, dtype=bool)
+    edges = np.diff(np.pad(m.astype(np.int8), ((0, 0), (1, 1))), axis=1)
+    r0, c0 = np.nonzero(edges == 1)
+    r1, c1 = np.nonzero(edges == -1)
+    assert np.array_equal(r0, r1)
+    offset = np.cumsum(c1 - c0) - (c1 - c0)
+    runs = np.stack([r0, c0, c1, offset], axis=1).astype(np.int64)
+    runs.setflags(write=False)
+    return runs
+
+
+@njit(cache=True, fastmath={"contract"})
+def _frozen_flow_pupil_kernel(screens, iy, ix, fy, fx, runs, out):
+    """:func:`_frozen_flow_kernel` at the pixels of the row ``runs`` only
+    (:func:`pupil_runs`), written in ``array[mask]`` order to the 1-D ``out``.
+
+    Same bilinear formula, factored the other way round (each screen column blended
+    between its two rows, then the columns): equal up to rounding.  Flat unsigned
+    indices, so the run loops vectorise (numba's negative-index wrap-around does not)."""
+    npad = screens.shape[2]
+    tmp = np.empty(npad)
+    for q in range(runs.shape[0]):
+        r = runs[q, 0]
+        c0 = runs[q, 1]
+        n_px = uint64(runs[q, 2] - c0)
+        o = uint64(runs[q, 3])
+        for c in range(n_px):
+            out[o + c] = 0.0
+        for layer in range(screens.shape[0]):
+            s = screens[layer].ravel()
+            wx1 = fx[layer]
+            wx0 = 1.0 - wx1
+            wy1 = fy[layer]
+            wy0 = 1.0 - wy1
+            b0 = uint64((iy[layer] + r) * npad + ix[layer] + c0)
+            b1 = b0 + uint64(npad)
+            for c in range(n_px + uint64(1)):
+                tmp[c] = wy0 * np.float64(s[b0 + c]) + wy1 * np.float64(s[b1 + c])
+            for c in range(n_px):
+                out[o + c] += wx0 * tmp[c] + wx1 * tmp[c + uint64(1)]
+
+
 def _pad_periodic(screen: np.ndarray, out: np.ndarray) -> None:
     """Write the periodic extension of the (N, N) ``screen`` into the (M, M) ``out``,
     M >= N: ``out[i, j] = screen[i mod N, j mod N]``."""
@@ -604,6 +651,28 @@ class FrozenFlowAtmosphere:
             raise ValueError(f"out: must be a C-contiguous ({n}, {n}) float64 array")
         iy, ix, fy, fx = self._sampling(t_s)
         _frozen_flow_kernel(self.screens_padded_opd_m, iy, ix, fy, fx, out)
+        return out
+
+    def opd_pupil_m(self, t_s: float, runs: np.ndarray,
+                    out: np.ndarray | None = None) -> np.ndarray:
+        """``opd_m(t_s)[mask]`` [m] computed at the pupil pixels only, for the row runs
+        ``runs = pupil_runs(mask)`` of a (pupil_px, pupil_px) mask (~1.3x faster than the
+        full window plus the mask gather).  ``out``, if given, must be a 1-D float64 array
+        of ``mask.sum()`` elements and is filled and returned."""
+        runs = np.asarray(runs)
+        if runs.ndim != 2 or runs.shape[1] != 4 or runs.dtype != np.int64:
+            raise ValueError("runs: must be the (n_runs, 4) int64 array of pupil_runs(mask)")
+        n_px = int(runs[-1, 3] + runs[-1, 2] - runs[-1, 1]) if len(runs) else 0
+        if len(runs) and not (runs[:, 0].min() >= 0 and runs[:, 0].max() < self.pupil_px
+                              and runs[:, 1].min() >= 0
+                              and runs[:, 2].max() <= self.pupil_px):
+            raise ValueError(f"runs: outside the ({self.pupil_px}, {self.pupil_px}) window")
+        if out is None:
+            out = np.empty(n_px)
+        elif out.shape != (n_px,) or out.dtype != np.float64 or not out.flags.c_contiguous:
+            raise ValueError(f"out: must be a C-contiguous ({n_px},) float64 array")
+        iy, ix, fy, fx = self._sampling(t_s)
+        _frozen_flow_pupil_kernel(self.screens_padded_opd_m, iy, ix, fy, fx, runs, out)
         return out
 
     def opd_m_reference(self, t_s: float) -> np.ndarray:

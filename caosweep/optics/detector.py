@@ -11,14 +11,146 @@ read-out noise is additive, zero-mean Gaussian, independent from pixel to pixel.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
+
+#: Below this mean the Poisson draw is by inversion of the CDF from one uniform (its cost
+#: grows with the mean: ~25 ns at 10, ~40 ns at 30); from it on by numpy's own algorithm,
+#: PTRS (:func:`_poisson_ptrs`, ~40 ns at any mean).  Must stay well below 745, where
+#: exp(-lam) underflows.
+POISSON_INVERSION_MAX = 30.0
+#: 1 / k for the inversion's pmf recursion (a multiply instead of a divide: 2x faster);
+#: its length bounds the search (P(X >= 4096) underflows for any mean below 30).
+_INV_K = np.concatenate([[0.0], 1.0 / np.arange(1, 4096, dtype=np.float64)])
+#: numpy's largest accepted Poisson mean (``rng.poisson`` raises ValueError above it).
+POISSON_LAM_MAX = float(np.iinfo(np.int64).max - np.sqrt(np.iinfo(np.int64).max) * 10)
+#: Stirling-series coefficients of numpy's ``random_loggam`` (distributions.c).
+_LOGGAM_A = np.array([8.333333333333333e-02, -2.777777777777778e-03,
+                      7.936507936507937e-04, -5.952380952380952e-04,
+                      8.417508417508418e-04, -1.917526917526918e-03,
+                      6.410256410256410e-03, -2.955065359477124e-02,
+                      1.796443723688307e-01, -1.39243221690590e+00])
+
+
+@njit(inline="always")
+def _loggam(x):
+    """log Gamma(x) for x >= 1, numpy's ``random_loggam`` (Stirling series, shifted to
+    x >= 7 by recursion) line for line."""
+    a = _LOGGAM_A
+    if x == 1.0 or x == 2.0:
+        return 0.0
+    n = int(7 - x) if x < 7.0 else 0
+    x0 = x + n
+    x2 = (1.0 / x0) * (1.0 / x0)
+    gl0 = a[9]
+    for k in range(9):
+        gl0 *= x2
+        gl0 += a[8 - k]
+    gl = gl0 / x0 + 0.5 * 1.8378770664093453 + (x0 - 0.5) * np.log(x0) - x0
+    if x < 7.0:
+        for _ in range(n):
+            gl = gl - np.log(x0 - 1.0)
+            x0 = x0 - 1.0
+    return gl
+
+
+@njit(inline="always")
+def _poisson_ptrs(rng, lam):
+    """Poisson(lam) for lam >= 10 by transformed rejection with squeeze (PTRS; Hoermann
+    1993, Insurance Math. Econom. 12, 39), numpy's ``random_poisson_ptrs`` line for line
+    (same uniforms, same arithmetic: the same draws, tested), except that the constants
+    of the rare slow path are computed only there.  (numba's own port truncates instead
+    of flooring the candidate, which lets a negative candidate through as 0.)"""
+    slam = np.sqrt(lam)
+    b = 0.931 + 2.53 * slam
+    a = -0.059 + 0.02483 * b
+    vr = 0.9277 - 3.6224 / (b - 2)
+    while True:
+        u = rng.random() - 0.5
+        v = rng.random()
+        us = 0.5 - abs(u)
+        k = np.int64(np.floor((2 * a / us + b) * u + lam + 0.43))
+        if us >= 0.07 and v <= vr:
+            return k
+        if k < 0 or (us < 0.013 and v > us):
+            continue
+        inv_alpha = 1.1239 + 1.1328 / (b - 3.4)
+        if (np.log(v) + np.log(inv_alpha) - np.log(a / (us * us) + b)
+                <= -lam + k * np.log(lam) - _loggam(k + 1.0)):
+            return k
+
+
+@njit(cache=True)
+def poisson_normal_numba(lam, exp_neg_lam, ron_e, rng, out, gaussian_above_e=0.0):
+    """``out[i] = Poisson(lam[i]) + ron_e N(0, 1)``, all Poisson draws first, then (if
+    ``ron_e > 0``) all normal draws, in index order from ``rng`` (a numpy Generator).
+
+    ``gaussian_above_e > 0`` (the fast path only, docs/FASTPATH.md): a mean at or above it
+    gets ``lam + sqrt(lam) N(0, 1)`` instead of a Poisson draw (the normal approximation of
+    the Poisson law: same mean and variance, skewness ``lam**-0.5``).
+
+    A mean below :data:`POISSON_INVERSION_MAX` is drawn by inversion of its CDF by
+    sequential search (Devroye 1986, *Non-Uniform Random Variate Generation*, chs. III
+    and X): one uniform ``u`` and the smallest ``k`` with ``F(k) = sum_{j<=k} e^-lam
+    lam^j / j! >= u``, the pmf by the recursion ``p_j = p_{j-1} lam (1 / j)`` from
+    ``p_0 = exp_neg_lam[i]``; a larger mean by :func:`_poisson_ptrs` (numpy's PTRS).  The normals are numba's port of numpy's
+    ziggurat, so those stages consume the bit stream exactly as numpy's ``poisson`` and
+    ``normal`` would.  Returns 0, or 1 (a mean not finite or negative) / 2 (above
+    :data:`POISSON_LAM_MAX`), in which case ``rng`` has not been used.
+
+    1-D float64 arrays of one length; ``exp_neg_lam = exp(-lam)``.
+    """
+    n = lam.size
+    inv_k = _INV_K
+    k_max = inv_k.size - 1
+    for i in range(n):
+        v = lam[i]
+        if not (v >= 0.0 and v < np.inf):
+            return 1
+        if v > POISSON_LAM_MAX:
+            return 2
+    for i in range(n):
+        v = lam[i]
+        if gaussian_above_e > 0.0 and v >= gaussian_above_e:
+            out[i] = v + np.sqrt(v) * rng.standard_normal()
+        elif v < POISSON_INVERSION_MAX:
+            u = rng.random()
+            # the first four terms without branches (the data-dependent exit of the
+            # search costs a mispredicted branch, ~7 ns, at every pixel otherwise)
+            p0 = exp_neg_lam[i]
+            c0 = p0
+            p1 = p0 * (v * inv_k[1])
+            c1 = c0 + p1
+            p2 = p1 * (v * inv_k[2])
+            c2 = c1 + p2
+            p3 = p2 * (v * inv_k[3])
+            c3 = c2 + p3
+            k = np.int64(u > c0) + np.int64(u > c1) + np.int64(u > c2) + np.int64(u > c3)
+            if k == 4:
+                k = 3
+                pk = p3
+                cdf = c3
+                while u > cdf and pk > 0.0 and k < k_max:
+                    k += 1
+                    pk *= v * inv_k[k]
+                    cdf += pk
+            out[i] = k
+        else:
+            out[i] = _poisson_ptrs(rng, v)
+    if ron_e > 0.0:
+        for i in range(n):
+            out[i] += ron_e * rng.standard_normal()
+    return 0
 
 
 def add_detector_noise(photons: np.ndarray, ron_e: float,
-                       rng: np.random.Generator | None) -> np.ndarray:
+                       rng: np.random.Generator | None,
+                       gaussian_above_e: float = 0.0) -> np.ndarray:
     """Detector frame [e-] from expected detected photo-electrons per pixel.
 
     Implements ``e = Poisson(photons) + N(0, ron_e^2)`` per pixel, independently
-    (Poisson photon noise plus Gaussian read-out noise; Rousset 1999, ch. 5).
+    (Poisson photon noise plus Gaussian read-out noise; Rousset 1999, ch. 5), by
+    :func:`poisson_normal_numba` (~2x numpy's ``rng.poisson`` + ``rng.normal`` on a SH
+    frame: numpy's per-element Poisson loop costs ~30 ns even at small means).
 
     Parameters
     ----------
@@ -29,6 +161,10 @@ def add_detector_noise(photons: np.ndarray, ron_e: float,
         Read-out noise standard deviation [e- rms per pixel], >= 0.
     rng : numpy.random.Generator or None
         Source of randomness; ``None`` means noiseless (a float64 copy of ``photons``).
+    gaussian_above_e : float
+        0 (default): Poisson everywhere.  > 0 (the fast path): pixels whose mean is at
+        least this get Gaussian photon noise ``N(lam, lam)`` (see
+        :func:`poisson_normal_numba`).
 
     Returns
     -------
@@ -40,8 +176,23 @@ def add_detector_noise(photons: np.ndarray, ron_e: float,
         raise ValueError(f"ron_e must be >= 0, got {ron_e}")
     if rng is None:
         return lam.copy()
-    if not np.all(np.isfinite(lam)) or np.any(lam < 0):
+    flat = np.ascontiguousarray(lam).ravel()
+    out = np.empty(flat.shape)
+    with np.errstate(invalid="ignore", over="ignore"):
+        p0 = np.exp(-flat)                      # numpy's vectorised exp: 5x numba's scalar
+    status = poisson_normal_numba(flat, p0, float(ron_e), rng, out, float(gaussian_above_e))
+    if status == 1:
         raise ValueError("photons must be finite and >= 0")
+    if status == 2:
+        raise ValueError("photons: a mean above the Poisson limit (~9.2e18)")
+    return out.reshape(lam.shape)
+
+
+def add_detector_noise_reference(photons: np.ndarray, ron_e: float,
+                                 rng: np.random.Generator) -> np.ndarray:
+    """Plain numpy version of :func:`add_detector_noise` with noise (the law it must
+    follow; tests compare the two statistically): ``rng.poisson`` then ``rng.normal``."""
+    lam = np.asarray(photons, dtype=np.float64)
     out = rng.poisson(lam).astype(np.float64)
     if ron_e > 0:
         out += rng.normal(0.0, ron_e, size=lam.shape)

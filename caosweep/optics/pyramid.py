@@ -405,15 +405,18 @@ class Pyramid:
         return ims
 
     def frame(self, opd_m: np.ndarray, photons_per_subap: float,
-              rng: np.random.Generator | None = None, ron_e: float = 0.0) -> np.ndarray:
+              rng: np.random.Generator | None = None, ron_e: float = 0.0,
+              gaussian_above_e: float = 0.0) -> np.ndarray:
         """Detector frame ``(4, n_subap, n_subap)`` [e-]: ``photons_per_subap * images``
         with Poisson and read-out noise on every pixel of the four images
         (:func:`caosweep.optics.detector.add_detector_noise`; noiseless when ``rng`` is
         None).  ``photons_per_subap`` are detected photo-electrons through one full
-        ``d x d`` subaperture per frame."""
+        ``d x d`` subaperture per frame; ``gaussian_above_e``: the fast path's Gaussian
+        photon noise on bright pixels (0: none)."""
         if not photons_per_subap >= 0:
             raise ValueError(f"photons_per_subap must be >= 0, got {photons_per_subap}")
-        return add_detector_noise(photons_per_subap * self.images(opd_m), ron_e, rng)
+        return add_detector_noise(photons_per_subap * self.images(opd_m), ron_e, rng,
+                                  gaussian_above_e)
 
     def _slopes(self, frame: np.ndarray) -> tuple[np.ndarray, float]:
         f = np.ascontiguousarray(frame, dtype=np.float64)
@@ -437,9 +440,11 @@ class Pyramid:
         return raw - self.reference_signal
 
     def measure(self, opd_m: np.ndarray, photons_per_subap: float,
-                rng: np.random.Generator | None = None, ron_e: float = 0.0) -> np.ndarray:
+                rng: np.random.Generator | None = None, ron_e: float = 0.0,
+                gaussian_above_e: float = 0.0) -> np.ndarray:
         """``signal(frame(opd_m, photons_per_subap, rng, ron_e))``."""
-        return self.signal(self.frame(opd_m, photons_per_subap, rng, ron_e))
+        return self.signal(self.frame(opd_m, photons_per_subap, rng, ron_e,
+                                          gaussian_above_e))
 
 
 def _images_fft(opd_m, amplitude, wavelength_m, fft_px, shift_px, px_per_subap):

@@ -31,6 +31,7 @@ import numpy as np
 import scipy.fft
 from numba import njit
 
+from caosweep.optics.kernels import SINCOS_MAX_ARG, sincos
 from caosweep.optics.pupil import Pupil
 
 #: Annuli of the speckle-lifetime analysis [lambda/D] (paper, Sec. 3.3, Fig. 10).
@@ -58,22 +59,37 @@ def separation_lambda_d(sep_mas, wavelength_m: float, diameter_m: float):
 
 # ---- coronagraphic pupil field: numba kernel and its numpy reference -------------------
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"reassoc", "contract"})
 def _coro_pupil_field_numba(opd_flat_m, valid_idx, amp, wavenumber_rad_m, out_flat):
     """Numba kernel: write ``E_c = A exp(i k opd) - c A`` at the valid pixels of
     ``out_flat`` (complex64, flattened pupil grid) and return ``c = <A E>/<A^2>``
-    (Cavarroc et al. 2006; ``A`` real).  Pixels outside ``valid_idx`` are not touched."""
+    (Cavarroc et al. 2006; ``A`` real).  Pixels outside ``valid_idx`` are not touched.
+    The phases go through :func:`caosweep.optics.kernels.sincos` (vectorised; libm
+    beyond its range) and the sums are reassociated (vectorised): equal to the numpy
+    reference up to rounding."""
     nv = valid_idx.size
+    ph = np.empty(nv)
     re = np.empty(nv)
     im = np.empty(nv)
+    n_big = 0
+    for j in range(nv):
+        x = wavenumber_rad_m * opd_flat_m[valid_idx[j]]
+        ph[j] = x
+        n_big += abs(x) > SINCOS_MAX_ARG
+    if n_big == 0:
+        for j in range(nv):
+            sn, cs = sincos(ph[j])
+            re[j] = amp[j] * cs
+            im[j] = amp[j] * sn
+    else:
+        for j in range(nv):
+            re[j] = amp[j] * math.cos(ph[j])
+            im[j] = amp[j] * math.sin(ph[j])
     sr = 0.0
     si = 0.0
     sa = 0.0
     for j in range(nv):
         a = amp[j]
-        ph = wavenumber_rad_m * opd_flat_m[valid_idx[j]]
-        re[j] = a * math.cos(ph)
-        im[j] = a * math.sin(ph)
         sr += a * re[j]
         si += a * im[j]
         sa += a * a

@@ -26,6 +26,11 @@ Model (details, choices and their accuracy in ``docs/physics/shack_hartmann.md``
 * Slopes are centre-of-gravity (CoG) centroids (Rousset 1999, "Wave-front sensors", in
   *Adaptive Optics in Astronomy*, ed. Roddier, ch. 5; Thomas et al. 2006, MNRAS 371,
   323), in detector pixels, minus those of a flat wavefront.
+
+Speed: :meth:`ShackHartmann.spots` runs :func:`spots_folded_numba`, which uses the mirror
+symmetries of the MFT matrix (a quarter of the multiply-adds), a vectorised sine/cosine and
+blocks of subapertures as the innermost loop; :func:`spots_numba` is the direct kernel and
+:meth:`ShackHartmann.spots_reference` the plain numpy one (tests compare the three).
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ import numpy as np
 from numba import njit
 
 from .detector import add_detector_noise
+from .kernels import SINCOS_MAX_ARG, sincos
 from .pupil import Pupil
 
 # ---- interpolation of the OPD map -----------------------------------------------------
@@ -159,6 +165,203 @@ def spots_numba(opd_m, row_i0, row_t, col_i0, col_t, amplitude, mft_re, mft_im,
     return out
 
 
+#: Subapertures processed together by :func:`spots_folded_numba` (structure of arrays:
+#: the innermost loops run over the subapertures of a block and vectorise).
+SPOT_BLOCK = 64
+
+
+@njit(cache=True, fastmath={"contract"})
+def spots_folded_numba(opd_m, direct, base, row_i0, row_t, col_i0, col_t, amplitude_t,
+                       w_re, w_im, k_rad_per_m, n_nodes, subpixels):
+    """Fast form of :func:`spots_numba` (same formulas, same output up to rounding),
+    using the mirror symmetries of the MFT matrix and vectorising across subapertures.
+
+    The sample positions are symmetric about the lenslet axis in the pupil (``x_{m-1-j} =
+    -x_j``) and in the focal plane (``a_{Q-1-c} = -a_c``), so ``W[c, m-1-j] = W[Q-1-c, j]
+    = conj(W[c, j])``.  Writing each row of ``E`` as even and odd parts,
+    ``E_j +- E_{m-1-j}`` for ``j < m/2``, one transform is
+    ``T[c] = P + i Qo`` and ``T[Q-1-c] = P - i Qo`` with ``P = sum_j (E_j + E_{m-1-j})
+    Re W[c, j]`` and ``Qo = sum_j (E_j - E_{m-1-j}) Im W[c, j]`` over ``j < ceil(m/2)``,
+    ``c < ceil(Q/2)``: a quarter of the real multiply-adds of the direct product.  Both
+    transforms (x, then y) are folded so.  Phases go through
+    :func:`caosweep.optics.kernels.sincos` (libm beyond its range).
+
+    Parameters
+    ----------
+    opd_m : (n, n) pupil OPD [m], C-contiguous.
+    direct : True when the pupil is not upsampled (u = 1): subaperture ``v``'s sample
+        ``(i, j)`` is then ``opd_m.flat[base[v] + i n + j]``; else the 4-point bilinear
+        form with ``row_i0, row_t, col_i0, col_t`` as in :func:`spots_numba`.
+    base : (nv,) int64 flat index of each subaperture's first pupil pixel (direct only).
+    amplitude_t : (M, M, nv) pupil amplitude on the fine grid, subaperture axis last.
+    w_re, w_im : (ceil(Q/2), ceil(M/2)) the quarter of ``W`` used (``w_im`` is 0 on a
+        middle row or column, where ``W`` is real).
+    k_rad_per_m : 2 pi / wavelength [rad/m].
+    n_nodes : Q = p s, quadrature nodes per lenslet side.
+    subpixels : s, nodes per detector pixel side.
+
+    Returns
+    -------
+    (nv, p, p) float64 images.
+    """
+    nv = amplitude_t.shape[2]
+    m = amplitude_t.shape[0]
+    q = n_nodes
+    qh, mh = w_re.shape
+    mf = m // 2
+    p = q // subpixels
+    npx = opd_m.shape[1]
+    flat = opd_m.ravel()
+    blk = SPOT_BLOCK
+    out = np.empty((nv, p, p))
+    ph = np.zeros((m, m, blk))
+    e = np.empty((2, m, m, blk))         # E = A exp(i phase): real, imaginary
+    tt = np.empty((2, m, q, blk))        # after the x transform: real, imaginary
+    f = np.zeros((4, mh, blk))           # even real, even imag, odd real, odd imag
+    a = np.empty((4, blk))
+    acc = np.empty((p, p, blk))
+    for b0 in range(0, nv, blk):
+        nb = min(blk, nv - b0)
+        n_big = 0
+        for i in range(m):
+            for j in range(m):
+                if direct:
+                    for t in range(nb):
+                        x = flat[base[b0 + t] + i * npx + j] * k_rad_per_m
+                        ph[i, j, t] = x
+                        n_big += abs(x) > SINCOS_MAX_ARG
+                else:
+                    for t in range(nb):
+                        v = b0 + t
+                        i0 = row_i0[v, i]
+                        ty = row_t[v, i]
+                        j0 = col_i0[v, j]
+                        tx = col_t[v, j]
+                        o = ((1.0 - ty) * ((1.0 - tx) * opd_m[i0, j0] + tx * opd_m[i0, j0 + 1])
+                             + ty * ((1.0 - tx) * opd_m[i0 + 1, j0]
+                                     + tx * opd_m[i0 + 1, j0 + 1]))
+                        x = o * k_rad_per_m
+                        ph[i, j, t] = x
+                        n_big += abs(x) > SINCOS_MAX_ARG
+        for i in range(m):
+            for j in range(m):
+                if n_big == 0:
+                    for t in range(nb):
+                        sn, cs = sincos(ph[i, j, t])
+                        am = amplitude_t[i, j, b0 + t]
+                        e[0, i, j, t] = am * cs
+                        e[1, i, j, t] = am * sn
+                else:
+                    for t in range(nb):
+                        am = amplitude_t[i, j, b0 + t]
+                        e[0, i, j, t] = am * np.cos(ph[i, j, t])
+                        e[1, i, j, t] = am * np.sin(ph[i, j, t])
+        # transform along x: T[i, c] = sum_j E[i, j] W[c, j], folded in j and in c
+        for i in range(m):
+            for j in range(mf):
+                j2 = m - 1 - j
+                for t in range(nb):
+                    f[0, j, t] = e[0, i, j, t] + e[0, i, j2, t]
+                    f[1, j, t] = e[1, i, j, t] + e[1, i, j2, t]
+                    f[2, j, t] = e[0, i, j, t] - e[0, i, j2, t]
+                    f[3, j, t] = e[1, i, j, t] - e[1, i, j2, t]
+            if mh > mf:                                  # odd m: the middle sample
+                for t in range(nb):
+                    f[0, mf, t] = e[0, i, mf, t]
+                    f[1, mf, t] = e[1, i, mf, t]
+            for c in range(qh):
+                for t in range(nb):
+                    a[0, t] = 0.0
+                    a[1, t] = 0.0
+                    a[2, t] = 0.0
+                    a[3, t] = 0.0
+                for j in range(mh):
+                    wr = w_re[c, j]
+                    wi = w_im[c, j]
+                    for t in range(nb):
+                        a[0, t] += wr * f[0, j, t]
+                        a[1, t] += wr * f[1, j, t]
+                        a[2, t] += wi * f[2, j, t]
+                        a[3, t] += wi * f[3, j, t]
+                for t in range(nb):
+                    tt[0, i, c, t] = a[0, t] - a[3, t]
+                    tt[1, i, c, t] = a[1, t] + a[2, t]
+                c2 = q - 1 - c
+                if c2 != c:
+                    for t in range(nb):
+                        tt[0, i, c2, t] = a[0, t] + a[3, t]
+                        tt[1, i, c2, t] = a[1, t] - a[2, t]
+        for y in range(p):
+            for x in range(p):
+                for t in range(nb):
+                    acc[y, x, t] = 0.0
+        # transform along y: U[r, c] = sum_i W[r, i] T[i, c], folded in i and in r;
+        # |U|^2 summed over the nodes of each detector pixel
+        for c in range(q):
+            pc = c // subpixels
+            for i in range(mf):
+                i2 = m - 1 - i
+                for t in range(nb):
+                    f[0, i, t] = tt[0, i, c, t] + tt[0, i2, c, t]
+                    f[1, i, t] = tt[1, i, c, t] + tt[1, i2, c, t]
+                    f[2, i, t] = tt[0, i, c, t] - tt[0, i2, c, t]
+                    f[3, i, t] = tt[1, i, c, t] - tt[1, i2, c, t]
+            if mh > mf:
+                for t in range(nb):
+                    f[0, mf, t] = tt[0, mf, c, t]
+                    f[1, mf, t] = tt[1, mf, c, t]
+            for r in range(qh):
+                for t in range(nb):
+                    a[0, t] = 0.0
+                    a[1, t] = 0.0
+                    a[2, t] = 0.0
+                    a[3, t] = 0.0
+                for i in range(mh):
+                    wr = w_re[r, i]
+                    wi = w_im[r, i]
+                    for t in range(nb):
+                        a[0, t] += wr * f[0, i, t]
+                        a[1, t] += wr * f[1, i, t]
+                        a[2, t] += wi * f[2, i, t]
+                        a[3, t] += wi * f[3, i, t]
+                pr = r // subpixels
+                for t in range(nb):
+                    u_re = a[0, t] - a[3, t]
+                    u_im = a[1, t] + a[2, t]
+                    acc[pr, pc, t] += u_re * u_re + u_im * u_im
+                r2 = q - 1 - r
+                if r2 != r:
+                    pr = r2 // subpixels
+                    for t in range(nb):
+                        u_re = a[0, t] + a[3, t]
+                        u_im = a[1, t] - a[2, t]
+                        acc[pr, pc, t] += u_re * u_re + u_im * u_im
+        for t in range(nb):
+            for y in range(p):
+                for x in range(p):
+                    out[b0 + t, y, x] = acc[y, x, t]
+    return out
+
+
+def mft_quarter(mft: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(Re, Im)`` of ``mft[:ceil(Q/2), :ceil(M/2)]`` for :func:`spots_folded_numba`
+    (the imaginary part zeroed on a middle row/column), or None if ``mft`` lacks the
+    mirror symmetries ``W[Q-1-c, j] = W[c, M-1-j] = conj(W[c, j])`` (exactly, as the
+    symmetric sample positions of :func:`make_shack_hartmann` give)."""
+    q, m = mft.shape
+    if not (np.array_equal(mft[::-1, :], mft.conj())
+            and np.array_equal(mft[:, ::-1], mft.conj())):
+        return None
+    qh, mh = (q + 1) // 2, (m + 1) // 2
+    w_re = np.ascontiguousarray(mft.real[:qh, :mh])
+    w_im = np.ascontiguousarray(mft.imag[:qh, :mh])
+    if q % 2:
+        w_im[q // 2, :] = 0.0
+    if m % 2:
+        w_im[:, m // 2] = 0.0
+    return w_re, w_im
+
+
 def cog_numpy(frame: np.ndarray, coord_px: np.ndarray, threshold_e: float) -> np.ndarray:
     """Centre-of-gravity centroids of every image (Rousset 1999, ch. 5; Thomas et al.
     2006, Sec. 2).
@@ -263,6 +466,10 @@ class ShackHartmann:
     _mft_re: np.ndarray        # its real part, contiguous (numba kernel)
     _mft_im: np.ndarray        # its imaginary part, contiguous (numba kernel)
     _coord_px: np.ndarray      # (p,) pixel-centre coordinates [px]
+    _base: np.ndarray          # (nv,) flat pupil index of each subaperture's first pixel
+    _amplitude_t: np.ndarray   # (M, M, nv) amplitude, subaperture axis last (fast kernel)
+    _w_re: np.ndarray | None   # quarter of the MFT for the folded kernel (mft_quarter),
+    _w_im: np.ndarray | None   # None: no mirror symmetry, spots_numba is used
 
     @property
     def n_valid(self) -> int:
@@ -308,6 +515,18 @@ class ShackHartmann:
         partially illuminated one carries its illumination fraction.
         """
         opd = self._check_opd(opd_m)
+        k = 2.0 * np.pi / self.wavelength_m
+        if self._w_re is None:
+            return self.spots_direct(opd)
+        return spots_folded_numba(opd, self.pupil_upsampling == 1, self._base, self._row_i0,
+                                  self._row_t, self._col_i0, self._col_t, self._amplitude_t,
+                                  self._w_re, self._w_im, k, self._mft.shape[0],
+                                  self.subpixels)
+
+    def spots_direct(self, opd_m: np.ndarray) -> np.ndarray:
+        """:meth:`spots` by the unfolded kernel :func:`spots_numba` (the fallback when the
+        MFT lacks its mirror symmetries; tests compare the two)."""
+        opd = self._check_opd(opd_m)
         return spots_numba(opd, self._row_i0, self._row_t, self._col_i0, self._col_t,
                            self._amplitude, self._mft_re, self._mft_im,
                            2.0 * np.pi / self.wavelength_m, self.subpixels)
@@ -317,14 +536,17 @@ class ShackHartmann:
         return bin_intensity_numpy(self.lenslet_field(opd_m), self.subpixels)
 
     def frame(self, opd_m: np.ndarray, photons_per_subap: float,
-              rng: np.random.Generator | None = None, ron_e: float = 0.0) -> np.ndarray:
+              rng: np.random.Generator | None = None, ron_e: float = 0.0,
+              gaussian_above_e: float = 0.0) -> np.ndarray:
         """Detector frame ``(n_valid, p, p)`` [e-]: ``photons_per_subap * spots`` with
         Poisson and read-out noise (:func:`caosweep.optics.detector.add_detector_noise`;
         noiseless when ``rng`` is None).  ``photons_per_subap`` are detected
-        photo-electrons per fully illuminated subaperture per frame."""
+        photo-electrons per fully illuminated subaperture per frame; ``gaussian_above_e``:
+        the fast path's Gaussian photon noise on bright pixels (0: none)."""
         if not photons_per_subap >= 0:
             raise ValueError(f"photons_per_subap must be >= 0, got {photons_per_subap}")
-        return add_detector_noise(photons_per_subap * self.spots(opd_m), ron_e, rng)
+        return add_detector_noise(photons_per_subap * self.spots(opd_m), ron_e, rng,
+                                  gaussian_above_e)
 
     def _cog(self, frame: np.ndarray) -> np.ndarray:
         f = np.ascontiguousarray(frame, dtype=np.float64)
@@ -346,9 +568,11 @@ class ShackHartmann:
         return np.where(ok, c[:2].ravel() - self.reference_slopes, 0.0)
 
     def measure(self, opd_m: np.ndarray, photons_per_subap: float,
-                rng: np.random.Generator | None = None, ron_e: float = 0.0) -> np.ndarray:
+                rng: np.random.Generator | None = None, ron_e: float = 0.0,
+                gaussian_above_e: float = 0.0) -> np.ndarray:
         """``slopes(frame(opd_m, photons_per_subap, rng, ron_e))`` [px]."""
-        return self.slopes(self.frame(opd_m, photons_per_subap, rng, ron_e))
+        return self.slopes(self.frame(opd_m, photons_per_subap, rng, ron_e,
+                                          gaussian_above_e))
 
     def tilt_to_pixels(self, tilt_rad: float) -> float:
         """Geometric spot displacement [px] for a wavefront tilt ``tilt_rad`` [rad]
@@ -439,17 +663,22 @@ def make_shack_hartmann(pupil: Pupil, n_subap: int, wavelength_m: float,
         x, dx, angles, wavelength_m)
     mft_re = np.ascontiguousarray(mft.real)
     mft_im = np.ascontiguousarray(mft.imag)
+    quarter = mft_quarter(mft)
     arrays = {"_rows": rows, "_cols": cols, "_row_i0": i0[rows], "_row_t": t[rows],
               "_col_i0": i0[cols], "_col_t": t[cols], "_amplitude": amplitude,
-              "_mft": mft, "_mft_re": mft_re, "_mft_im": mft_im, "_coord_px": centres_px}
-    for a in (valid, illumination, *arrays.values()):
+              "_mft": mft, "_mft_re": mft_re, "_mft_im": mft_im, "_coord_px": centres_px,
+              "_base": np.ascontiguousarray(rows[:, 0] * n + cols[:, 0], dtype=np.int64),
+              "_amplitude_t": np.ascontiguousarray(amplitude.transpose(1, 2, 0))}
+    for a in (valid, illumination, *arrays.values(), *(quarter or ())):
         a.setflags(write=False)
+    w_re, w_im = quarter if quarter is not None else (None, None)
     sh = ShackHartmann(n_subap=n_subap, valid=valid, illumination=illumination,
                        wavelength_m=float(wavelength_m), subap_m=float(subap_m),
                        pixel_scale_rad=float(pixel_scale), px_per_subap=int(px_per_subap),
                        subpixels=int(subpixels), pupil_upsampling=u,
                        threshold_e=None if threshold_e is None else float(threshold_e),
-                       reference_slopes=np.zeros(2 * len(iy)), _n_pupil=n, **arrays)
+                       reference_slopes=np.zeros(2 * len(iy)), _n_pupil=n,
+                       _w_re=w_re, _w_im=w_im, **arrays)
     ref = sh.centroids(sh.spots(np.zeros((n, n))))
     ref.setflags(write=False)
     object.__setattr__(sh, "reference_slopes", ref)

@@ -1,0 +1,261 @@
+"""The fast kernels of the loop (docs/PERFORMANCE.md), each against its numpy reference:
+sin/cos, the WFE statistics, the float32-matrix mat-vec, the folded Shack-Hartmann spot
+kernel, the Poisson + read-noise kernel, the stencil DM surface, the pupil-only atmosphere
+and the coronagraphic pupil field.  Equal up to rounding, or (noise) in law and, where the
+algorithm is numpy's own, draw for draw."""
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from caosweep.config import AtmosphereConfig
+from caosweep.optics.atmosphere import make_atmosphere, pupil_runs
+from caosweep.optics.detector import (
+    POISSON_INVERSION_MAX,
+    add_detector_noise,
+    add_detector_noise_reference,
+)
+from caosweep.optics.dm import make_dm, surface_stencils
+from caosweep.optics.kernels import (
+    SINCOS_MAX_ARG,
+    MatVec32,
+    add_std,
+    add_std_accumulate,
+    pupil_std,
+    sincos_numba,
+)
+from caosweep.optics.pupil import make_pupil
+from caosweep.optics.science import _coro_pupil_field_numba, _coro_pupil_field_numpy
+from caosweep.optics.shack_hartmann import make_shack_hartmann, mft_quarter
+
+LAM_M = 790e-9
+
+
+# ---- sin / cos ------------------------------------------------------------------------
+
+def test_sincos_matches_libm_to_an_ulp(rng):
+    x = np.concatenate([rng.normal(size=20000) * s for s in (1e-8, 1e-3, 1.0, 5.0, 1e2, 1e4)]
+                       + [np.arange(-64, 65) * np.pi / 4, [0.0, -0.0, 1e-300, -5e-324,
+                                                          SINCOS_MAX_ARG, -SINCOS_MAX_ARG]])
+    s, c = np.empty_like(x), np.empty_like(x)
+    sincos_numba(x, s, c)
+    assert np.abs(s - np.sin(x)).max() <= 2.3e-16
+    assert np.abs(c - np.cos(x)).max() <= 2.3e-16
+    small = np.abs(x) < 1e-8                       # sin x = x to the last bit there
+    np.testing.assert_array_equal(s[small], x[small])
+
+
+def test_sincos_beyond_its_range_and_non_finite_fall_back_or_propagate():
+    x = np.array([2e5, -3e7, 1e300, np.nan, np.inf, -np.inf])
+    s, c = np.empty_like(x), np.empty_like(x)
+    sincos_numba(x, s, c)
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(s, np.sin(x))
+        np.testing.assert_array_equal(c, np.cos(x))
+
+
+# ---- per-step statistics ---------------------------------------------------------------
+
+def test_std_helpers_equal_numpy(rng):
+    a = rng.normal(size=35852) * 1e-7 + 3e-7
+    b = rng.normal(size=a.size) * 2e-8
+    assert pupil_std(a) == pytest.approx(a.std(), rel=1e-13)
+    out = np.empty_like(a)
+    assert add_std(a, b, out) == pytest.approx((a + b).std(), rel=1e-13)
+    np.testing.assert_array_equal(out, a + b)
+    acc = rng.normal(size=a.size)
+    acc0 = acc.copy()
+    out2 = np.empty_like(a)
+    assert add_std_accumulate(a, b, out2, acc) == pytest.approx((a + b).std(), rel=1e-13)
+    np.testing.assert_array_equal(out2, a + b)
+    np.testing.assert_array_equal(acc, acc0 + (a + b))
+    a[17] = np.nan
+    assert np.isnan(pupil_std(a)) and np.isnan(add_std(a, b, out))
+    a[17] = np.inf
+    assert not np.isfinite(pupil_std(a))
+
+
+def test_matvec32_is_the_float32_rounded_matrix_in_float64(rng):
+    a = rng.normal(size=(80, 201))
+    x = rng.normal(size=201)
+    mv = MatVec32(a)
+    assert mv.matrix32.dtype == np.float32 and mv.shape == a.shape
+    np.testing.assert_allclose(mv(x), mv.matrix32.astype(np.float64) @ x, rtol=0,
+                               atol=1e-13 * np.abs(a).sum(axis=1).max())
+    np.testing.assert_allclose(mv(x), a @ x, rtol=0, atol=1e-7 * np.abs(a @ x).max())
+    out = np.empty(80)
+    assert mv(x, out=out) is out
+    with pytest.raises(ValueError):
+        mv(np.zeros(200))
+
+
+# ---- Shack-Hartmann spots ------------------------------------------------------------
+
+@pytest.mark.parametrize("npx,nsub,kw", [
+    (216, 36, {}),                                              # the default: m = 6, Q = 12
+    (216, 36, {"pupil_upsampling": 2}),                         # bilinear path, m = 12
+    (40, 8, {}),                                                # odd m = 5
+    (40, 8, {"px_per_subap": 5, "subpixels": 3}),               # odd m and odd Q = 15
+    (48, 8, {"px_per_subap": 5, "subpixels": 3, "pupil_upsampling": 3}),
+    (72, 12, {"nyquist": 1.0, "px_per_subap": 4}),              # Q = 16
+])
+def test_folded_spot_kernel_equals_the_numpy_reference(npx, nsub, kw, rng):
+    pup = make_pupil(8.0, 1.16, npx)
+    sh = make_shack_hartmann(pup, nsub, LAM_M, **kw)
+    assert sh._w_re is not None                  # the sample positions are symmetric
+    for scale in (150e-9, 3e-6):                  # ~1 and ~24 rad of phase
+        opd = rng.normal(size=(npx, npx)) * scale
+        ref = sh.spots_reference(opd)
+        np.testing.assert_allclose(sh.spots(opd), ref, rtol=0, atol=1e-14 * ref.max())
+        np.testing.assert_allclose(sh.spots_direct(opd), ref, rtol=0, atol=1e-14 * ref.max())
+
+
+def test_folded_spot_kernel_beyond_the_fast_sincos_range(rng):
+    pup = make_pupil(8.0, 1.16, 72)
+    sh = make_shack_hartmann(pup, 12, LAM_M)
+    opd = 0.05 + rng.normal(size=(72, 72)) * 1e-7     # 4e5 rad: the libm branch
+    assert 2 * np.pi / LAM_M * 0.05 > SINCOS_MAX_ARG
+    ref = sh.spots_reference(opd)
+    np.testing.assert_allclose(sh.spots(opd), ref, rtol=0, atol=1e-10 * ref.max())
+
+
+def test_mft_quarter_needs_the_mirror_symmetry(rng):
+    w = rng.normal(size=(12, 6)) + 1j * rng.normal(size=(12, 6))
+    assert mft_quarter(w) is None
+    sym = w[:6, :3]
+    full_c = np.concatenate([sym, sym[::-1].conj()], axis=0)
+    full = np.concatenate([full_c, full_c[:, ::-1].conj()], axis=1)
+    w_re, w_im = mft_quarter(full)
+    np.testing.assert_array_equal(w_re, full.real[:6, :3])
+    np.testing.assert_array_equal(w_im, full.imag[:6, :3])
+
+
+# ---- detector noise -------------------------------------------------------------------
+
+def test_bright_pixels_are_drawn_exactly_as_numpy_draws_them(rng):
+    lam = rng.uniform(POISSON_INVERSION_MAX, 2000.0, size=(30, 6, 6))
+    a = add_detector_noise(lam, 0.7, np.random.default_rng(3))
+    b = add_detector_noise_reference(lam, 0.7, np.random.default_rng(3))
+    np.testing.assert_array_equal(a, b)
+
+
+def test_faint_pixels_are_the_inverse_poisson_cdf_of_one_uniform_each(rng):
+    lam = np.concatenate([[0.0, 1e-12], rng.uniform(0.0, POISSON_INVERSION_MAX, size=20000)])
+    got = add_detector_noise(lam, 0.0, np.random.default_rng(11))
+    u = np.random.default_rng(11).random(lam.size)
+    np.testing.assert_array_equal(got, stats.poisson.ppf(u, lam))
+
+
+@pytest.mark.parametrize("lam", [0.05, 0.7, 4.0, 9.99, 10.0, 37.0, 49.99, 50.0, 300.0])
+def test_noise_follows_the_poisson_law(lam):
+    """Chi-square goodness of fit of 40000 draws to Poisson(lam) (no read noise), over
+    the bins holding 99.99 % of the mass; a fixed seed, so not flaky."""
+    draws = add_detector_noise(np.full(40000, lam), 0.0, np.random.default_rng(int(lam * 100)))
+    assert np.all(draws == np.round(draws)) and draws.min() >= 0
+    lo, hi = stats.poisson.ppf([5e-5, 1 - 5e-5], lam).astype(int)
+    k = np.arange(lo, hi + 1)
+    p = stats.poisson.pmf(k, lam)
+    p[0] += stats.poisson.cdf(lo - 1, lam)
+    p[-1] += stats.poisson.sf(hi, lam)
+    obs = np.bincount(np.clip(draws.astype(int), lo, hi) - lo, minlength=k.size)
+    exp = p * draws.size
+    keep = exp >= 5                                  # merge sparse tails into their neighbours
+    obs_m = np.add.reduceat(obs, np.flatnonzero(np.r_[True, keep[1:]]))
+    exp_m = np.add.reduceat(exp, np.flatnonzero(np.r_[True, keep[1:]]))
+    pval = stats.chisquare(obs_m, exp_m * obs_m.sum() / exp_m.sum()).pvalue
+    assert pval > 1e-4, (lam, pval)
+
+
+def test_read_noise_is_added_gaussian_and_last(rng):
+    lam = np.full(50000, 3.0)
+    with_ron = add_detector_noise(lam, 1.5, np.random.default_rng(9))
+    without = add_detector_noise(lam, 0.0, np.random.default_rng(9))
+    resid = with_ron - without                      # same Poisson draws, then the normals
+    assert abs(resid.mean()) < 5 * 1.5 / np.sqrt(lam.size)
+    assert abs(resid.std() / 1.5 - 1) < 5 * np.sqrt(0.5 / lam.size)
+    assert stats.normaltest(resid).pvalue > 1e-4
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -1e-9, 1e19])
+def test_invalid_means_raise_before_any_draw(bad):
+    lam = np.array([1.0, 2.0, bad, 3.0])
+    g = np.random.default_rng(1)
+    state = g.bit_generator.state
+    with pytest.raises(ValueError):
+        add_detector_noise(lam, 0.5, g)
+    assert g.bit_generator.state == state
+
+
+# ---- DM surface -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("npx,n_act", [(216, 37), (216, 19), (108, 19), (72, 13), (60, 11)])
+def test_stencil_surface_equals_the_sparse_product(npx, n_act, rng):
+    dm = make_dm(make_pupil(8.0, 1.16, npx), n_act)
+    st = surface_stencils(dm)
+    assert st is not None and st.stencils.shape[0] == 1    # whole-pixel pitch: 1 stencil
+    c = rng.normal(size=dm.n_valid) * 1e-7
+    ref = dm.influence @ c
+    np.testing.assert_allclose(dm.surface_m(c), ref, rtol=0, atol=1e-14 * np.abs(ref).max())
+    c[::3] = 0.0                                            # skipped actuators
+    np.testing.assert_allclose(dm.surface_m(c), dm.influence @ c, rtol=0,
+                               atol=1e-14 * np.abs(ref).max())
+    cols = rng.normal(size=(dm.n_valid, 3))                 # 2-D: the CSR product
+    np.testing.assert_array_equal(dm.surface_m(cols), dm.influence @ cols)
+    with pytest.raises(ValueError):
+        dm.surface_m(np.zeros(dm.n_valid + 1))
+
+
+def test_stencil_groups_for_a_fractional_pitch(rng):
+    dm = make_dm(make_pupil(8.0, 1.16, 200), 37)            # pitch 5.56 px: 9 x 9 phases
+    st = surface_stencils(dm)
+    assert st is not None and st.stencils.shape[0] == 81
+    c = rng.normal(size=dm.n_valid)
+    ref = dm.influence @ c
+    np.testing.assert_allclose(dm.surface_m(c), ref, rtol=0, atol=1e-14 * np.abs(ref).max())
+    assert surface_stencils(dm, max_groups=80) is None
+
+
+# ---- atmosphere --------------------------------------------------------------------------
+
+def test_pupil_runs_cover_the_mask_in_its_order():
+    mask = make_pupil(8.0, 1.16, 216).mask
+    runs = pupil_runs(mask)
+    idx = np.full(mask.shape, -1)
+    for r, c0, c1, o in runs:
+        idx[r, c0:c1] = np.arange(o, o + c1 - c0)
+    np.testing.assert_array_equal(idx >= 0, mask)
+    np.testing.assert_array_equal(idx[mask], np.arange(mask.sum()))
+
+
+def test_pupil_atmosphere_equals_the_masked_numpy_reference(rng):
+    pup = make_pupil(8.0, 1.16, 72)
+    cfg = AtmosphereConfig(screen_px=128)
+    atm = make_atmosphere(cfg, 72, pup.pixel_m, rng)
+    runs = pupil_runs(pup.mask)
+    out = np.empty(pup.n_valid)
+    for t in (0.0, 0.0137, 0.9, 11.1):
+        ref = atm.opd_m_reference(t)[pup.mask]
+        got = atm.opd_pupil_m(t, runs, out=out)
+        assert got is out
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-14 * np.abs(ref).max())
+    with pytest.raises(ValueError):
+        atm.opd_pupil_m(0.0, runs, out=np.empty(pup.n_valid - 1))
+    with pytest.raises(ValueError):
+        atm.opd_pupil_m(0.0, pupil_runs(np.ones((80, 80), bool)))
+
+
+# ---- science camera --------------------------------------------------------------------
+
+@pytest.mark.parametrize("scale", [100e-9, 1e-3])          # 1e-3 m: the libm branch
+def test_coronagraphic_pupil_field_equals_the_numpy_reference(scale, rng):
+    pup = make_pupil(8.0, 1.16, 72)
+    amp = pup.amplitude
+    opd = rng.normal(size=(72, 72)) * scale
+    idx = np.flatnonzero(amp.ravel() != 0).astype(np.int64)
+    out = np.zeros(72 * 72, dtype=np.complex64)
+    c = _coro_pupil_field_numba(opd.ravel(), idx, np.ascontiguousarray(amp.ravel()[idx]),
+                                2 * np.pi / 760e-9, out)
+    _, e_c, c_ref = _coro_pupil_field_numpy(opd, amp, 760e-9)
+    assert abs(c - c_ref) < 1e-12
+    np.testing.assert_allclose(out.reshape(72, 72), e_c.astype(np.complex64), rtol=0,
+                               atol=1e-6)
