@@ -51,6 +51,7 @@ paper-quick: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/run.py
+	$(PY) benchmarks/throughput.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check caosweep tests benchmarks

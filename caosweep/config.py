@@ -263,9 +263,13 @@ class FastConfig:
     # Detector pixels whose expected count is at least this [e-] get Gaussian photon noise
     # N(lambda, lambda) instead of Poisson(lambda) (0 disables the approximation).
     gaussian_photon_noise_above_e: float = 30.0
+    # Sweeps only: the gain-search jobs (phases search1 / search2) run this long [s] (at most
+    # the sweep's duration_s); the grid jobs keep the full duration.
+    search_duration_s: float = 2.0
 
     def __post_init__(self):
         s = "fast"
+        _check(s, "search_duration_s", self.search_duration_s, gt=0, le=3600)
         _check(s, "pyramid_binning", self.pyramid_binning, ge=1, le=8, integer=True)
         _check(s, "psf_every_steps", self.psf_every_steps, ge=1, le=100000, integer=True)
         _check(s, "gaussian_photon_noise_above_e", self.gaussian_photon_noise_above_e,

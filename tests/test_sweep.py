@@ -14,7 +14,7 @@ from conftest import SMALL_SYSTEM
 
 from caosweep.store.hdf5 import read_table
 from caosweep.sweep.executor import SweepRunner
-from caosweep.sweep.expand import grid_jobs, job_seed
+from caosweep.sweep.expand import flux_point, grid_jobs, job_seed, search1_jobs
 from caosweep.sweep.spec import SpecError, load_spec, parse_spec_text
 
 
@@ -310,3 +310,17 @@ def test_fast_fidelity_sweep_runs_end_to_end(tmp_path, env_cache):
     assert read_attrs(out)["fidelity"] == "fast"
     with pytest.raises(SpecError, match="sweep.fidelity"):
         parse_spec_text(small_spec_text(extra_sweep='fidelity = "quick"'), "s.toml")
+
+
+def test_fast_sweeps_run_shorter_gain_searches_only():
+    text = small_spec_text(axes="mag = [4.0]\ngain1_factor = [1.0]\ngain2_factor = [1.0]",
+                           duration=0.5, extra_sweep='fidelity = "fast"')
+    text = text.replace("[system]\n", "[system]\nfast.search_duration_s = 0.1\n")
+    spec = parse_spec_text(text, "s.toml")
+    s1 = search1_jobs(spec, 0)
+    assert s1 and all(j.config.run.duration_s == 0.1 for j in s1)
+    assert all(j.config.run.burn_in_s == 0.005 for j in s1)
+    grid = grid_jobs(spec, {flux_point(s1[0].params): 0.3}, {flux_point(s1[0].params): 0.4})
+    assert [j.config.run.duration_s for j in grid] == [0.5]
+    physical = parse_spec_text(text.replace('fidelity = "fast"', ""), "s.toml")
+    assert all(j.config.run.duration_s == 0.5 for j in search1_jobs(physical, 0))

@@ -76,11 +76,16 @@ def make_job(spec: SweepSpec, index: int, kind: str, params: dict, axis_index: d
     seed = job_seed(spec.seed)
     if params["stages"] == 1:
         params = dict(params, gain2=spec.base.stage2.gain)
+    duration, burn_in = spec.duration_s, spec.burn_in_s
+    if spec.fidelity == "fast" and kind in ("search1", "search2"):
+        # the fast path's shorter gain searches (docs/FASTPATH.md)
+        duration = min(duration, spec.base.fast.search_duration_s)
+        burn_in = min(burn_in, duration / 2)
     o = {"star.mag_I": params["mag"], "atmosphere.r0_m": params["r0"],
          "beam.mode": params["beam"], "beam.split": params["split"],
          "stage1.gain": params["gain1"], "stage2.gain": params["gain2"],
-         "run.stages": params["stages"], "run.duration_s": spec.duration_s,
-         "run.burn_in_s": spec.burn_in_s, "run.seed": seed}
+         "run.stages": params["stages"], "run.duration_s": duration,
+         "run.burn_in_s": burn_in, "run.seed": seed}
     try:
         cfg = apply_overrides(spec.base, o)
     except ConfigError as exc:
