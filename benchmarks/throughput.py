@@ -3,7 +3,7 @@ fast path on the paper's split-ratio sweep (sweeps/paper-split-ratio.toml, 10 s 
 the scaling with the number of workers.  Printed, never asserted.
 
 Method: the sweep's job mix is read from its spec (stage-1-alone search jobs, CAO search and
-grid jobs).  For each path and job kind, ``W`` worker processes (W = 1, 2) each run one
+grid jobs; a fast sweep runs its searches for ``fast.search_duration_s``).  For each path and job kind, ``W`` worker processes (W = 1, 2) each run one
 batch of ``B`` jobs that share a turbulence (as the executor batches them; they differ in
 magnitude) for a short simulated time, concurrently; the loop cost is linear in the simulated
 time, so the per-job wall time of a 10 s job is the measured cost per simulated second times
@@ -31,7 +31,7 @@ JOB_S = 10.0                               # the paper's run length
 
 
 def job_mix(spec_path: str = SPEC) -> dict:
-    """Number of stage-1-alone and CAO jobs the spec runs (its gain searches included)."""
+    """{(phase, stages): number of jobs} the spec runs (its gain searches included)."""
     from caosweep.sweep.expand import n_grid_jobs, search1_jobs
     from caosweep.sweep.spec import load_spec
 
@@ -40,10 +40,8 @@ def job_mix(spec_path: str = SPEC) -> dict:
     points = len({(j.params["mag"], j.params["r0"], j.params["beam"], j.params["split"])
                   for j in s1})
     n_s2 = len(spec.gain_search2) * points if "gain2_factor" in spec.axes else 0
-    grid = n_grid_jobs(spec)
     stages = spec.base.run.stages if "stages" not in spec.axes else 2
-    return {"stage1": len(s1) + (grid if stages == 1 else 0),
-            "cao": n_s2 + (grid if stages == 2 else 0), "spec": spec_path}
+    return {("search", 1): len(s1), ("search", 2): n_s2, ("grid", stages): n_grid_jobs(spec)}
 
 
 def batch_cost(fidelity: str, stages: int, batch: int, duration_s: float, cache: str) -> dict:
@@ -83,33 +81,39 @@ def _run_workers(n_workers: int, args: tuple) -> list[dict]:
 
 
 def main() -> None:
+    from caosweep.config import SystemConfig
+
     quick = "--quick" in sys.argv
     dur = 0.05 if quick else 0.2
     batch = 2 if quick else 4
     mix = job_mix()
-    n_total = mix["stage1"] + mix["cao"]
-    print(f"sweep throughput on {mix['spec']}: {mix['stage1']} stage-1-alone + {mix['cao']} "
-          f"CAO jobs of {JOB_S:g} s (batches of {batch} jobs sharing a turbulence, "
-          f"measured over {dur:g} s and scaled)")
+    n_total = sum(mix.values())
+    search_s = {"physical": JOB_S, "fast": min(JOB_S, SystemConfig().fast.search_duration_s)}
+    print(f"sweep throughput on {SPEC}: " + ", ".join(
+        f"{n} {phase} jobs {'stage 1 alone' if st == 1 else 'CAO'}"
+        for (phase, st), n in mix.items()) + f"; {JOB_S:g} s jobs (fast: searches "
+        f"{search_s['fast']:g} s); batches of {batch} jobs sharing a turbulence, measured "
+        f"over {dur:g} s and scaled")
     with tempfile.TemporaryDirectory() as cache:
         # calibrate once (physical and fast) so workers only load the caches
         _run_workers(1, ("fast", 2, 1, 0.004, cache))
         table = {}
         for fidelity in ("physical", "fast"):
             for workers in (1, 2):
-                per_job = {}
-                for stages, kind in ((1, "stage1"), (2, "cao")):
+                cost, setup = {}, {}
+                for stages in (1, 2):
                     res = _run_workers(workers, (fidelity, stages, batch, dur, cache))
-                    cost = sum(r["loop_s_per_sim_s"] for r in res) / workers
-                    setup = sum(r["setup_s"] for r in res) / workers
-                    per_job[kind] = cost * JOB_S + setup
-                mean_job = (mix["stage1"] * per_job["stage1"] + mix["cao"] * per_job["cao"]) \
-                    / n_total
-                jph = 3600.0 * workers / mean_job
+                    cost[stages] = sum(r["loop_s_per_sim_s"] for r in res) / workers
+                    setup[stages] = sum(r["setup_s"] for r in res) / workers
+                total = sum(n * (cost[st] * (search_s[fidelity] if phase == "search" else JOB_S)
+                                 + setup[st])
+                            for (phase, st), n in mix.items())
+                jph = 3600.0 * workers * n_total / total
                 table[(fidelity, workers)] = jph
                 print(f"  {fidelity:8s} {workers} worker{'s' if workers > 1 else ' '}: "
-                      f"stage-1 job {per_job['stage1']:6.0f} s, CAO job {per_job['cao']:6.0f} s"
-                      f" -> {jph:6.1f} jobs/hour, whole sweep {n_total / jph:6.1f} h")
+                      f"{cost[1]:5.1f} s (stage 1 alone) / {cost[2]:5.1f} s (CAO) per "
+                      f"simulated s -> {jph:6.1f} jobs/hour, the sweep in "
+                      f"{n_total / jph:5.1f} h")
         for fidelity in ("physical", "fast"):
             print(f"  scaling {fidelity}: 2 workers / 1 worker = "
                   f"x{table[(fidelity, 2)] / table[(fidelity, 1)]:.2f}")
