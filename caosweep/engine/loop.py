@@ -50,6 +50,8 @@ from caosweep.engine.calibration import (
     Calibration,
     calibrate,
     calibrate_coarse_stage2,
+    calibration_key,
+    coarse_stage2_key,
     default_cache_dir,
 )
 from caosweep.engine.result import JobResult
@@ -161,8 +163,9 @@ def simulate_batch(cfgs: list[SystemConfig], calibrations: list | None = None,
     n_steps -= n_steps % n_sub                        # whole stage-1 frames
     burn_steps = int(round(run.burn_in_s / dt))
 
+    shared: dict = {}          # calibrations loaded once per batch, by cache key
     members = [_Job(c, cal, cache_dir, obs, og, n_steps, burn_steps, turbulence,
-                    keep_step_series)
+                    keep_step_series, shared)
                for c, cal, obs, og in zip(cfgs, calibrations, observers, optical_gains)]
     pupil = members[0].cal.pupil
     mask = pupil.mask
@@ -201,11 +204,22 @@ class _Job:
 
     def __init__(self, cfg: SystemConfig, calibration: Calibration | None, cache_dir,
                  observer, optical_gains, n_steps: int, burn_steps: int, turbulence: bool,
-                 keep_step_series: bool):
+                 keep_step_series: bool, shared: dict | None = None):
+        # ``shared``: calibrations already loaded by the batch, by cache key (read-only
+        # objects: the jobs of a batch may share them)
+        shared = {} if shared is None else shared
         t0 = time.perf_counter()
-        cal = calibration if calibration is not None else calibrate(cfg, cache_dir=cache_dir)
+        if calibration is None:
+            key = calibration_key(cfg)
+            if key not in shared:
+                shared[key] = calibrate(cfg, cache_dir=cache_dir)
+            calibration_given = False
+            calibration = shared[key]
+        else:
+            calibration_given = True
+        cal = calibration
         self.cal = cal
-        self.t_cal = time.perf_counter() - t0 if calibration is None else 0.0
+        self.t_cal = 0.0 if calibration_given else time.perf_counter() - t0
         self.cfg = cfg
         run = cfg.run
         self.n_sub = cfg.rate_ratio
@@ -232,7 +246,10 @@ class _Job:
         self.s1 = s1
         self.s2 = cal.stage2
         if self.two and self.fast:
-            self.s2 = calibrate_coarse_stage2(cfg, cache_dir=cache_dir)
+            ckey = "coarse-" + coarse_stage2_key(cfg)
+            if ckey not in shared:
+                shared[ckey] = calibrate_coarse_stage2(cfg, cache_dir=cache_dir)
+            self.s2 = shared[ckey]
             coarse = make_pupil(pupil.diameter_m, pupil.obstruction_m,
                                 pupil.n // cfg.fast.pyramid_binning)
             self.mask_c = coarse.mask
