@@ -213,13 +213,11 @@ class _Job:
             key = calibration_key(cfg)
             if key not in shared:
                 shared[key] = calibrate(cfg, cache_dir=cache_dir)
-            calibration_given = False
             calibration = shared[key]
+            self.t_cal = time.perf_counter() - t0
         else:
-            calibration_given = True
-        cal = calibration
-        self.cal = cal
-        self.t_cal = 0.0 if calibration_given else time.perf_counter() - t0
+            self.t_cal = 0.0
+        cal = self.cal = calibration
         self.cfg = cfg
         run = cfg.run
         self.n_sub = cfg.rate_ratio
@@ -245,18 +243,17 @@ class _Job:
         s1 = cal.stage1
         self.s1 = s1
         self.s2 = cal.stage2
+        self.dm2_mirror = cal.stage2.dm      # DM2 on the full pupil (both paths)
         if self.two and self.fast:
             ckey = "coarse-" + coarse_stage2_key(cfg)
             if ckey not in shared:
-                shared[ckey] = calibrate_coarse_stage2(cfg, cache_dir=cache_dir)
-            self.s2 = shared[ckey]
-            coarse = make_pupil(pupil.diameter_m, pupil.obstruction_m,
-                                pupil.n // cfg.fast.pyramid_binning)
-            self.mask_c = coarse.mask
-            self.sample_op = sampling_operator(pupil, coarse)
-            self.opd_c = np.zeros(coarse.mask.shape)
-            self.dm2_fine = cal.stage2.dm
-            if self.dm2_fine.n_valid != self.s2.dm.n_valid:
+                coarse = make_pupil(pupil.diameter_m, pupil.obstruction_m,
+                                    pupil.n // cfg.fast.pyramid_binning)
+                shared[ckey] = (calibrate_coarse_stage2(cfg, cache_dir=cache_dir),
+                                coarse.mask, sampling_operator(pupil, coarse))
+            self.s2, self.mask_c, self.sample_op = shared[ckey]
+            self.opd_c = np.zeros(self.mask_c.shape)
+            if self.dm2_mirror.n_valid != self.s2.dm.n_valid:
                 raise RuntimeError("fast path: the binned-pupil DM2 has a different set of "
                                    "valid actuators")
         self.ctl1 = DelayedIntegrator(s1.basis.n_modes, cfg.stage1.gain,
@@ -320,9 +317,7 @@ class _Job:
             self.wfe_2[k] = add_std(r1, self.dm2, r2)
             final = r2
             u2 = self.ctl2.step(self._stage2_signal(r2))
-            dm2_commands = self.s2.commands(u2)
-            self.dm2 = self.dm2_fine.surface_m(dm2_commands) if self.fast \
-                else self.s2.dm.surface_m(dm2_commands)
+            self.dm2 = self.dm2_mirror.surface_m(self.s2.commands(u2))
         if k % n_sub == n_sub - 1:                   # end of a stage-1 frame
             self.opd_map[self.mask] = self.acc1 / n_sub
             m1 = self.s1.reconstruct(self.s1.wfs.measure(self.opd_map, self.ph1,

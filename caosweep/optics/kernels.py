@@ -79,6 +79,17 @@ def sincos_numba(x, sin_out, cos_out):
             cos_out[i] = np.cos(xi)
 
 
+@njit(inline="always", fastmath={"reassoc", "contract"})
+def _rms_about(x, m):
+    """``sqrt(mean((x - m)**2))``: the second pass of the two-pass standard deviation."""
+    n = x.size
+    q = 0.0
+    for i in range(n):
+        d = x[i] - m
+        q += d * d
+    return np.sqrt(q / n)
+
+
 @njit(cache=True, fastmath={"reassoc", "contract"})
 def pupil_std(x):
     """``x.std()`` (population standard deviation, two-pass like numpy: the mean, then
@@ -89,12 +100,7 @@ def pupil_std(x):
     s = 0.0
     for i in range(n):
         s += x[i]
-    m = s / n
-    q = 0.0
-    for i in range(n):
-        d = x[i] - m
-        q += d * d
-    return np.sqrt(q / n)
+    return _rms_about(x, s / n)
 
 
 @njit(cache=True, fastmath={"reassoc", "contract"})
@@ -108,12 +114,7 @@ def add_std(a, b, out):
         v = a[i] + b[i]
         out[i] = v
         s += v
-    m = s / n
-    q = 0.0
-    for i in range(n):
-        d = out[i] - m
-        q += d * d
-    return np.sqrt(q / n)
+    return _rms_about(out, s / n)
 
 
 @njit(cache=True, fastmath={"reassoc", "contract"})
@@ -128,12 +129,7 @@ def add_std_accumulate(a, b, out, acc):
         out[i] = v
         acc[i] += v
         s += v
-    m = s / n
-    q = 0.0
-    for i in range(n):
-        d = out[i] - m
-        q += d * d
-    return np.sqrt(q / n)
+    return _rms_about(out, s / n)
 
 
 @njit(cache=True, fastmath={"reassoc", "contract"})

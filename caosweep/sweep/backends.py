@@ -73,17 +73,16 @@ def numba_cache_dir() -> str | None:
 
 
 def _calibration_files(args: list[tuple], cache_dir) -> dict[str, Path]:
-    """{calibration key: file in the parent's cache} of the jobs ``args`` (the argument
-    tuples of run_job, configuration JSON first, or of run_batch, a tuple of them first);
-    only files that exist (a geometry that failed to calibrate fails in its jobs, with the
-    message)."""
+    """{calibration key: file in the parent's cache} of the jobs ``args`` (run_batch's
+    argument tuples: the batch's configuration JSONs first); only files that exist (a
+    geometry that failed to calibrate fails in its jobs, with the message)."""
     from caosweep.config import config_from_dict
     from caosweep.engine.calibration import cache_files
 
     root = _cache_root(cache_dir)
     out = {}
     for a in args:
-        for cfg_json in (a[0] if isinstance(a[0], (list, tuple)) else [a[0]]):
+        for cfg_json in a[0]:
             for key, name in cache_files(config_from_dict(json.loads(cfg_json))).items():
                 path = root / name
                 if key not in out and path.exists():
@@ -100,15 +99,15 @@ def _worker_plugin_class():
 
         idempotent = True
 
-        def __init__(self, key: str, data: bytes, cache_dir):
-            self.key = key
+        def __init__(self, file_name: str, data: bytes, cache_dir):
+            self.file_name = file_name            # engine.calibration.cache_files
             self.data = data
             self.cache_dir = cache_dir
 
         def setup(self, worker):
             from caosweep.atomic import atomic_write
 
-            path = _cache_root(self.cache_dir) / f"calib-{self.key}.npz"
+            path = _cache_root(self.cache_dir) / self.file_name
             data, self.data = self.data, b""      # the worker's copy is not needed after
             try:
                 if not (path.exists() and path.stat().st_size == len(data)):
@@ -214,7 +213,7 @@ class JobPool:
         for key, path in _calibration_files(args, self.cache_dir).items():
             if key in self._shipped:
                 continue
-            self.client.register_plugin(plugin(key, path.read_bytes(), self.cache_dir),
+            self.client.register_plugin(plugin(path.name, path.read_bytes(), self.cache_dir),
                                         name=f"caosweep-calibration-{key}")
             self._shipped.add(key)
 
