@@ -1,7 +1,10 @@
 """Shared test fixtures.  Slow physics tests are marked ``@pytest.mark.slow`` and run
 only with ``CAOSWEEP_SLOW=1`` (``make test-all``) or ``--runslow``."""
 
+import contextlib
+import io
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -45,3 +48,21 @@ def small_cfg():
 def cache_dir(tmp_path_factory):
     """One calibration cache for the whole test session."""
     return tmp_path_factory.mktemp("calib-cache")
+
+
+def run_cli(args: list[str]) -> tuple[int, str, str]:
+    """Run ``cao-sweep ARGS`` through the console entry point, in this process:
+    (exit code, stdout, stderr)."""
+    from caosweep.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    argv, sys.argv = sys.argv, ["cao-sweep", *args]
+    code = 0
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            main()
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        sys.argv = argv
+    return code, out.getvalue(), err.getvalue()

@@ -7,7 +7,6 @@ every value is known, so each view of the file can be compared with what went in
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
 import json
@@ -22,7 +21,7 @@ from types import SimpleNamespace
 import h5py
 import numpy as np
 import pytest
-from conftest import SMALL_SYSTEM
+from conftest import SMALL_SYSTEM, run_cli
 
 from caosweep import __version__
 from caosweep.config import SystemConfig, apply_overrides
@@ -43,23 +42,6 @@ def _normal_verbosity():
     output.set_verbosity(output.NORMAL)
     yield
     output.set_verbosity(output.NORMAL)
-
-
-def run_cli(args: list[str]) -> tuple[int, str, str]:
-    """``cao-sweep ARGS`` through the console entry point, in this process."""
-    from caosweep.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    argv, sys.argv = sys.argv, ["cao-sweep", *args]
-    code = 0
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            main()
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    finally:
-        sys.argv = argv
-    return code, out.getvalue(), err.getvalue()
 
 
 # ---------------------------------------------------------------------------------------

@@ -29,7 +29,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from conftest import SMALL_SYSTEM
+from conftest import SMALL_SYSTEM, run_cli
 
 pytest.importorskip("xarray")
 pytest.importorskip("astropy")
@@ -86,24 +86,6 @@ def small_command(args: list[str]) -> list[str]:
     for k, v in SMALL_SYSTEM.items():
         args += ["--set", f"{k}={v}"]
     return args
-
-
-def run_cli(args: list[str]) -> tuple[int, str, str]:
-    """Run ``cao-sweep ARGS`` through the console entry point, in this process."""
-    from caosweep.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    argv = sys.argv
-    sys.argv = ["cao-sweep", *args]
-    code = 0
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            main()
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    finally:
-        sys.argv = argv
-    return code, out.getvalue(), err.getvalue()
 
 
 def registered_commands() -> set[str]:

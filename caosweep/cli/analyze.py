@@ -56,6 +56,22 @@ def _positive(c, *arrays):
     return (c[keep],) + tuple(a[keep] for a in arrays)
 
 
+def _frequency_axes(axes, ylabel: str, ylim: tuple, legend_fontsize=None) -> None:
+    """The common look of the log-frequency panels: labels, range, legend, grid."""
+    for ax in axes:
+        ax.set_xlabel("frequency [Hz]")
+        ax.set_ylabel(ylabel)
+        ax.set_ylim(*ylim)
+        ax.legend(fontsize=legend_fontsize)
+        ax.grid(True, which="both", alpha=0.3)
+
+
+def _save(plt, fig, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _fig_sinus(plt, cascade: an.CascadeParams, path: Path) -> None:
     samples = 8
     dt = cascade.t2_s / samples
@@ -78,9 +94,7 @@ def _fig_sinus(plt, cascade: an.CascadeParams, path: Path) -> None:
         ax.set_ylabel("line power [arb.]")
         ax.set_title(f"stage-2 residual, input sine f0 = {f0:g} Hz")
         ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def _fig_rtfs(plt, cascade: an.CascadeParams, di: an.DoubleIntegratorParams,
@@ -94,16 +108,10 @@ def _fig_rtfs(plt, cascade: an.CascadeParams, di: an.DoubleIntegratorParams,
     ax.loglog(f, np.abs(r2) ** 2, "r:", label=r"$|R_2|^2$ (inter-sampling)")
     ax.loglog(f, np.abs(rd) ** 2, "k", label=f"double integrator g={di.gain:.4g}, "
               f"alpha={di.alpha:.3g}")
-    ax.set_xlabel("frequency [Hz]")
-    ax.set_ylabel("|RTF|^2")
-    ax.set_ylim(1e-14, 1e2)
     ax.set_title(f"RTFs: g1={cascade.gain1:.3g} at {cascade.f1_hz:g} Hz, "
                  f"g2={cascade.gain2:.3g} at {cascade.f2_hz:g} Hz")
-    ax.legend()
-    ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _frequency_axes([ax], "|RTF|^2", (1e-14, 1e2))
+    _save(plt, fig, path)
 
 
 def _fig_psds(plt, cascade, di, psd, path: Path) -> None:
@@ -121,17 +129,10 @@ def _fig_psds(plt, cascade, di, psd, path: Path) -> None:
     b.loglog(f, s_res1, "m--", label=r"$\bar\phi^{res,1}$ (periodised, held)")
     b.loglog(f, s_is, "g", lw=2, label=r"inter-sampling $\phi^{is}$")
     b.loglog(f, s_is2, ":", color="darkblue", label=r"$|R_2|^2 S_{is}$")
-    for ax in (a, b):
-        ax.set_xlabel("frequency [Hz]")
-        ax.set_ylabel("PSD [arb.^2/Hz]")
-        ax.set_ylim(1e-16, 10)
-        ax.legend(fontsize=8)
-        ax.grid(True, which="both", alpha=0.3)
+    _frequency_axes((a, b), "PSD [arb.^2/Hz]", (1e-16, 10), legend_fontsize=8)
     a.set_title(f"residual PSDs, fc = {psd.cutoff_hz:.3g} Hz, no noise")
     b.set_title("decomposition")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def _fig_nrtfs(plt, cascade, di, path: Path) -> None:
@@ -153,15 +154,8 @@ def _fig_nrtfs(plt, cascade, di, path: Path) -> None:
     a.set_title(f"RTFs: g1={cascade.gain1:.3g}, g2={cascade.gain2:.3g}, "
                 f"DI g={di.gain:.3g} alpha={di.alpha:.3g}")
     b.set_title("noise transfer functions")
-    for ax in (a, b):
-        ax.set_xlabel("frequency [Hz]")
-        ax.set_ylabel("|TF|^2")
-        ax.set_ylim(1e-12, 1e2)
-        ax.legend(fontsize=8)
-        ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _frequency_axes((a, b), "|TF|^2", (1e-12, 1e2), legend_fontsize=8)
+    _save(plt, fig, path)
 
 
 def _fig_psds_noise(plt, cascade, di, psd, path: Path) -> None:
@@ -178,15 +172,9 @@ def _fig_psds_noise(plt, cascade, di, psd, path: Path) -> None:
     ax.loglog(f, s_res0, "r-.", label="CAO residual, no noise")
     ax.loglog(f, s_di, "k-.", label="double integrator residual")
     ax.loglog(f, s_di0, ":", color="gold", label="double integrator, no noise")
-    ax.set_ylim(1e-16, 10)
-    ax.set_xlabel("frequency [Hz]")
-    ax.set_ylabel("PSD [arb.^2/Hz]")
     ax.set_title(f"noise variance {cascade.noise_var1:g} / {cascade.noise_var2:g} per frame")
-    ax.legend(fontsize=8)
-    ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _frequency_axes([ax], "PSD [arb.^2/Hz]", (1e-16, 10), legend_fontsize=8)
+    _save(plt, fig, path)
 
 
 def write_figures(directory: Path, given: tuple, final: tuple, psd) -> list[Path]:
