@@ -22,8 +22,8 @@ are accumulated into long exposures (default every 4 steps = 1 kHz, the stage-1 
 Batches (:func:`simulate_batch`): jobs that see the same turbulence step for step (same
 atmosphere, telescope, seed, duration, burn-in and rates: :func:`turbulence_group`) and differ
 in magnitude, split, gains, stages or fidelity run in lock step in one process; the
-atmosphere is evaluated once per step for all of them.  Everything else is per job and
-computed exactly as for a job alone, so a job's numbers do not depend on its batch (tested
+atmosphere is evaluated once per step for all of them and each calibration is loaded once
+(read-only, shared).  Everything else is per job and computed exactly as for a job alone, so a job's numbers do not depend on its batch (tested
 bit for bit).
 
 ``run.fidelity = "fast"`` (docs/FASTPATH.md) changes three things for that job: the pyramid
@@ -137,8 +137,9 @@ def simulate_batch(cfgs: list[SystemConfig], calibrations: list | None = None,
                    optical_gains: list | None = None) -> list[JobResult]:
     """Run jobs that share one turbulence (:func:`turbulence_group`) in lock step.
 
-    The atmosphere is evaluated once per step; every job keeps its own calibration, noise
-    streams, controllers, divergence test and long exposures, computed exactly as in
+    The atmosphere is evaluated once per step and each calibration loaded once (shared,
+    read-only); every job keeps its own noise streams, controllers, divergence test and
+    long exposures, computed exactly as in
     :func:`simulate` (which is a batch of one), so the numbers of a job do not depend on its
     batch.  ``calibrations``, ``observers`` and ``optical_gains`` are per job (None entries
     allowed).  ``loop_wall_s`` and ``wall_s`` of each result are its share of the batch's
