@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import warnings
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -27,6 +28,10 @@ BANDS_M = {"I": (790e-9, 150e-9), "J": (1215e-9, 260e-9)}
 
 class ConfigError(ValueError):
     """A configuration value out of its allowed range (message is one line)."""
+
+
+class ConfigWarning(UserWarning):
+    """An accepted configuration with a known bias (message is one line)."""
 
 
 def _check(section: str, name: str, value: Any, *, ge=None, gt=None, le=None, lt=None,
@@ -232,8 +237,12 @@ class ScienceConfig:
     field_lambda_d: float = 20.0
     annulus_width_lambda_d: float = 0.5
     contrast_separation_mas: float = 40.0
-    # Open choice: one PSF every this many stage-2 steps (4 = every stage-1 frame, 1 kHz).
-    psf_every_steps: int = 4
+    # Open choice: one PSF every this many stage-2 steps.  5 (800 Hz) is co-prime with
+    # F2/F1 = 4, so the frames fall on every stage-2 sub-step of a stage-1 frame in turn
+    # (a multiple of F2/F1, e.g. 4, always takes the same sub-step: the oldest stage-1
+    # command, a stroboscopic bias of ~1.3x on stage 1's raw contrast; docs/PAPER.md).
+    # A cadence sharing a factor with F2/F1 is accepted with a ConfigWarning.
+    psf_every_steps: int = 5
 
     def __post_init__(self):
         s = "science"
@@ -258,8 +267,9 @@ class FastConfig:
     # The stage-2 pyramid sees the residual OPD sampled on a pupil b times coarser (its cost
     # scales as n^3: b = 2 is 8x cheaper); its own calibration on the coarse pupil.
     pyramid_binning: int = 2
-    # One science PSF every this many stage-2 steps (physical: science.psf_every_steps).
-    psf_every_steps: int = 8
+    # One science PSF every this many stage-2 steps (physical: science.psf_every_steps);
+    # 9 is co-prime with F2/F1 = 4 (every sub-step sampled equally, see ScienceConfig).
+    psf_every_steps: int = 9
     # Detector pixels whose expected count is at least this [e-] get Gaussian photon noise
     # N(lambda, lambda) instead of Poisson(lambda) (0 disables the approximation).
     gaussian_photon_noise_above_e: float = 30.0
@@ -285,6 +295,11 @@ class RunConfig:
     seed: int = 1
     stages: int = 2                    # 1 = stage 1 alone, 2 = CAO
     noise: bool = True                 # photon + read-out noise on both WFS
+    # Error-budget switch (docs/physics/budget.md): a perfect anti-aliasing filter on each
+    # WFS input -- the OPD the WFS sees is low-passed to |fx|, |fy| < 1 / (2 pitch) of its
+    # stage's DM (FFT on the pupil map, caosweep.optics.spatial_filter.PhaseLowPass).  Not
+    # an optical component: off for every physical result.
+    anti_aliasing: bool = False
     # A loop whose residual RMS over the last 20 stage-1 frames is at least this multiple of
     # the turbulence RMS does not correct: it is stopped and reported "diverged".
     divergence_factor: float = 1.0
@@ -342,6 +357,28 @@ class SystemConfig:
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ConfigError(f"stage2.rate_hz: must be an integer multiple of stage1.rate_hz "
                               f"= {self.stage1.rate_hz:g}, got {self.stage2.rate_hz:g}")
+        bias = self.science_cadence_bias()
+        if bias:
+            warnings.warn(bias, ConfigWarning, stacklevel=3)
+
+    def science_cadence_bias(self) -> str:
+        """A one-line description of the stroboscopic bias of the science cadence, or "".
+
+        A science frame every ``e`` stage-2 steps falls on ``n / gcd(e, n)`` of the
+        ``n = F2/F1`` sub-steps of a stage-1 frame; all are sampled equally (each once
+        every ``n`` frames) iff ``gcd(e, n) = 1``.  Ignored when the run holds fewer than
+        two frames (e.g. ``psf_every_steps = 100000``: no science images)."""
+        n = self.rate_ratio
+        fast = self.run.fidelity == "fast"
+        key = "fast.psf_every_steps" if fast else "science.psf_every_steps"
+        e = self.fast.psf_every_steps if fast else self.science.psf_every_steps
+        g = math.gcd(e, n)
+        n_steps = (self.run.duration_s - self.run.burn_in_s) * self.stage2.rate_hz
+        if g == 1 or 2 * e > n_steps:
+            return ""
+        return (f"{key} = {e} shares a factor {g} with F2/F1 = {n}: science frames sample "
+                f"{n // g} of the {n} stage-2 sub-steps of a stage-1 frame (stroboscopic "
+                f"bias); a cadence co-prime with {n} samples them all")
 
     # ---- derived quantities -------------------------------------------------------
     @property

@@ -82,10 +82,10 @@ def test_fast_config_is_validated():
 def test_fast_path_runs_and_samples_psfs_at_its_cadence(small_cfg, cache_dir):
     phys = simulate(small_cfg, cache_dir=cache_dir)
     fast = simulate(apply_overrides(small_cfg, {"run.fidelity": "fast",
-                                                "fast.psf_every_steps": 16}),
+                                                "fast.psf_every_steps": 15}),
                     cache_dir=cache_dir)
     assert fast.status == "ok"
-    assert fast.n_psf == phys.n_psf // 4
+    assert fast.n_psf == phys.n_psf // 3          # every 15 steps vs every 5 (default)
     assert fast.wfe_turbulence_nm == phys.wfe_turbulence_nm        # the same turbulence
     assert fast.wfe_nm == pytest.approx(phys.wfe_nm, rel=0.15)     # tiny system, 0.1 s
 

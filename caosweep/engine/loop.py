@@ -17,7 +17,14 @@ stage-2 frame T2 = 1/F2.  At step k the turbulence OPD is ``phi_k = atmosphere(k
 
 After the burn-in, the WFE (piston-removed RMS over the pupil) is averaged in variance, and at
 every ``science.psf_every_steps`` steps the coronagraphic and plain PSFs of the final residual
-are accumulated into long exposures (default every 4 steps = 1 kHz, the stage-1 cadence).
+are accumulated into long exposures (default every 5 steps = 800 Hz: co-prime with n = 4, so
+the frames fall on each sub-step of a stage-1 frame in turn; a multiple of n would always
+take the same sub-step, a stroboscopic bias: ``SystemConfig.science_cadence_bias``).
+
+``run.anti_aliasing`` (error-budget switch, docs/physics/budget.md): each WFS measures its
+input low-passed to its DM's band, ``|fx|, |fy| < 1 / (2 pitch)``
+(:class:`caosweep.optics.spatial_filter.PhaseLowPass`); stage 1 filters the frame mean of
+``r1``, stage 2 ``r2`` at every step.
 
 Batches (:func:`simulate_batch`): jobs that see the same turbulence step for step (same
 atmosphere, telescope, seed, duration, burn-in and rates: :func:`turbulence_group`) and differ
@@ -66,6 +73,7 @@ from caosweep.optics.science import (
     contrast_curve,
     make_science_camera,
 )
+from caosweep.optics.spatial_filter import make_phase_lowpass
 
 
 def screens_cache_dir(cache_dir):
@@ -274,6 +282,14 @@ class _Job:
                 else estimate_optical_gains(cfg, calibration=cal).gains
             self.R2 = compensated_reconstructor(self.s2.reconstructor, self.og_used)
             self.R2mv = MatVec32(self.R2)
+        # run.anti_aliasing: each WFS sees its input low-passed to its DM's band
+        # (optics.spatial_filter.PhaseLowPass; the error budget's aliasing switch)
+        self.lowpass1 = self.lowpass2 = None
+        if run.anti_aliasing:
+            d_m = cfg.telescope.diameter_m
+            self.lowpass1, self.lowpass2 = (
+                make_phase_lowpass(self.mask, pupil.pixel_m,
+                                   d_m / (cfg.stage(i).n_act - 1)) for i in (1, 2))
         self.dm1 = np.zeros(pupil.n_valid)
         self.dm2 = np.zeros(pupil.n_valid)
         self.acc1 = np.zeros(pupil.n_valid)
@@ -295,6 +311,8 @@ class _Job:
     def _stage2_signal(self, r2: np.ndarray) -> np.ndarray:
         """Stage-2 modal measurement of the residual ``r2`` (pupil pixels)."""
         s2 = self.s2
+        if self.lowpass2 is not None:
+            r2 = self.lowpass2.filter_pupil(r2)
         if not self.fast:
             self.opd_map[self.mask] = r2
             sig = s2.wfs.measure(self.opd_map, self.ph2, self.rng2, self.ron2, self.gauss_e)
@@ -320,7 +338,9 @@ class _Job:
             u2 = self.ctl2.step(self._stage2_signal(r2))
             self.dm2 = self.dm2_mirror.surface_m(self.s2.commands(u2))
         if k % n_sub == n_sub - 1:                   # end of a stage-1 frame
-            self.opd_map[self.mask] = self.acc1 / n_sub
+            r1_mean = self.acc1 / n_sub
+            self.opd_map[self.mask] = r1_mean if self.lowpass1 is None \
+                else self.lowpass1.filter_pupil(r1_mean)
             m1 = self.s1.reconstruct(self.s1.wfs.measure(self.opd_map, self.ph1,
                                                          self.rng1, self.ron1, self.gauss_e))
             u1 = self.ctl1.step(m1)
