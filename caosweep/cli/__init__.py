@@ -41,6 +41,7 @@ _COMMAND_MODULES = (
     "caosweep.cli.report",
     "caosweep.cli.optical_gains",
     "caosweep.cli.speckle",
+    "caosweep.cli.budget",
 )
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from typing import Annotated
 
 import typer
 
@@ -57,22 +58,30 @@ class _Progress:
         sys.stderr.flush()
 
 
+# The options of one job, shared by every command that runs one configuration (simulate,
+# budget): declared once here, used as annotations.
+Stages = Annotated[int, typer.Option("--stages", help="1 = stage 1 alone, 2 = CAO.")]
+R0 = Annotated[float, typer.Option("--r0", help="Fried parameter at 550 nm [m].")]
+Mag = Annotated[float, typer.Option("--mag", help="Guide-star I magnitude.")]
+Split = Annotated[float, typer.Option("--split", help="Grey split: fraction to stage 1.")]
+Dichroic = Annotated[bool, typer.Option("--dichroic", help="J to stage 1, I to stage 2.")]
+Gain1 = Annotated[float, typer.Option("--gain1", help="Stage-1 integrator gain.")]
+Gain2 = Annotated[float, typer.Option("--gain2", help="Stage-2 integrator gain.")]
+Duration = Annotated[float, typer.Option("--duration", help="Simulated time [s].")]
+BurnIn = Annotated[float, typer.Option("--burn-in", help="Burn-in excluded [s].")]
+Seed = Annotated[int, typer.Option("--seed", help="Random seed of the job.")]
+Noise = Annotated[bool, typer.Option("--noise/--no-noise", help="WFS photon+read noise.")]
+Sets = Annotated[list[str], typer.Option("--set", help="Override KEY=VALUE (repeatable).")]
+JsonOut = Annotated[bool, typer.Option("--json", help="Print one JSON object.")]
+
+
 def register(app: typer.Typer) -> None:
     @app.command("simulate")
     def simulate_cmd(
-        stages: int = typer.Option(None, "--stages", help="1 = stage 1 alone, 2 = CAO."),
-        r0: float = typer.Option(None, "--r0", help="Fried parameter at 550 nm [m]."),
-        mag: float = typer.Option(None, "--mag", help="Guide-star I magnitude."),
-        split: float = typer.Option(None, "--split", help="Grey split: fraction to stage 1."),
-        dichroic: bool = typer.Option(False, "--dichroic", help="J to stage 1, I to stage 2."),
-        gain1: float = typer.Option(None, "--gain1", help="Stage-1 integrator gain."),
-        gain2: float = typer.Option(None, "--gain2", help="Stage-2 integrator gain."),
-        duration: float = typer.Option(None, "--duration", help="Simulated time [s]."),
-        burn_in: float = typer.Option(None, "--burn-in", help="Burn-in excluded [s]."),
-        seed: int = typer.Option(None, "--seed", help="Random seed of the job."),
-        noise: bool = typer.Option(None, "--noise/--no-noise", help="WFS photon+read noise."),
-        sets: list[str] = typer.Option(None, "--set", help="Override KEY=VALUE (repeatable)."),
-        json_out: bool = typer.Option(False, "--json", help="Print one JSON object."),
+        stages: Stages = None, r0: R0 = None, mag: Mag = None, split: Split = None,
+        dichroic: Dichroic = False, gain1: Gain1 = None, gain2: Gain2 = None,
+        duration: Duration = None, burn_in: BurnIn = None, seed: Seed = None,
+        noise: Noise = None, sets: Sets = None, json_out: JsonOut = False,
         out: str = typer.Option(None, "--out", help="Also write the result to FILE.h5."),
     ):
         """Run one closed-loop simulation of the CAO system.

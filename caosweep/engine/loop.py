@@ -124,7 +124,9 @@ def simulate(cfg: SystemConfig, calibration: Calibration | None = None,
     tests).  ``observer`` (optional) may define ``stage1_residual(step, opd_m)`` (the
     stage-1 residual over the pupil pixels, every step after the burn-in) and
     ``science_frame(step, psf, coro)`` (every short-exposure science image after the
-    burn-in); it must not modify its arguments.  ``keep_step_series`` stores the per-step
+    burn-in) and ``science_residual(step, residual_m, turbulence_m)`` (the final residual
+    and the turbulence over the pupil pixels at each of those frames, before the images);
+    it must not modify its arguments.  ``keep_step_series`` stores the per-step
     WFE in ``result.wfe_step_series_nm``.  With ``stage2.optical_gain_compensation`` the
     stage-2 reconstructor is ``diag(1 / OG) R`` (Deo et al. 2018), with ``optical_gains``
     (n_modes,) if given, else estimated for ``cfg`` by
@@ -242,6 +244,7 @@ class _Job:
         self.observer = observer
         self.want_r1 = observer is not None and hasattr(observer, "stage1_residual")
         self.want_frames = observer is not None and hasattr(observer, "science_frame")
+        self.want_residual = observer is not None and hasattr(observer, "science_residual")
         _, rng_n1, rng_n2 = job_seeds(run.seed)
         self.ph1 = photons_per_subap_frame(cfg, 1)
         self.ph2 = photons_per_subap_frame(cfg, 2)
@@ -349,6 +352,8 @@ class _Job:
             if not self._check_divergence(k, wfe_turb):
                 return False
         if k >= self.burn_steps and (k + 1) % self.psf_every == 0:
+            if self.want_residual:
+                self.observer.science_residual(k, final, phi)
             self.opd_map[self.mask] = final
             psf, coro = self.cam.images(self.opd_map)
             if self.want_frames:
