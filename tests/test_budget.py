@@ -1,0 +1,141 @@
+"""The error budget (engine/budget.py, ``cao-sweep budget``): each term against its
+analytic law, on the small test system (docs/physics/budget.md states the laws and the
+tolerances)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from caosweep.config import apply_overrides
+from caosweep.control.analysis import integrator_rtf
+from caosweep.engine.budget import TERMS, run_budget
+from caosweep.engine.calibration import calibrate
+from caosweep.optics.atmosphere import OPD_PER_RAD_M, von_karman_psd
+from caosweep.optics.kernels import pupil_std
+from caosweep.optics.photometry import photons_per_subap_frame
+
+#: One frozen layer along +x (servo-lag and noise tests).
+ONE_LAYER = {"atmosphere.fractional_r0": [1.0], "atmosphere.altitude_m": [0.0],
+             "atmosphere.wind_speed_mps": [20.0], "atmosphere.wind_direction_deg": [0.0]}
+
+
+@pytest.fixture(scope="module")
+def default_budget(cache_dir):
+    from conftest import SMALL_SYSTEM
+
+    from caosweep.config import SystemConfig
+
+    cfg = apply_overrides(SystemConfig(), dict(SMALL_SYSTEM, **{
+        "run.duration_s": 0.12, "run.burn_in_s": 0.04, "star.mag_I": 8.0}))
+    return cfg, run_budget(cfg, cache_dir=cache_dir)
+
+
+def test_budget_terms_and_json_shape(default_budget):
+    """Every term is there with its WFE, contrast and decorrelation times; the terms are
+    residual phases summing to the total, so the total's WFE is within the quadrature sum
+    +- the cross terms (< 25 % here, the small system's large phases)."""
+    cfg, b = default_budget
+    doc = json.loads(json.dumps(b.summary()))
+    n_sep = len(doc["separation_lambda_d"])
+    for sec in ("stage1", "cao"):
+        assert set(doc[sec]) == {"total", *TERMS, "quadrature_sum"}
+        for t, r in doc[sec].items():
+            assert len(r["contrast"]) == n_sep
+            assert set(r["decorrelation_time_s"]) == {"A1", "A2", "A3"}
+            assert r["wfe_nm"] > 0
+        tot, qs = doc[sec]["total"]["wfe_nm"], doc[sec]["quadrature_sum"]["wfe_nm"]
+        assert abs(qs / tot - 1) < 0.25
+        # the total term is the loop's own residual at the science frames
+        assert tot == pytest.approx(b.runs_wfe_nm[sec]["total"], rel=0.05)
+
+
+def test_fitting_term_follows_the_fitting_law(default_budget):
+    """sigma^2 = a (d/r0)^(5/3) rad^2 at 550 nm (r0's wavelength), a = 0.23-0.28 for an
+    ideal DM of pitch d (Hudgin 1977; Rigaut et al. 1998).  Here d = 8/12 m, 6 pupil px per
+    pitch.  Accepted: a in [0.12, 0.30] (measured 0.148 for this seed).  The low side is wide for two measured, isolated
+    reasons (docs/physics/budget.md): the pupil sampling cuts the spectrum at 6 x the DM
+    cutoff (static FFT screens fitted by this DM: a = 0.20 over 6 seeds), and the bilinear
+    sub-pixel shifts of the moving screens smooth them (the same fits along a 0.2-s run:
+    a = 0.17, -12 %), and one realisation of the screens (+-10 % between seeds).  The CAO's two DMs fit at least as well as DM1 and DM2 adds little
+    (coarser pitch): CAO fitting within 0.85-1.0 of stage 1's."""
+    cfg, b = default_budget
+    d = cfg.telescope.diameter_m / (cfg.stage1.n_act - 1)
+    fit1 = b.sections["stage1"]["fitting"].wfe_nm * 1e-9 / OPD_PER_RAD_M
+    a = fit1 ** 2 / (d / cfg.atmosphere.r0_m) ** (5 / 3)
+    assert 0.12 < a < 0.30, a
+    ratio = b.sections["cao"]["fitting"].wfe_nm / b.sections["stage1"]["fitting"].wfe_nm
+    assert 0.85 < ratio <= 1.0 + 1e-9
+
+
+def test_noise_free_run_has_no_noise_term(cache_dir, small_cfg):
+    cfg = apply_overrides(small_cfg, {"run.noise": False, "run.duration_s": 0.06,
+                                      "run.burn_in_s": 0.02})
+    b = run_budget(cfg, cache_dir=cache_dir, stages=(1,))
+    assert b.sections["stage1"]["noise"].wfe_nm == 0.0
+    assert "cao" not in b.sections
+
+
+def _one_layer(small_cfg, **extra):
+    return apply_overrides(small_cfg, dict(ONE_LAYER, **{
+        "stage1.rate_hz": 250.0, "stage2.rate_hz": 1000.0, "stage1.gain": 0.4,
+        "run.duration_s": 0.5, "run.burn_in_s": 0.1}, **extra))
+
+
+def test_servo_lag_term_follows_the_integrator_rejection(cache_dir, small_cfg):
+    """One frozen layer at v = 20 m/s, stage 1 at 250 Hz, g = 0.4, d = 2 frames: each
+    spatial frequency k of the DM band (|kx|, |ky| < 1/(2 pitch)) is a temporal sine at
+    f = k . v, rejected by the integrator, so
+    sigma^2 = int_band W(k) |R(k . v)|^2 d^2k (W the von Karman PSD, R
+    control.analysis.integrator_rtf; the WFS's frame average and the DM's hold change it
+    by < (pi f T)^2 / 3 = 4 % at the band edge, f = 15 Hz).  Tolerance +-25 %: the DM's
+    Gaussian influence functions do not fit the square band exactly, the pupil edge and
+    the 100 controlled modes of 13 x 13 actuators (the uncontrolled ones count as
+    servo-lag here), one 0.4-s realisation.  Measured 183 nm for 177 nm predicted."""
+    cfg = _one_layer(small_cfg, **{"run.noise": False})
+    b = run_budget(cfg, cache_dir=cache_dir, stages=(1,))
+    pitch = cfg.telescope.diameter_m / (cfg.stage1.n_act - 1)
+    fc = 1 / (2 * pitch)
+    k = np.linspace(-fc, fc, 801)[1:-1]
+    dk = k[1] - k[0]
+    kx, ky = np.meshgrid(k, k)
+    w = von_karman_psd(np.hypot(kx, ky), cfg.atmosphere.r0_m, cfg.atmosphere.L0_m)
+    rej = np.abs(integrator_rtf(kx * 20.0, cfg.stage1.rate_hz, cfg.stage1.gain,
+                                cfg.stage1.delay_frames)) ** 2
+    predicted_nm = math.sqrt(np.sum(w * rej) * dk * dk) * OPD_PER_RAD_M * 1e9
+    measured = b.sections["stage1"]["servo_lag"].wfe_nm
+    assert measured == pytest.approx(predicted_nm, rel=0.25), (measured, predicted_nm)
+
+
+def test_noise_term_follows_propagated_photon_noise(cache_dir, small_cfg):
+    """Photon noise only (read noise 0), large r0 (small residual: the spots stay close to
+    the flat-wavefront spot).  Centre-of-gravity photon noise of a spot s_i (counts
+    Poisson(N_ph s_i)): var(x) = sum_i N_ph s_i (x_i - x_bar)^2 / (N_ph sum s_i)^2 per
+    slope (Rousset 1999, linearised), propagated through the reconstructor and the DM to a
+    pupil WFE (Monte Carlo of white slope noise) and through the loop by the integrator's
+    noise gain g (1 + g) / ((1 - g)(2 + g)) (d = 2).  Tolerance +-25 %: the spots are
+    broadened by the residual turbulence, the CoG is linearised.  Measured 14.8 nm for
+    14.0 nm predicted."""
+    cfg = _one_layer(small_cfg, **{"stage1.ron_e": 0.0, "star.mag_I": 9.0,
+                                   "atmosphere.r0_m": 0.5})
+    b = run_budget(cfg, cache_dir=cache_dir, stages=(1,))
+    cal = calibrate(cfg, cache_dir=cache_dir)
+    s1 = cal.stage1
+    sh = s1.wfs
+    spots = sh.spots(np.zeros(cal.pupil.mask.shape))            # (nv, p, p)
+    ph = photons_per_subap_frame(cfg, 1)
+    x = sh._coord_px
+    tot = spots.sum(axis=(1, 2))
+    mx = (spots * x[None, None, :]).sum(axis=(1, 2)) / tot
+    my = (spots * x[None, :, None]).sum(axis=(1, 2)) / tot
+    vx = (spots * (x[None, None, :] - mx[:, None, None]) ** 2).sum(axis=(1, 2)) / (ph * tot ** 2)
+    vy = (spots * (x[None, :, None] - my[:, None, None]) ** 2).sum(axis=(1, 2)) / (ph * tot ** 2)
+    sigma = np.sqrt(np.concatenate([vx, vy]))
+    rng = np.random.default_rng(3)
+    var = np.mean([pupil_std(s1.dm.surface_m(s1.commands(s1.reconstruct(
+        sigma * rng.standard_normal(sigma.size))))) ** 2 for _ in range(300)])
+    g = cfg.stage1.gain
+    predicted_nm = math.sqrt(var * g * (1 + g) / ((1 - g) * (2 + g))) * 1e9
+    measured = b.sections["stage1"]["noise"].wfe_nm
+    assert measured == pytest.approx(predicted_nm, rel=0.25), (measured, predicted_nm)
