@@ -194,6 +194,11 @@ class StageConfig:
     pyramid_gap_px: int = 24
     # Optional compensation of pyramid optical gains in the reconstructor (off: paper).
     optical_gain_compensation: bool = False
+    # SH only: full width of a square field stop in the WFS focal plane before the lenslet
+    # array (SPHERE SAXO's spatial filter against aliasing; Poyneer & Macintosh 2004), in
+    # lambda/d at the WFS wavelength, d = subaperture pitch; 0 = none (the paper).  Its flux
+    # loss is modelled (optics.spatial_filter.FieldStop).
+    spatial_filter_lambda_d: float = 0.0
 
     def validate(self, section: str) -> None:
         if self.wfs not in ("shack-hartmann", "pyramid"):
@@ -214,6 +219,10 @@ class StageConfig:
         _check(section, "sh_nyquist", self.sh_nyquist, ge=0.5, le=8)
         _check(section, "sh_threshold_e", self.sh_threshold_e, ge=-1, le=1e6)
         _check(section, "pyramid_gap_px", self.pyramid_gap_px, ge=0, le=1024, integer=True)
+        _check(section, "spatial_filter_lambda_d", self.spatial_filter_lambda_d, ge=0, le=100)
+        if self.spatial_filter_lambda_d and self.wfs != "shack-hartmann":
+            raise ConfigError(f"{section}.spatial_filter_lambda_d: only for a Shack-Hartmann "
+                              f"(0 for {self.wfs!r}), got {self.spatial_filter_lambda_d:g}")
         if self.n_modes > self.n_act ** 2:
             raise ConfigError(f"{section}.n_modes: must be <= n_act^2 = {self.n_act ** 2}, "
                               f"got {self.n_modes}")

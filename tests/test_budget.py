@@ -41,7 +41,7 @@ def test_budget_terms_and_json_shape(default_budget):
     n_sep = len(doc["separation_lambda_d"])
     for sec in ("stage1", "cao"):
         assert set(doc[sec]) == {"total", *TERMS, "quadrature_sum"}
-        for t, r in doc[sec].items():
+        for r in doc[sec].values():
             assert len(r["contrast"]) == n_sep
             assert set(r["decorrelation_time_s"]) == {"A1", "A2", "A3"}
             assert r["wfe_nm"] > 0
@@ -139,3 +139,21 @@ def test_noise_term_follows_propagated_photon_noise(cache_dir, small_cfg):
     predicted_nm = math.sqrt(var * g * (1 + g) / ((1 - g) * (2 + g))) * 1e9
     measured = b.sections["stage1"]["noise"].wfe_nm
     assert measured == pytest.approx(predicted_nm, rel=0.25), (measured, predicted_nm)
+
+
+def test_spatial_filter_cuts_the_aliasing_term(cache_dir, small_cfg):
+    """A 1 lambda/d square field stop before the lenslets (stage1.spatial_filter_lambda_d):
+    for small phases the stopped field is 1 + i LP(phi) with LP the box |fx|, |fy| <
+    1/(2 d), d = pitch: exactly the perfect anti-aliasing filter of the budget (Poyneer &
+    Macintosh 2004), so theory predicts the aliasing term to vanish to first order in the
+    phase.  What is left comes from the phase not being small (about 0.8 rad RMS at the
+    WFS wavelength here; second-order field terms fold high frequencies back in -- a
+    guess, not isolated).  Required: the aliasing variance falls by at least 2x (measured
+    63.6 -> 33.2 nm, 3.7x, in 0.15 s; noise off, r0 = 0.3 m)."""
+    base = apply_overrides(small_cfg, {"run.noise": False, "atmosphere.r0_m": 0.3,
+                                       "run.duration_s": 0.12, "run.burn_in_s": 0.04})
+    plain = run_budget(base, cache_dir=cache_dir, stages=(1,)).sections["stage1"]
+    stop = run_budget(apply_overrides(base, {"stage1.spatial_filter_lambda_d": 1.0}),
+                      cache_dir=cache_dir, stages=(1,)).sections["stage1"]
+    assert stop["aliasing"].wfe_nm ** 2 < plain["aliasing"].wfe_nm ** 2 / 2
+    assert stop["fitting"].wfe_nm == plain["fitting"].wfe_nm       # same turbulence

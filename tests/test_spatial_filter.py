@@ -54,3 +54,24 @@ def test_field_stop_flux_loss_and_pass_band(pupil):
     assert 0.02 < loss_narrow < 0.10
     assert loss_half > loss_narrow
     assert -1e-12 <= loss_wide < 0.01
+
+
+def test_sh_with_a_wide_stop_is_the_plain_sh_and_a_narrow_one_loses_light(pupil):
+    """A 30 lambda/d stop passes all that matters: spots equal to the plain SH's to 2e-3 of
+    the peak; a 1 lambda/d stop keeps a centred reference for the fully illuminated
+    subapertures (symmetry).  (Its flux loss is in the field, test above; inside the
+    3 lambda/d field of view the smoothed spot may even hold more light than the plain
+    sinc^2 spot, whose wings fall outside.)"""
+    from caosweep.optics.shack_hartmann import make_shack_hartmann
+
+    plain = make_shack_hartmann(pupil, 12, 790e-9)
+    wide = make_shack_hartmann(pupil, 12, 790e-9, spatial_filter_lambda_d=30.0)
+    narrow = make_shack_hartmann(pupil, 12, 790e-9, spatial_filter_lambda_d=1.0)
+    rng = np.random.default_rng(1)
+    opd = np.zeros(pupil.mask.shape)
+    opd[pupil.mask] = 50e-9 * rng.standard_normal(pupil.n_valid)
+    a, b = plain.spots(opd), wide.spots(opd)
+    assert np.max(np.abs(a - b)) < 2e-3 * a.max()
+    full = plain.illumination[plain.valid] > 0.999
+    ref = narrow.reference_slopes.reshape(2, -1)[:, full]
+    assert np.abs(ref).max() < 0.2

@@ -122,6 +122,8 @@ def calibration_inputs(cfg: SystemConfig) -> dict:
                           "coupling": st.dm_coupling, "min_illum": st.min_illumination,
                           "nyquist": st.sh_nyquist, "threshold": st.sh_threshold_e, "gap": st.pyramid_gap_px,
                           "wavelength_m": BANDS_M[cfg.beam.band(i)][0]}
+        if st.spatial_filter_lambda_d:          # keys without a filter stay as before
+            d[f"stage{i}"]["spatial_filter_lambda_d"] = st.spatial_filter_lambda_d
     return d
 
 
@@ -148,7 +150,8 @@ def _build_wfs(cfg: SystemConfig, pupil: Pupil, i: int):
                                    // st.n_subap, nyquist=st.sh_nyquist,
                                    min_illumination=st.min_illumination,
                                    threshold_e=st.sh_threshold_e
-                                   if st.sh_threshold_e >= 0 else None), lam
+                                   if st.sh_threshold_e >= 0 else None,
+                                   spatial_filter_lambda_d=st.spatial_filter_lambda_d), lam
     # the gap is given at the full sampling: scaled on a binned pupil (the fast path)
     gap = st.pyramid_gap_px * pupil.n // cfg.telescope.pupil_px
     return make_pyramid(pupil, st.n_subap, lam, gap_px=gap,

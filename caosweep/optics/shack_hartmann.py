@@ -44,6 +44,7 @@ from numba import njit
 from .detector import add_detector_noise
 from .kernels import SINCOS_MAX_ARG, sincos
 from .pupil import Pupil
+from .spatial_filter import FieldStop, make_field_stop
 
 # ---- interpolation of the OPD map -----------------------------------------------------
 
@@ -470,6 +471,9 @@ class ShackHartmann:
     _amplitude_t: np.ndarray   # (M, M, nv) amplitude, subaperture axis last (fast kernel)
     _w_re: np.ndarray | None   # quarter of the MFT for the folded kernel (mft_quarter),
     _w_im: np.ndarray | None   # None: no mirror symmetry, spots_numba is used
+    # focal-plane field stop before the lenslets (stage1.spatial_filter_lambda_d), or None
+    spatial_filter: FieldStop | None = None
+    _pupil_amplitude: np.ndarray | None = None   # (n, n) full pupil (spatial filter only)
 
     @property
     def n_valid(self) -> int:
@@ -516,12 +520,28 @@ class ShackHartmann:
         """
         opd = self._check_opd(opd_m)
         k = 2.0 * np.pi / self.wavelength_m
+        if self.spatial_filter is not None:
+            return self.spots_filtered(opd)
         if self._w_re is None:
             return self.spots_direct(opd)
         return spots_folded_numba(opd, self.pupil_upsampling == 1, self._base, self._row_i0,
                                   self._row_t, self._col_i0, self._col_t, self._amplitude_t,
                                   self._w_re, self._w_im, k, self._mft.shape[0],
                                   self.subpixels)
+
+    def spots_filtered(self, opd_m: np.ndarray) -> np.ndarray:
+        """:meth:`spots` behind the focal-plane field stop ``spatial_filter``
+        (:class:`caosweep.optics.spatial_filter.FieldStop`; Poyneer & Macintosh 2004): the
+        full-pupil field ``A exp(2 pi i opd / lambda)`` is filtered (FFT, square mask,
+        inverse FFT), then each lenslet images the filtered field over its whole square
+        (the stop spreads light beyond the pupil edge; light it blocks is lost) by the same
+        MFT as :meth:`lenslet_field` (numpy; pupil_upsampling must be 1)."""
+        opd = self._check_opd(opd_m)
+        field = self._pupil_amplitude * np.exp(1j * (2.0 * np.pi / self.wavelength_m) * opd)
+        filtered = self.spatial_filter.filter_field(field)
+        sub = filtered[self._rows[:, :, None], self._cols[:, None, :]]
+        w = self._mft
+        return bin_intensity_numpy(np.matmul(w, sub @ w.T), self.subpixels)
 
     def spots_direct(self, opd_m: np.ndarray) -> np.ndarray:
         """:meth:`spots` by the unfolded kernel :func:`spots_numba` (the fallback when the
@@ -595,7 +615,8 @@ def make_shack_hartmann(pupil: Pupil, n_subap: int, wavelength_m: float,
                         px_per_subap: int = 6, nyquist: float = 2.0,
                         min_illumination: float = 0.5, subpixels: int | None = None,
                         pupil_upsampling: int = 1,
-                        threshold_e: float | None = None) -> ShackHartmann:
+                        threshold_e: float | None = None,
+                        spatial_filter_lambda_d: float = 0.0) -> ShackHartmann:
     """Build a diffractive Shack-Hartmann WFS on ``pupil``.
 
     Parameters
@@ -615,6 +636,9 @@ def make_shack_hartmann(pupil: Pupil, n_subap: int, wavelength_m: float,
         it to ~0.7 % at ~2.5x the cost (docs/physics/shack_hartmann.md).
     threshold_e : CoG threshold [e-] subtracted from every pixel (negatives clipped);
         None (default) = plain CoG on the raw frame.
+    spatial_filter_lambda_d : full width of a square field stop in a focal plane before
+        the lenslets [lambda/d at ``wavelength_m``, d the lenslet side]; 0 (default) = none
+        (:meth:`ShackHartmann.spots_filtered`; requires ``pupil_upsampling = 1``).
 
     Returns
     -------
@@ -633,6 +657,8 @@ def make_shack_hartmann(pupil: Pupil, n_subap: int, wavelength_m: float,
         subpixels = max(2, math.ceil(4.0 / nyquist))
     if subpixels < 1 or pupil_upsampling < 1:
         raise ValueError("subpixels and pupil_upsampling must be >= 1")
+    if spatial_filter_lambda_d and pupil_upsampling != 1:
+        raise ValueError("spatial_filter_lambda_d needs pupil_upsampling = 1")
     if threshold_e is not None and not threshold_e >= 0:
         raise ValueError(f"threshold_e must be >= 0 or None, got {threshold_e}")
     u = int(pupil_upsampling)
@@ -678,7 +704,11 @@ def make_shack_hartmann(pupil: Pupil, n_subap: int, wavelength_m: float,
                        subpixels=int(subpixels), pupil_upsampling=u,
                        threshold_e=None if threshold_e is None else float(threshold_e),
                        reference_slopes=np.zeros(2 * len(iy)), _n_pupil=n,
-                       _w_re=w_re, _w_im=w_im, **arrays)
+                       _w_re=w_re, _w_im=w_im,
+                       spatial_filter=make_field_stop(n, pupil.pixel_m, subap_m,
+                                                      spatial_filter_lambda_d)
+                       if spatial_filter_lambda_d > 0 else None,
+                       _pupil_amplitude=pupil.amplitude, **arrays)
     ref = sh.centroids(sh.spots(np.zeros((n, n))))
     ref.setflags(write=False)
     object.__setattr__(sh, "reference_slopes", ref)
