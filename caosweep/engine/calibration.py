@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from caosweep.atomic import atomic_write
-from caosweep.config import BANDS_M, SystemConfig
+from caosweep.config import BANDS_M, ConfigError, SystemConfig
 from caosweep.optics.dm import DeformableMirror, make_dm
 from caosweep.optics.kernels import MatVec32
 from caosweep.optics.modes import ModalBasis, kl_basis, sensed_subspace
@@ -196,10 +196,17 @@ def _calibrate_stage(cfg: SystemConfig, i: int, pupil: Pupil, cached: dict | Non
         seen, _ = sensed_subspace(zonal, SENSED_RCOND)
         n_sensed = seen.shape[1] - 1                 # piston is not a mode
         if st.n_modes > n_sensed:
-            raise ValueError(f"stage{i}.n_modes: at most {n_sensed} modes are sensed "
-                             f"by this WFS/DM geometry, got {st.n_modes}")
+            raise ConfigError(f"stage{i}.n_modes: at most {n_sensed} modes are sensed "
+                              f"by this WFS/DM geometry, got {st.n_modes}")
+        # every sensed mode the DM can also produce: with broad influence functions
+        # (dm_coupling >= 0.3) a few sensed directions have almost no surface and fall
+        # below the KL basis's geometric rank (kl_basis, at_most)
         full = kl_basis(pupil, dm, n_sensed, KL_REFERENCE_R0_M, cfg.atmosphere.L0_m,
-                        subspace=seen)
+                        subspace=seen, at_most=True)
+        if st.n_modes > full.n_modes:
+            raise ConfigError(f"stage{i}.n_modes: at most {full.n_modes} modes are sensed "
+                              f"by this WFS and produced by this DM (dm_coupling "
+                              f"{st.dm_coupling:g}), got {st.n_modes}")
         D_full = interaction_matrix(wfs, dm, full.commands, pupil, lam)
         # reconstruct on every sensed mode, control the first n_modes (modal filtering):
         # the sensed but uncontrolled modes then do not alias into the controlled ones

@@ -63,7 +63,7 @@ def piston_free(matrix: np.ndarray) -> np.ndarray:
 
 def kl_basis(pupil: Pupil, dm: DeformableMirror, n_modes: int, r0_m: float, L0_m: float,
              decimate: int = 1, rcond: float = 1e-3,
-             subspace: np.ndarray | None = None) -> ModalBasis:
+             subspace: np.ndarray | None = None, at_most: bool = False) -> ModalBasis:
     """KL modes of ``dm`` on ``pupil`` (Gendron 1995 double diagonalisation; see module doc).
 
     Parameters
@@ -77,6 +77,12 @@ def kl_basis(pupil: Pupil, dm: DeformableMirror, n_modes: int, r0_m: float, L0_m
     subspace : optional (n_act, k) orthonormal columns: the modes are built inside this
         subspace of actuator commands (e.g. the directions the WFS sees, from
         :func:`sensed_subspace`), so that no mode contains an invisible component.
+    at_most : False (default): fewer than ``n_modes`` independent directions is an error.
+        True: ``n_modes`` is an upper bound, and the basis has
+        ``min(n_modes, numerical rank)`` modes.  The numerical rank (directions above
+        ``rcond``) can be lower than the dimension of ``subspace``: a WFS in Fried geometry
+        sees high-spatial-frequency patterns (slopes weight them by their frequency) whose
+        surface is small on a DM with broad influence functions (coupling >= 0.3).
     """
     F = dm.influence.toarray()                       # (N, n_act)
     if subspace is not None:
@@ -87,6 +93,8 @@ def kl_basis(pupil: Pupil, dm: DeformableMirror, n_modes: int, r0_m: float, L0_m
     s, U = np.linalg.eigh(G)
     keep = s > rcond * s.max()
     B0 = U[:, keep] / np.sqrt(s[keep])
+    if at_most:
+        n_modes = min(n_modes, B0.shape[1])
     if n_modes > B0.shape[1]:
         raise ValueError(f"n_modes: at most {B0.shape[1]} independent modes on this DM "
                          f"({dm.n_act}x{dm.n_act}), got {n_modes}")
