@@ -159,6 +159,10 @@ class BeamConfig:
         return self.split if stage == 1 else 1.0 - self.split
 
 
+#: Shack-Hartmann centroid estimators (stage*.sh_centroid).
+SH_CENTROIDS = ("expected-flux", "cog")
+
+
 @dataclass(frozen=True)
 class StageConfig:
     """One AO stage: WFS geometry and detector, DM, modal basis and integrator."""
@@ -185,6 +189,12 @@ class StageConfig:
     # clipped (0 = clip the negative read-noise values only, which keeps a faint spot's
     # centroid inside the field of view); a negative value disables thresholding.
     sh_threshold_e: float = 0.0
+    # Open choice: SH centroid.  "expected-flux": sum(pixel x) / expected photo-electrons in
+    # the window (raw pixels, no threshold): its slope gain does not depend on the flux
+    # (measured within 2 % from I = 3 to 10, docs/physics/shack_hartmann.md).  "cog": the
+    # centre of gravity with sh_threshold_e, whose gain falls at low flux (0.20 of its bright
+    # value at I = 10 with threshold 0: the clipped read noise is a positive pedestal).
+    sh_centroid: str = "expected-flux"
     # Open choice: pyramid field, pupil images separated by this many pupil pixels.
     pyramid_gap_px: int = 24
     # Optional compensation of pyramid optical gains in the reconstructor (off: paper).
@@ -194,6 +204,9 @@ class StageConfig:
         if self.wfs not in ("shack-hartmann", "pyramid"):
             raise ConfigError(f"{section}.wfs: must be 'shack-hartmann' or 'pyramid', "
                               f"got {self.wfs!r}")
+        if self.sh_centroid not in SH_CENTROIDS:
+            raise ConfigError(f"{section}.sh_centroid: must be one of "
+                              f"{', '.join(SH_CENTROIDS)}, got {self.sh_centroid!r}")
         _check(section, "n_subap", self.n_subap, ge=2, le=200, integer=True)
         _check(section, "n_act", self.n_act, ge=2, le=201, integer=True)
         _check(section, "n_modes", self.n_modes, ge=1, le=40000, integer=True)

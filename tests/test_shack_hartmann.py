@@ -353,3 +353,58 @@ def test_detector_noise_statistics():
     assert same is not lam and np.array_equal(same, lam) and same.dtype == np.float64
     with pytest.raises(ValueError):
         add_detector_noise(lam, -1.0, rng)
+
+
+# ---- the slope gain at low flux (issue 16) -------------------------------------------
+
+def _gain_vs_flux(sh, photons, rng, n_frames, ron_e=0.5, shift_px=0.25):
+    """Mean slope response to a +-shift_px tilt over noisy frames / the noise-free one,
+    x slopes of the fully illuminated subapertures."""
+    pupil_n = sh._n_pupil
+    x = (np.arange(pupil_n) - (pupil_n - 1) / 2) * (sh.subap_m * sh.n_subap / pupil_n)
+    spots = {s: sh.spots(np.broadcast_to(s * shift_px * sh.pixel_scale_rad * x[None, :],
+                                         (pupil_n, pupil_n)).copy()) for s in (1, -1)}
+    keep = np.flatnonzero(_full(sh))
+    d0 = (sh.slopes(photons * spots[1], photons)
+          - sh.slopes(photons * spots[-1], photons))[keep].mean()
+    acc = 0.0
+    for _ in range(n_frames):
+        for s in (1, -1):
+            acc += s * sh.slopes(add_detector_noise(photons * spots[s], ron_e, rng),
+                                 photons)[keep].mean()
+    return acc / n_frames / d0
+
+
+def test_expected_flux_centroid_gain_holds_at_low_flux():
+    # 12x12 SH on a 72 px pupil (same 6 px per subaperture as the default); fluxes of the
+    # default grey 80/20 stage 1 at I = 3 (1674 e-/subaperture/frame) and I = 10 (2.65)
+    pupil = make_pupil(D_M, OBS_M, 72)
+    rng = np.random.default_rng(7)
+    ef = make_shack_hartmann(pupil, 12, LAM_M, expected_flux=True)
+    bright = _gain_vs_flux(ef, 1674.0, rng, 20)
+    faint = _gain_vs_flux(ef, 2.65, rng, 1500)       # statistical error ~2 %
+    assert bright == pytest.approx(1.0, abs=0.02)
+    assert faint == pytest.approx(bright, rel=0.10)
+    # the clipped CoG (threshold 0) loses most of its gain there: the positive pedestal
+    # of clipped read noise (~0.2 e- per pixel, 7 e- per window) dominates 2.65 e-
+    clip = make_shack_hartmann(pupil, 12, LAM_M, threshold_e=0.0)
+    assert _gain_vs_flux(clip, 2.65, rng, 300) < 0.4
+
+
+def test_expected_flux_centroid_is_the_linear_moment(pupil, rng):
+    ef = make_shack_hartmann(pupil, NSUB, LAM_M, expected_flux=True)
+    cog = make_shack_hartmann(pupil, NSUB, LAM_M)
+    frame = ef.frame(np.zeros((pupil.n, pupil.n)), 50.0, rng, ron_e=0.5)
+    coord = ef._coord_px
+    exp_e = 50.0 * ef.expected_flux
+    assert np.allclose(ef.expected_flux, cog.spots(np.zeros((pupil.n, pupil.n)))
+                       .sum(axis=(1, 2)))
+    want_x = (frame * coord[None, None, :]).sum(axis=(1, 2)) / exp_e
+    want_y = (frame * coord[None, :, None]).sum(axis=(1, 2)) / exp_e
+    np.testing.assert_allclose(ef.centroids(frame, 50.0), np.concatenate([want_x, want_y]),
+                               rtol=1e-12, atol=1e-14)
+    # noise-free, the two centroids agree for a flat wavefront and to first order in tilt
+    flat = ef.spots(np.zeros((pupil.n, pupil.n)))
+    np.testing.assert_allclose(ef.slopes(flat, 1.0), cog.slopes(flat), atol=1e-12)
+    with pytest.raises(ValueError):
+        ef.slopes(frame)                         # the flux is needed

@@ -120,7 +120,8 @@ def calibration_inputs(cfg: SystemConfig) -> dict:
         d[f"stage{i}"] = {"wfs": st.wfs, "n_subap": st.n_subap, "n_act": st.n_act,
                           "n_modes": st.n_modes, "detector_px": st.detector_px,
                           "coupling": st.dm_coupling, "min_illum": st.min_illumination,
-                          "nyquist": st.sh_nyquist, "threshold": st.sh_threshold_e, "gap": st.pyramid_gap_px,
+                          "nyquist": st.sh_nyquist, "threshold": st.sh_threshold_e,
+                          "centroid": st.sh_centroid, "gap": st.pyramid_gap_px,
                           "wavelength_m": BANDS_M[cfg.beam.band(i)][0]}
     return d
 
@@ -148,7 +149,8 @@ def _build_wfs(cfg: SystemConfig, pupil: Pupil, i: int):
                                    // st.n_subap, nyquist=st.sh_nyquist,
                                    min_illumination=st.min_illumination,
                                    threshold_e=st.sh_threshold_e
-                                   if st.sh_threshold_e >= 0 else None), lam
+                                   if st.sh_threshold_e >= 0 else None,
+                                   expected_flux=st.sh_centroid == "expected-flux"), lam
     # the gap is given at the full sampling: scaled on a binned pupil (the fast path)
     gap = st.pyramid_gap_px * pupil.n // cfg.telescope.pupil_px
     return make_pyramid(pupil, st.n_subap, lam, gap_px=gap,
@@ -161,14 +163,19 @@ def interaction_matrix(wfs, dm: DeformableMirror, commands: np.ndarray, pupil: P
     actuator vector each, e.g. the identity for a zonal matrix or KL modes of unit RMS),
     applied with ``amplitude_rad`` x lambda / 2 pi; signal per metre of command."""
     amp_m = amplitude_rad * wavelength_m / (2 * np.pi)
+    # a thresholded CoG (threshold in e-) is calibrated on a bright source (threshold 1e-6 of
+    # the subaperture's flux): at 1 photon a threshold of ~0.2 e- would blank every window
+    t = getattr(wfs, "threshold_e", None) if getattr(wfs, "expected_flux", None) is None \
+        else None
+    photons = 1.0 if not t else 1e6 * t
     cols = []
     opd = np.zeros(pupil.mask.shape)
     for j in range(commands.shape[1]):
         shape = dm.surface_m(commands[:, j])
         opd[pupil.mask] = amp_m * shape
-        plus = wfs.measure(opd, 1.0)
+        plus = wfs.measure(opd, photons)
         opd[pupil.mask] = -amp_m * shape
-        minus = wfs.measure(opd, 1.0)
+        minus = wfs.measure(opd, photons)
         cols.append((plus - minus) / (2 * amp_m))
     return np.column_stack(cols)
 
@@ -185,6 +192,10 @@ def _calibrate_stage(cfg: SystemConfig, i: int, pupil: Pupil, cached: dict | Non
     st = cfg.stage(i)
     dm = make_dm(pupil, st.n_act, coupling=st.dm_coupling)
     wfs, lam = _build_wfs(cfg, pupil, i)
+    if wfs.n_valid == 0:
+        raise ConfigError(f"stage{i}.min_illumination: no subaperture is at least "
+                          f"{st.min_illumination:g} illuminated with telescope.obstruction_m "
+                          f"= {cfg.telescope.obstruction_m:g}, got {st.min_illumination:g}")
     if cached is not None:
         basis = ModalBasis(commands=cached[f"s{i}_commands"],
                            variances_rad2=cached[f"s{i}_variances"],

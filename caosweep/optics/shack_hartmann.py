@@ -416,6 +416,28 @@ def cog_numba(frame, coord_px, threshold_e):
     return out
 
 
+def expected_flux_cog(frame: np.ndarray, coord_px: np.ndarray,
+                      expected_e: np.ndarray) -> np.ndarray:
+    """Expected-flux centroids: ``cx = sum_ij v_ij x_j / N_k`` and ``cy = sum_ij v_ij y_i
+    / N_k`` with the raw frame ``v`` (no threshold, negative values kept) and
+    ``N_k = expected_e[k]`` the expected photo-electrons in window ``k``.
+
+    The numerator is linear in the pixels and the denominator is not measured, so for
+    zero-mean read noise and Poisson photon noise ``E[cx] = sum s x / N`` exactly: the
+    slope gain does not depend on the flux (the measured CoG's does, through the noise in
+    its denominator and, with clipping, the positive pedestal; the measurement is in
+    docs/physics/shack_hartmann.md).  A window with ``N_k <= 0`` gets centroid 0.
+
+    Returns (3, n): x centroids [px], y centroids [px], ``N_k`` [e-] (as :func:`cog_numpy`).
+    """
+    sx = frame.sum(axis=1) @ coord_px
+    sy = frame.sum(axis=2) @ coord_px
+    ok = expected_e > 0
+    safe = np.where(ok, expected_e, 1.0)
+    return np.stack([np.where(ok, sx / safe, 0.0), np.where(ok, sy / safe, 0.0),
+                     np.asarray(expected_e, dtype=np.float64)])
+
+
 # ---- sensor -------------------------------------------------------------------------
 
 @dataclass(frozen=True, eq=False)   # identity equality/hash: fields hold arrays
@@ -440,6 +462,8 @@ class ShackHartmann:
     subpixels : Gauss-Legendre nodes s per detector pixel side (pixel integral).
     pupil_upsampling : u, OPD interpolation factor (1 = pupil pixels as they are).
     threshold_e : CoG threshold [e-], or None (plain CoG).
+    expected_flux : None (the measured CoG), or the expected-flux centroid's denominator
+        per photon (:meth:`slopes`).
     reference_slopes : (n_meas,) noise-free raw centroids of a flat wavefront [px].
     """
 
@@ -470,6 +494,9 @@ class ShackHartmann:
     _amplitude_t: np.ndarray   # (M, M, nv) amplitude, subaperture axis last (fast kernel)
     _w_re: np.ndarray | None   # quarter of the MFT for the folded kernel (mft_quarter),
     _w_im: np.ndarray | None   # None: no mirror symmetry, spots_numba is used
+    #: (n_valid,) noise-free flat-wavefront energy in each window per photon (the
+    #: denominator of the expected-flux centroid), or None: the measured CoG.
+    expected_flux: np.ndarray | None = None
 
     @property
     def n_valid(self) -> int:
@@ -548,31 +575,46 @@ class ShackHartmann:
         return add_detector_noise(photons_per_subap * self.spots(opd_m), ron_e, rng,
                                   gaussian_above_e)
 
-    def _cog(self, frame: np.ndarray) -> np.ndarray:
+    def _cog(self, frame: np.ndarray, photons_per_subap: float | None = None) -> np.ndarray:
         f = np.ascontiguousarray(frame, dtype=np.float64)
         shape = (self.n_valid, self.px_per_subap, self.px_per_subap)
         if f.shape != shape:
             raise ValueError(f"frame must have shape {shape}, got {f.shape}")
-        return cog_numba(f, self._coord_px, self._kernel_threshold)
+        if self.expected_flux is None:
+            return cog_numba(f, self._coord_px, self._kernel_threshold)
+        if photons_per_subap is None or not photons_per_subap >= 0:
+            raise ValueError("the expected-flux centroid needs photons_per_subap >= 0, "
+                             f"got {photons_per_subap}")
+        return expected_flux_cog(f, self._coord_px, photons_per_subap * self.expected_flux)
 
-    def centroids(self, frame: np.ndarray) -> np.ndarray:
-        """Raw CoG centroids ``(n_meas,)`` [px] of a frame (x block, then y block),
-        reference not subtracted; 0 where the subaperture has no positive flux."""
-        return self._cog(frame)[:2].ravel()
+    def centroids(self, frame: np.ndarray, photons_per_subap: float | None = None
+                  ) -> np.ndarray:
+        """Raw centroids ``(n_meas,)`` [px] of a frame (x block, then y block),
+        reference not subtracted; 0 where the subaperture has no positive flux.
+        ``photons_per_subap``: the frame's flux, needed by the expected-flux centroid."""
+        return self._cog(frame, photons_per_subap)[:2].ravel()
 
-    def slopes(self, frame: np.ndarray) -> np.ndarray:
-        """Slopes ``(n_meas,)`` [px]: CoG centroids (x block, then y block) minus the
-        flat-wavefront reference.  A subaperture with no positive flux gives 0."""
-        c = self._cog(frame)
+    def slopes(self, frame: np.ndarray, photons_per_subap: float | None = None
+               ) -> np.ndarray:
+        """Slopes ``(n_meas,)`` [px]: centroids (x block, then y block) minus the
+        flat-wavefront reference.  A subaperture with no positive flux gives 0.
+
+        The centroid is the CoG ``sum w x / sum w`` (:func:`cog_numba`, with the
+        threshold) unless the sensor was built with ``expected_flux=True``: then
+        ``sum v x / N_exp`` with the raw pixel values ``v`` (negative read-noise values
+        kept) and ``N_exp = photons_per_subap x`` the noise-free flat-spot energy in the
+        window (:func:`expected_flux_cog`), which ``photons_per_subap`` must give."""
+        c = self._cog(frame, photons_per_subap)
         ok = np.concatenate([c[2] > 0, c[2] > 0])
         return np.where(ok, c[:2].ravel() - self.reference_slopes, 0.0)
 
     def measure(self, opd_m: np.ndarray, photons_per_subap: float,
                 rng: np.random.Generator | None = None, ron_e: float = 0.0,
                 gaussian_above_e: float = 0.0) -> np.ndarray:
-        """``slopes(frame(opd_m, photons_per_subap, rng, ron_e))`` [px]."""
+        """``slopes(frame(opd_m, photons_per_subap, rng, ron_e), photons_per_subap)``
+        [px]."""
         return self.slopes(self.frame(opd_m, photons_per_subap, rng, ron_e,
-                                          gaussian_above_e))
+                                      gaussian_above_e), photons_per_subap)
 
     def tilt_to_pixels(self, tilt_rad: float) -> float:
         """Geometric spot displacement [px] for a wavefront tilt ``tilt_rad`` [rad]
@@ -595,7 +637,8 @@ def make_shack_hartmann(pupil: Pupil, n_subap: int, wavelength_m: float,
                         px_per_subap: int = 6, nyquist: float = 2.0,
                         min_illumination: float = 0.5, subpixels: int | None = None,
                         pupil_upsampling: int = 1,
-                        threshold_e: float | None = None) -> ShackHartmann:
+                        threshold_e: float | None = None,
+                        expected_flux: bool = False) -> ShackHartmann:
     """Build a diffractive Shack-Hartmann WFS on ``pupil``.
 
     Parameters
@@ -615,6 +658,8 @@ def make_shack_hartmann(pupil: Pupil, n_subap: int, wavelength_m: float,
         it to ~0.7 % at ~2.5x the cost (docs/physics/shack_hartmann.md).
     threshold_e : CoG threshold [e-] subtracted from every pixel (negatives clipped);
         None (default) = plain CoG on the raw frame.
+    expected_flux : True: the expected-flux centroid (:func:`expected_flux_cog`; the
+        threshold is then not used), flux-independent in gain; False: the CoG.
 
     Returns
     -------
@@ -679,7 +724,12 @@ def make_shack_hartmann(pupil: Pupil, n_subap: int, wavelength_m: float,
                        threshold_e=None if threshold_e is None else float(threshold_e),
                        reference_slopes=np.zeros(2 * len(iy)), _n_pupil=n,
                        _w_re=w_re, _w_im=w_im, **arrays)
-    ref = sh.centroids(sh.spots(np.zeros((n, n))))
+    flat = sh.spots(np.zeros((n, n)))
+    if expected_flux:
+        energy = flat.sum(axis=(1, 2))
+        energy.setflags(write=False)
+        object.__setattr__(sh, "expected_flux", energy)
+    ref = sh.centroids(flat, 1.0)
     ref.setflags(write=False)
     object.__setattr__(sh, "reference_slopes", ref)
     return sh
