@@ -66,8 +66,11 @@ def test_stage2_step_response_sees_stage1_residual(small_cfg, cache_dir):
 
 
 def test_gain_above_stability_limit_is_reported_diverged(small_cfg, cache_dir):
+    # the CoG: the expected-flux centroid's response saturates once the spot leaves its
+    # window, and at gain 1.6 this loop then settles in a limit cycle (543 nm RMS) below
+    # the turbulence (1091 nm), which the divergence criterion does not flag
     cfg = apply_overrides(small_cfg, {"run.stages": 1, "stage1.gain": 1.6,
-                                      "run.duration_s": 0.2})
+                                      "stage1.sh_centroid": "cog", "run.duration_s": 0.2})
     r = simulate(cfg, cache_dir=cache_dir)
     assert r.status == "diverged"
     assert 0 < r.diverged_at_s < 0.2
