@@ -258,6 +258,28 @@ class ScienceConfig:
         _check(s, "psf_every_steps", self.psf_every_steps, ge=1, le=100000, integer=True)
 
 
+@dataclass(frozen=True)
+class PhotometryConfig:
+    """Multiplicative scales of the band zero points (docs/physics/photometry.md).
+
+    The defaults (1) keep the physical zero points of Bessell, Castelli & Plez (1998); a
+    scale s multiplies every photon count in that band (a change of -2.5 log10 s in the
+    zero-point magnitude), e.g. to match an instrument's measured counts or the paper's
+    (sweeps/presets/paper-photometry.toml)."""
+
+    zero_point_scale_I: float = 1.0
+    zero_point_scale_J: float = 1.0
+
+    def __post_init__(self):
+        for band in ("I", "J"):
+            _check("photometry", f"zero_point_scale_{band}",
+                   getattr(self, f"zero_point_scale_{band}"), gt=0, le=100)
+
+    def scale(self, band: str) -> float:
+        """The zero-point scale of ``band`` ("I" or "J")."""
+        return self.zero_point_scale_I if band == "I" else self.zero_point_scale_J
+
+
 #: Simulation fidelities (run.fidelity).
 FIDELITIES = ("physical", "fast")
 
@@ -330,6 +352,7 @@ class SystemConfig:
     science: ScienceConfig = field(default_factory=ScienceConfig)
     run: RunConfig = field(default_factory=RunConfig)
     fast: FastConfig = field(default_factory=FastConfig)
+    photometry: PhotometryConfig = field(default_factory=PhotometryConfig)
 
     def __post_init__(self):
         self.stage1.validate("stage1")

@@ -43,7 +43,9 @@ SMALL_VALUES = {
 }
 CHOICES = {"stage1.wfs": ["shack-hartmann", "pyramid", "sh"],
            "stage2.wfs": ["shack-hartmann", "pyramid"],
-           "beam.mode": ["grey", "dichroic", "red"], "run.fidelity": ["physical", "fast", "x"]}
+           "beam.mode": ["grey", "dichroic", "red"], "run.fidelity": ["physical", "fast", "x"],
+           "stage1.sh_centroid": ["expected-flux", "cog", "mean"],
+           "stage2.sh_centroid": ["expected-flux", "cog"]}
 _DEFAULT = SystemConfig()
 
 
@@ -58,6 +60,8 @@ def draw(key: str, rng: np.random.Generator):
     cur = getattr(getattr(_DEFAULT, sec), name)
     if isinstance(cur, bool):
         return bool(rng.integers(2))
+    if isinstance(cur, str):                     # a string key missing from CHOICES
+        return [cur, "no-such-value"][rng.integers(2)]
     if isinstance(cur, tuple):
         n = int(rng.choice([len(cur), len(cur), 1, 2]))
         vals = np.array(cur[:n]) * 10 ** rng.uniform(-1, 1, n) * rng.choice([1, 1, -1])

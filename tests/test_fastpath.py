@@ -28,7 +28,8 @@ def test_batch_gives_each_job_its_solo_numbers_bit_for_bit(small_cfg, cache_dir)
     and a fast member in one batch each give exactly what they give alone."""
     cfgs = [apply_overrides(small_cfg, o) for o in
             ({}, {"run.stages": 1}, {"star.mag_I": 11.0, "beam.mode": "dichroic"},
-             {"stage1.gain": 1.9}, {"run.fidelity": "fast"})]
+             {"stage1.gain": 1.9, "stage1.sh_centroid": "cog"},   # CoG: diverges
+                 {"run.fidelity": "fast"})]
     assert len({turbulence_group(c) for c in cfgs}) == 1
     solo = [simulate(c, cache_dir=cache_dir) for c in cfgs]
     batch = simulate_batch(cfgs, cache_dir=cache_dir)

@@ -214,3 +214,41 @@ def test_cli_bad_input_is_one_line_exit_2(args, msg):
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and msg in lines[0]
+
+
+# ---- zero-point scales and the paper's counts (issue 16) ---------------------------------
+
+def test_zero_point_scale_multiplies_one_band_only():
+    base = cfg_with(star__mag_I=4.0, beam__mode="dichroic")
+    s = apply_overrides(base, {"photometry.zero_point_scale_I": 1.5})
+    # stage 2 sees I, stage 1 sees J (dichroic)
+    assert photons_per_subap_frame(s, 2) == pytest.approx(
+        1.5 * photons_per_subap_frame(base, 2), rel=1e-12)
+    assert photons_per_subap_frame(s, 1) == photons_per_subap_frame(base, 1)
+    s = apply_overrides(base, {"photometry.zero_point_scale_J": 0.5})
+    assert photons_per_subap_frame(s, 1) == pytest.approx(
+        0.5 * photons_per_subap_frame(base, 1), rel=1e-12)
+    b = photon_budget(s)
+    assert b["zero_point_scales"] == {"I": 1.0, "J": 0.5}
+    assert b["zero_points_photons_s_m2"]["J"] == pytest.approx(
+        0.5 * ZERO_POINT_PHOTONS_S_M2["J"], rel=1e-12)
+    # the default keeps the physical zero points
+    assert SystemConfig().photometry.scale("I") == SystemConfig().photometry.scale("J") == 1.0
+    with pytest.raises(ValueError, match="photometry.zero_point_scale_I"):
+        apply_overrides(base, {"photometry.zero_point_scale_I": 0})
+
+
+def test_paper_photometry_preset_reproduces_the_papers_counts():
+    from pathlib import Path
+
+    from caosweep.sweep.spec import parse_spec_text
+
+    path = Path(__file__).parent.parent / "sweeps" / "presets" / "paper-photometry.toml"
+    base = parse_spec_text(path.read_text(), str(path)).base
+    grey = apply_overrides(base, {"star.mag_I": 3.0, "beam.split": 0.8})
+    dich = apply_overrides(base, {"star.mag_I": 3.0, "beam.mode": "dichroic"})
+    assert dich.star.mag_J == pytest.approx(0.94)
+    # Sec. 3.1 of the paper: 2199 / 521 (grey 80/20), 15710 / 2600 (dichroic)
+    for cfg, stage, paper in ((grey, 1, 2199), (grey, 2, 521), (dich, 1, 15710),
+                              (dich, 2, 2600)):
+        assert photons_per_subap_frame(cfg, stage) == pytest.approx(paper, rel=0.05)

@@ -96,7 +96,8 @@ def photons_per_subap_frame(cfg: SystemConfig, stage: int) -> float:
 
     ``N = photon_flux(m_band, band) * f_beam * d^2 * (1 / F) * T * QE`` with
     ``band = cfg.beam.band(stage)`` (J for stage 1 with a dichroic, I otherwise),
-    ``m_band`` the star's magnitude in that band (``mag_J = mag_I - colour``),
+    ``m_band`` the star's magnitude in that band (``mag_J = mag_I - colour``), the photon
+    flux times ``cfg.photometry.scale(band)`` (1 by default: the physical zero points),
     ``f_beam = cfg.beam.fraction(stage)`` the beam-splitter fraction, ``d = D / n_subap``
     the subaperture side [m], ``F`` the frame rate [Hz], ``T`` the transmission to the
     detector and ``QE`` the quantum efficiency (paper, Sec. 3 and Table 1).  A
@@ -112,7 +113,7 @@ def photons_per_subap_frame(cfg: SystemConfig, stage: int) -> float:
         raise ValueError(f"stage must be 1 or 2, got {stage!r}")
     st = cfg.stage(stage)
     band = cfg.beam.band(stage)
-    flux = photon_flux(star_magnitude(cfg, band), band)
+    flux = photon_flux(star_magnitude(cfg, band), band) * cfg.photometry.scale(band)
     subap_m = cfg.telescope.diameter_m / st.n_subap
     return (flux * cfg.beam.fraction(stage) * subap_m ** 2 / st.rate_hz
             * st.transmission * st.qe)
@@ -123,7 +124,8 @@ def photon_budget(cfg: SystemConfig) -> dict[str, Any]:
 
     Keys: ``stage1_photons_per_subap_frame``, ``stage2_photons_per_subap_frame``,
     ``beam_mode``, ``split``, ``mag_I``, ``mag_J``, ``color_I_minus_J``,
-    ``zero_points_photons_s_m2``, ``zero_point_source``, ``bands_m`` and, per stage
+    ``zero_points_photons_s_m2`` (scaled by ``photometry.zero_point_scale_*``),
+    ``zero_point_scales``, ``zero_point_source``, ``bands_m`` and, per stage
     (``stage1``, ``stage2``): band, wavelength and bandwidth [m], magnitude, light
     fraction, photon flux at the telescope [photons s^-1 m^-2], rate [Hz], subaperture
     side [m], transmission, QE, photons per subaperture per frame and detected photons
@@ -137,7 +139,9 @@ def photon_budget(cfg: SystemConfig) -> dict[str, Any]:
         "mag_I": cfg.star.mag_I,
         "mag_J": cfg.star.mag_J,
         "color_I_minus_J": cfg.star.color_I_minus_J,
-        "zero_points_photons_s_m2": dict(ZERO_POINT_PHOTONS_S_M2),
+        "zero_points_photons_s_m2": {b: v * cfg.photometry.scale(b)
+                                     for b, v in ZERO_POINT_PHOTONS_S_M2.items()},
+        "zero_point_scales": {b: cfg.photometry.scale(b) for b in ZERO_POINT_PHOTONS_S_M2},
         "zero_point_source": "Bessell, Castelli & Plez (1998) Table A2 f_lambda, "
                              "N0 = f_lambda * bandwidth * lambda / (h c)",
         "bands_m": {b: {"wavelength_m": w, "bandwidth_m": bw}
@@ -148,7 +152,7 @@ def photon_budget(cfg: SystemConfig) -> dict[str, Any]:
         st = cfg.stage(i)
         band = cfg.beam.band(i)
         mag = star_magnitude(cfg, band)
-        flux = photon_flux(mag, band)
+        flux = photon_flux(mag, band) * cfg.photometry.scale(band)
         n_sub = photons_per_subap_frame(cfg, i)
         subap_m = tel.diameter_m / st.n_subap
         out[f"stage{i}"] = {
