@@ -164,6 +164,10 @@ class BeamConfig:
         return self.split if stage == 1 else 1.0 - self.split
 
 
+#: Shack-Hartmann centroid estimators (stage*.sh_centroid).
+SH_CENTROIDS = ("expected-flux", "cog")
+
+
 @dataclass(frozen=True)
 class StageConfig:
     """One AO stage: WFS geometry and detector, DM, modal basis and integrator."""
@@ -190,6 +194,12 @@ class StageConfig:
     # clipped (0 = clip the negative read-noise values only, which keeps a faint spot's
     # centroid inside the field of view); a negative value disables thresholding.
     sh_threshold_e: float = 0.0
+    # Open choice: SH centroid.  "expected-flux": sum(pixel x) / expected photo-electrons in
+    # the window (raw pixels, no threshold): its slope gain does not depend on the flux
+    # (measured within 2 % from I = 3 to 10, docs/physics/shack_hartmann.md).  "cog": the
+    # centre of gravity with sh_threshold_e, whose gain falls at low flux (0.20 of its bright
+    # value at I = 10 with threshold 0: the clipped read noise is a positive pedestal).
+    sh_centroid: str = "expected-flux"
     # Open choice: pyramid field, pupil images separated by this many pupil pixels.
     pyramid_gap_px: int = 24
     # Optional compensation of pyramid optical gains in the reconstructor (off: paper).
@@ -204,6 +214,9 @@ class StageConfig:
         if self.wfs not in ("shack-hartmann", "pyramid"):
             raise ConfigError(f"{section}.wfs: must be 'shack-hartmann' or 'pyramid', "
                               f"got {self.wfs!r}")
+        if self.sh_centroid not in SH_CENTROIDS:
+            raise ConfigError(f"{section}.sh_centroid: must be one of "
+                              f"{', '.join(SH_CENTROIDS)}, got {self.sh_centroid!r}")
         _check(section, "n_subap", self.n_subap, ge=2, le=200, integer=True)
         _check(section, "n_act", self.n_act, ge=2, le=201, integer=True)
         _check(section, "n_modes", self.n_modes, ge=1, le=40000, integer=True)
@@ -261,6 +274,28 @@ class ScienceConfig:
         _check(s, "annulus_width_lambda_d", self.annulus_width_lambda_d, gt=0, le=10)
         _check(s, "contrast_separation_mas", self.contrast_separation_mas, gt=0, le=1e5)
         _check(s, "psf_every_steps", self.psf_every_steps, ge=1, le=100000, integer=True)
+
+
+@dataclass(frozen=True)
+class PhotometryConfig:
+    """Multiplicative scales of the band zero points (docs/physics/photometry.md).
+
+    The defaults (1) keep the physical zero points of Bessell, Castelli & Plez (1998); a
+    scale s multiplies every photon count in that band (a change of -2.5 log10 s in the
+    zero-point magnitude), e.g. to match an instrument's measured counts or the paper's
+    (sweeps/presets/paper-photometry.toml)."""
+
+    zero_point_scale_I: float = 1.0
+    zero_point_scale_J: float = 1.0
+
+    def __post_init__(self):
+        for band in ("I", "J"):
+            _check("photometry", f"zero_point_scale_{band}",
+                   getattr(self, f"zero_point_scale_{band}"), gt=0, le=100)
+
+    def scale(self, band: str) -> float:
+        """The zero-point scale of ``band`` ("I" or "J")."""
+        return self.zero_point_scale_I if band == "I" else self.zero_point_scale_J
 
 
 #: Simulation fidelities (run.fidelity).
@@ -341,6 +376,7 @@ class SystemConfig:
     science: ScienceConfig = field(default_factory=ScienceConfig)
     run: RunConfig = field(default_factory=RunConfig)
     fast: FastConfig = field(default_factory=FastConfig)
+    photometry: PhotometryConfig = field(default_factory=PhotometryConfig)
 
     def __post_init__(self):
         self.stage1.validate("stage1")

@@ -149,8 +149,10 @@ def test_spatial_filter_cuts_the_aliasing_term(cache_dir, small_cfg):
     phase.  What is left comes from the phase not being small (about 0.8 rad RMS at the
     WFS wavelength here; second-order field terms fold high frequencies back in -- a
     guess, not isolated).  Required: the aliasing variance falls by at least 2x (measured
-    63.6 -> 33.2 nm, 3.7x, in 0.15 s; noise off, r0 = 0.3 m)."""
+    62.5 -> 41.9 nm, 2.2x, in 0.12 s; noise off, r0 = 0.3 m) with the CoG centroid; the
+    expected-flux centroid keeps only 1.5x (docs/physics/budget.md says why)."""
     base = apply_overrides(small_cfg, {"run.noise": False, "atmosphere.r0_m": 0.3,
+                                       "stage1.sh_centroid": "cog",
                                        "run.duration_s": 0.12, "run.burn_in_s": 0.04})
     plain = run_budget(base, cache_dir=cache_dir, stages=(1,)).sections["stage1"]
     stop = run_budget(apply_overrides(base, {"stage1.spatial_filter_lambda_d": 1.0}),

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from caosweep.atomic import atomic_write
-from caosweep.config import BANDS_M, SystemConfig
+from caosweep.config import BANDS_M, ConfigError, SystemConfig
 from caosweep.optics.dm import DeformableMirror, make_dm
 from caosweep.optics.kernels import MatVec32
 from caosweep.optics.modes import ModalBasis, kl_basis, sensed_subspace
@@ -120,7 +120,8 @@ def calibration_inputs(cfg: SystemConfig) -> dict:
         d[f"stage{i}"] = {"wfs": st.wfs, "n_subap": st.n_subap, "n_act": st.n_act,
                           "n_modes": st.n_modes, "detector_px": st.detector_px,
                           "coupling": st.dm_coupling, "min_illum": st.min_illumination,
-                          "nyquist": st.sh_nyquist, "threshold": st.sh_threshold_e, "gap": st.pyramid_gap_px,
+                          "nyquist": st.sh_nyquist, "threshold": st.sh_threshold_e,
+                          "centroid": st.sh_centroid, "gap": st.pyramid_gap_px,
                           "wavelength_m": BANDS_M[cfg.beam.band(i)][0]}
         if st.spatial_filter_lambda_d:          # keys without a filter stay as before
             d[f"stage{i}"]["spatial_filter_lambda_d"] = st.spatial_filter_lambda_d
@@ -151,7 +152,8 @@ def _build_wfs(cfg: SystemConfig, pupil: Pupil, i: int):
                                    min_illumination=st.min_illumination,
                                    threshold_e=st.sh_threshold_e
                                    if st.sh_threshold_e >= 0 else None,
-                                   spatial_filter_lambda_d=st.spatial_filter_lambda_d), lam
+                                   spatial_filter_lambda_d=st.spatial_filter_lambda_d,
+                                   expected_flux=st.sh_centroid == "expected-flux"), lam
     # the gap is given at the full sampling: scaled on a binned pupil (the fast path)
     gap = st.pyramid_gap_px * pupil.n // cfg.telescope.pupil_px
     return make_pyramid(pupil, st.n_subap, lam, gap_px=gap,
@@ -164,14 +166,19 @@ def interaction_matrix(wfs, dm: DeformableMirror, commands: np.ndarray, pupil: P
     actuator vector each, e.g. the identity for a zonal matrix or KL modes of unit RMS),
     applied with ``amplitude_rad`` x lambda / 2 pi; signal per metre of command."""
     amp_m = amplitude_rad * wavelength_m / (2 * np.pi)
+    # a thresholded CoG (threshold in e-) is calibrated on a bright source (threshold 1e-6 of
+    # the subaperture's flux): at 1 photon a threshold of ~0.2 e- would blank every window
+    t = getattr(wfs, "threshold_e", None) if getattr(wfs, "expected_flux", None) is None \
+        else None
+    photons = 1.0 if not t else 1e6 * t
     cols = []
     opd = np.zeros(pupil.mask.shape)
     for j in range(commands.shape[1]):
         shape = dm.surface_m(commands[:, j])
         opd[pupil.mask] = amp_m * shape
-        plus = wfs.measure(opd, 1.0)
+        plus = wfs.measure(opd, photons)
         opd[pupil.mask] = -amp_m * shape
-        minus = wfs.measure(opd, 1.0)
+        minus = wfs.measure(opd, photons)
         cols.append((plus - minus) / (2 * amp_m))
     return np.column_stack(cols)
 
@@ -188,6 +195,10 @@ def _calibrate_stage(cfg: SystemConfig, i: int, pupil: Pupil, cached: dict | Non
     st = cfg.stage(i)
     dm = make_dm(pupil, st.n_act, coupling=st.dm_coupling)
     wfs, lam = _build_wfs(cfg, pupil, i)
+    if wfs.n_valid == 0:
+        raise ConfigError(f"stage{i}.min_illumination: no subaperture is at least "
+                          f"{st.min_illumination:g} illuminated with telescope.obstruction_m "
+                          f"= {cfg.telescope.obstruction_m:g}, got {st.min_illumination:g}")
     if cached is not None:
         basis = ModalBasis(commands=cached[f"s{i}_commands"],
                            variances_rad2=cached[f"s{i}_variances"],
@@ -199,10 +210,17 @@ def _calibrate_stage(cfg: SystemConfig, i: int, pupil: Pupil, cached: dict | Non
         seen, _ = sensed_subspace(zonal, SENSED_RCOND)
         n_sensed = seen.shape[1] - 1                 # piston is not a mode
         if st.n_modes > n_sensed:
-            raise ValueError(f"stage{i}.n_modes: at most {n_sensed} modes are sensed "
-                             f"by this WFS/DM geometry, got {st.n_modes}")
+            raise ConfigError(f"stage{i}.n_modes: at most {n_sensed} modes are sensed "
+                              f"by this WFS/DM geometry, got {st.n_modes}")
+        # every sensed mode the DM can also produce: with broad influence functions
+        # (dm_coupling >= 0.3) a few sensed directions have almost no surface and fall
+        # below the KL basis's geometric rank (kl_basis, at_most)
         full = kl_basis(pupil, dm, n_sensed, KL_REFERENCE_R0_M, cfg.atmosphere.L0_m,
-                        subspace=seen)
+                        subspace=seen, at_most=True)
+        if st.n_modes > full.n_modes:
+            raise ConfigError(f"stage{i}.n_modes: at most {full.n_modes} modes are sensed "
+                              f"by this WFS and produced by this DM (dm_coupling "
+                              f"{st.dm_coupling:g}), got {st.n_modes}")
         D_full = interaction_matrix(wfs, dm, full.commands, pupil, lam)
         # reconstruct on every sensed mode, control the first n_modes (modal filtering):
         # the sensed but uncontrolled modes then do not alias into the controlled ones

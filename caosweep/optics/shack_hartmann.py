@@ -417,6 +417,28 @@ def cog_numba(frame, coord_px, threshold_e):
     return out
 
 
+def expected_flux_cog(frame: np.ndarray, coord_px: np.ndarray,
+                      expected_e: np.ndarray) -> np.ndarray:
+    """Expected-flux centroids: ``cx = sum_ij v_ij x_j / N_k`` and ``cy = sum_ij v_ij y_i
+    / N_k`` with the raw frame ``v`` (no threshold, negative values kept) and
+    ``N_k = expected_e[k]`` the expected photo-electrons in window ``k``.
+
+    The numerator is linear in the pixels and the denominator is not measured, so for
+    zero-mean read noise and Poisson photon noise ``E[cx] = sum s x / N`` exactly: the
+    slope gain does not depend on the flux (the measured CoG's does, through the noise in
+    its denominator and, with clipping, the positive pedestal; the measurement is in
+    docs/physics/shack_hartmann.md).  A window with ``N_k <= 0`` gets centroid 0.
+
+    Returns (3, n): x centroids [px], y centroids [px], ``N_k`` [e-] (as :func:`cog_numpy`).
+    """
+    sx = frame.sum(axis=1) @ coord_px
+    sy = frame.sum(axis=2) @ coord_px
+    ok = expected_e > 0
+    safe = np.where(ok, expected_e, 1.0)
+    return np.stack([np.where(ok, sx / safe, 0.0), np.where(ok, sy / safe, 0.0),
+                     np.asarray(expected_e, dtype=np.float64)])
+
+
 # ---- sensor -------------------------------------------------------------------------
 
 @dataclass(frozen=True, eq=False)   # identity equality/hash: fields hold arrays
@@ -441,6 +463,8 @@ class ShackHartmann:
     subpixels : Gauss-Legendre nodes s per detector pixel side (pixel integral).
     pupil_upsampling : u, OPD interpolation factor (1 = pupil pixels as they are).
     threshold_e : CoG threshold [e-], or None (plain CoG).
+    expected_flux : None (the measured CoG), or the expected-flux centroid's denominator
+        per photon (:meth:`slopes`).
     reference_slopes : (n_meas,) noise-free raw centroids of a flat wavefront [px].
     """
 
@@ -474,6 +498,10 @@ class ShackHartmann:
     # focal-plane field stop before the lenslets (stage1.spatial_filter_lambda_d), or None
     spatial_filter: FieldStop | None = None
     _pupil_amplitude: np.ndarray | None = None   # (n, n) full pupil (spatial filter only)
+    #: (n_valid,) noise-free flat-wavefront energy in each window per photon (the
+    #: denominator of the expected-flux centroid; includes a field stop's flux loss), or
+    #: None: the measured CoG.
+    expected_flux: np.ndarray | None = None
 
     @property
     def n_valid(self) -> int:
@@ -568,31 +596,46 @@ class ShackHartmann:
         return add_detector_noise(photons_per_subap * self.spots(opd_m), ron_e, rng,
                                   gaussian_above_e)
 
-    def _cog(self, frame: np.ndarray) -> np.ndarray:
+    def _cog(self, frame: np.ndarray, photons_per_subap: float | None = None) -> np.ndarray:
         f = np.ascontiguousarray(frame, dtype=np.float64)
         shape = (self.n_valid, self.px_per_subap, self.px_per_subap)
         if f.shape != shape:
             raise ValueError(f"frame must have shape {shape}, got {f.shape}")
-        return cog_numba(f, self._coord_px, self._kernel_threshold)
+        if self.expected_flux is None:
+            return cog_numba(f, self._coord_px, self._kernel_threshold)
+        if photons_per_subap is None or not photons_per_subap >= 0:
+            raise ValueError("the expected-flux centroid needs photons_per_subap >= 0, "
+                             f"got {photons_per_subap}")
+        return expected_flux_cog(f, self._coord_px, photons_per_subap * self.expected_flux)
 
-    def centroids(self, frame: np.ndarray) -> np.ndarray:
-        """Raw CoG centroids ``(n_meas,)`` [px] of a frame (x block, then y block),
-        reference not subtracted; 0 where the subaperture has no positive flux."""
-        return self._cog(frame)[:2].ravel()
+    def centroids(self, frame: np.ndarray, photons_per_subap: float | None = None
+                  ) -> np.ndarray:
+        """Raw centroids ``(n_meas,)`` [px] of a frame (x block, then y block),
+        reference not subtracted; 0 where the subaperture has no positive flux.
+        ``photons_per_subap``: the frame's flux, needed by the expected-flux centroid."""
+        return self._cog(frame, photons_per_subap)[:2].ravel()
 
-    def slopes(self, frame: np.ndarray) -> np.ndarray:
-        """Slopes ``(n_meas,)`` [px]: CoG centroids (x block, then y block) minus the
-        flat-wavefront reference.  A subaperture with no positive flux gives 0."""
-        c = self._cog(frame)
+    def slopes(self, frame: np.ndarray, photons_per_subap: float | None = None
+               ) -> np.ndarray:
+        """Slopes ``(n_meas,)`` [px]: centroids (x block, then y block) minus the
+        flat-wavefront reference.  A subaperture with no positive flux gives 0.
+
+        The centroid is the CoG ``sum w x / sum w`` (:func:`cog_numba`, with the
+        threshold) unless the sensor was built with ``expected_flux=True``: then
+        ``sum v x / N_exp`` with the raw pixel values ``v`` (negative read-noise values
+        kept) and ``N_exp = photons_per_subap x`` the noise-free flat-spot energy in the
+        window (:func:`expected_flux_cog`), which ``photons_per_subap`` must give."""
+        c = self._cog(frame, photons_per_subap)
         ok = np.concatenate([c[2] > 0, c[2] > 0])
         return np.where(ok, c[:2].ravel() - self.reference_slopes, 0.0)
 
     def measure(self, opd_m: np.ndarray, photons_per_subap: float,
                 rng: np.random.Generator | None = None, ron_e: float = 0.0,
                 gaussian_above_e: float = 0.0) -> np.ndarray:
-        """``slopes(frame(opd_m, photons_per_subap, rng, ron_e))`` [px]."""
+        """``slopes(frame(opd_m, photons_per_subap, rng, ron_e), photons_per_subap)``
+        [px]."""
         return self.slopes(self.frame(opd_m, photons_per_subap, rng, ron_e,
-                                          gaussian_above_e))
+                                      gaussian_above_e), photons_per_subap)
 
     def tilt_to_pixels(self, tilt_rad: float) -> float:
         """Geometric spot displacement [px] for a wavefront tilt ``tilt_rad`` [rad]
@@ -616,7 +659,8 @@ def make_shack_hartmann(pupil: Pupil, n_subap: int, wavelength_m: float,
                         min_illumination: float = 0.5, subpixels: int | None = None,
                         pupil_upsampling: int = 1,
                         threshold_e: float | None = None,
-                        spatial_filter_lambda_d: float = 0.0) -> ShackHartmann:
+                        spatial_filter_lambda_d: float = 0.0,
+                        expected_flux: bool = False) -> ShackHartmann:
     """Build a diffractive Shack-Hartmann WFS on ``pupil``.
 
     Parameters
@@ -639,6 +683,8 @@ def make_shack_hartmann(pupil: Pupil, n_subap: int, wavelength_m: float,
     spatial_filter_lambda_d : full width of a square field stop in a focal plane before
         the lenslets [lambda/d at ``wavelength_m``, d the lenslet side]; 0 (default) = none
         (:meth:`ShackHartmann.spots_filtered`; requires ``pupil_upsampling = 1``).
+    expected_flux : True: the expected-flux centroid (:func:`expected_flux_cog`; the
+        threshold is then not used), flux-independent in gain; False: the CoG.
 
     Returns
     -------
@@ -709,7 +755,12 @@ def make_shack_hartmann(pupil: Pupil, n_subap: int, wavelength_m: float,
                                                       spatial_filter_lambda_d)
                        if spatial_filter_lambda_d > 0 else None,
                        _pupil_amplitude=pupil.amplitude, **arrays)
-    ref = sh.centroids(sh.spots(np.zeros((n, n))))
+    flat = sh.spots(np.zeros((n, n)))
+    if expected_flux:
+        energy = flat.sum(axis=(1, 2))
+        energy.setflags(write=False)
+        object.__setattr__(sh, "expected_flux", energy)
+    ref = sh.centroids(flat, 1.0)
     ref.setflags(write=False)
     object.__setattr__(sh, "reference_slopes", ref)
     return sh
