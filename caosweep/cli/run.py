@@ -12,7 +12,8 @@ import typer
 from caosweep.cli import output
 from caosweep.sweep.spec import SpecError, load_spec
 
-#: The embedded default sweep, shipped inside the package (a link to sweeps/default.toml).
+#: The embedded default sweep, shipped inside the package (package data); sweeps/default.toml
+#: is a copy kept equal by tests/test_reliability.py.
 DEFAULT_SPEC = Path(__file__).resolve().parents[1] / "data" / "default.toml"
 
 
