@@ -486,7 +486,7 @@ def test_plain_mode_rules(monkeypatch):
 
 
 def _job_events(printer):
-    prog = SimpleNamespace(elapsed_s=3.0, done=0, skipped=0, total=2, failed=0)
+    prog = SimpleNamespace(elapsed_s=3.0, done=0, skipped=0, total=2, failed=0, diverged=0)
     printer("calibrate", {"key": "abc"})
     for i in (1, 2):
         prog.done = i
@@ -512,10 +512,10 @@ def test_progress_printer_redraws_only_on_a_colour_terminal(monkeypatch, no_colo
     if no_color:
         assert "\r" not in text and "\033" not in text
         assert text.splitlines()[1:] == [
-            "[1/2] not ok 0  elapsed 00:03  remaining 00:03  last: ok 101.0 nm",
-            "[2/2] not ok 0  elapsed 00:03  remaining 00:00  last: ok 102.0 nm"]
+            "1/2 done, 0 failed, 0 diverged  elapsed 00:03  remaining 00:03  last: ok 101.0 nm",
+            "2/2 done, 0 failed, 0 diverged  elapsed 00:03  remaining 00:00  last: ok 102.0 nm"]
     else:
-        assert "\r\033[K|" in text and "[2/2]" in text
+        assert "\r\033[K|" in text and "2/2 done" in text
 
 
 def test_progress_printer_quiet_and_verbose(monkeypatch):

@@ -15,6 +15,7 @@ import typer
 from caosweep import __version__
 from caosweep.cli import output
 from caosweep.config import ConfigError
+from caosweep.store.lock import LockHeld
 from caosweep.sweep.spec import SpecError
 
 app = typer.Typer(
@@ -76,7 +77,7 @@ def main() -> None:
     """Console entry point: run the app, turning user errors into one-line messages."""
     try:
         app(standalone_mode=False)
-    except (ConfigError, SpecError, UserError) as exc:
+    except (ConfigError, SpecError, UserError, LockHeld) as exc:
         typer.echo(f"cao-sweep: error: {exc}", err=True)
         sys.exit(2)
     except typer.Exit as exc:

@@ -18,8 +18,16 @@ def register(app: typer.Typer) -> None:
 
         Example: cao-sweep report results/default.h5 --out results/default-report
         """
-        from caosweep.report import build_report
+        from pathlib import Path
 
+        from caosweep.cli.run import check_writable_dir, in_progress
+        from caosweep.report import build_report, default_out_dir
+
+        if Path(path).is_file():            # else build_report says what is wrong with it
+            check_writable_dir(Path(out) if out else default_out_dir(path), "--out")
+        running = in_progress(Path(path))
+        if running:
+            typer.echo(f"note: {running}: reporting the jobs finished so far", err=True)
         rep = build_report(path, out)
         for note in rep.notes:
             typer.echo(f"note: {note}", err=True)

@@ -39,7 +39,11 @@ class ProgressPrinter:
         if self.quiet:
             return
         if kind == "calibrate":
-            self._line(f"calibrating geometry {info['key']} (cached after the first time)")
+            self._line(f"calibration {info['key']}: from the cache" if info.get("cached") else
+                       f"calibrating geometry {info['key']} (once; kept in the cache for "
+                       f"later runs)")
+        elif kind == "note":
+            self._line(f"note: {info['message']}")
         elif kind == "rebuild":
             self._line(f"{info['path']}: unreadable or inconsistent, rebuilding from "
                        f"{info['parts']} part files")
@@ -50,8 +54,9 @@ class ProgressPrinter:
             remaining = rate * max(p.total - p.done, 0)
             status = rec["status"]
             wfe = rec.get("wfe_nm", math.nan)
-            msg = (f"[{p.done}/{p.total}] not ok {p.failed}  elapsed {_fmt_s(p.elapsed_s)}  "
-                   f"remaining {_fmt_s(remaining)}  last: {status}"
+            msg = (f"{p.done}/{p.total} done, {p.failed} failed, {p.diverged} diverged  "
+                   f"elapsed {_fmt_s(p.elapsed_s)}  remaining {_fmt_s(remaining)}  "
+                   f"last: {status}"
                    + (f" {wfe:.1f} nm" if status == "ok" else ""))
             if output.is_verbose():
                 self._line(f"  job {rec['key']}: {status}"
@@ -109,11 +114,13 @@ def register(app: typer.Typer) -> None:
         Example: cao-sweep run sweeps/default.toml --jobs 2
         """
         from caosweep.sweep.backends import check_backend
-        from caosweep.sweep.executor import SweepRunner
+        from caosweep.sweep.executor import SweepRunner, SweepStopped
 
         check_backend(backend, scheduler)
         spec = load_spec(spec_path or DEFAULT_SPEC)
         out_path = Path(out) if out else Path("results") / f"{spec.name}.h5"
+        if not dry_run:
+            check_writable_file(out_path, "--out")
         printer = ProgressPrinter(quiet)
         runner = SweepRunner(spec, out_path, n_jobs=jobs, backend=backend, select=select,
                              on_event=printer, force_new=force_new, scheduler=scheduler,
@@ -122,7 +129,12 @@ def register(app: typer.Typer) -> None:
             _dry_run(runner, out_path)
             return
         t0 = time.perf_counter()
-        prog = runner.run()
+        try:
+            prog = runner.run()
+        except SweepStopped as exc:         # disk full: what finished is kept
+            printer.close()
+            typer.echo(f"cao-sweep: stopped: {exc}", err=True)
+            raise typer.Exit(1) from None
         printer.close()
         from caosweep.store.hdf5 import read_table
 
@@ -141,17 +153,19 @@ def register(app: typer.Typer) -> None:
 
         Example: cao-sweep status results/default.h5
         """
-        from caosweep.store.hdf5 import read_attrs, read_table
+        from caosweep.store.hdf5 import read_attrs, read_consistent, read_table
 
         p = _existing(path)
-        attrs = read_attrs(p)
-        df = read_table(p)
+        attrs, df = read_consistent(p, lambda q: (read_attrs(q), read_table(q)))
         counts = df["status"].value_counts().to_dict()
         typer.echo(f"{p}: sweep {attrs.get('sweep_name')!r}, created {attrs.get('created_utc')}"
                    f", commit {str(attrs.get('git_commit'))[:10]}"
                    + (" (dirty)" if attrs.get("git_dirty") else ""))
         typer.echo(f"jobs: {len(df)}  " + "  ".join(f"{k}: {v}" for k, v in
                                                    sorted(counts.items())))
+        running = in_progress(p)
+        if running:
+            typer.echo(running)
         for _, row in df[df["status"].isin(["failed", "diverged"])].iterrows():
             typer.echo(f"  {row['status']:8s} {row['key']} {row['kind']} mag={row['mag']:g} "
                        f"r0={row['r0']:g} {row['beam']} split={row['split']:g} "
@@ -170,7 +184,7 @@ def register(app: typer.Typer) -> None:
 
         Example: cao-sweep export results/default.h5 --csv default.csv --fits default-fits/
         """
-        from caosweep.store.hdf5 import read_table
+        from caosweep.store.hdf5 import read_consistent, read_table
 
         p = _existing(path)
         if not csv and not fits:
@@ -181,11 +195,18 @@ def register(app: typer.Typer) -> None:
             if not fits_export.available():
                 raise SpecError(f"--fits: {fits_export.MISSING_MESSAGE}")
         if csv:
-            df = read_table(p)
+            check_writable_file(Path(csv), "--csv")
+        if fits:
+            check_writable_dir(Path(fits), "--fits")
+        running = in_progress(p)
+        if running:
+            output.info(f"note: {running}: exporting the jobs finished so far")
+        if csv:
+            df = read_consistent(p, read_table)
             df.to_csv(csv, index=False, float_format="%.17g")
             typer.echo(f"{csv}: {len(df)} rows")
         if fits:
-            res = fits_export.export_fits(p, fits)
+            res = read_consistent(p, lambda q: fits_export.export_fits(q, fits))
             for note in res.notes:
                 output.info(f"note: {note}")
             typer.echo(f"{fits}: {len(res.files)} FITS files ({res.skipped} jobs without "
@@ -193,19 +214,50 @@ def register(app: typer.Typer) -> None:
 
 
 def _existing(path: str) -> Path:
+    from caosweep.store.hdf5 import open_read, read_consistent
+
     p = Path(path)
     if not p.exists():
         raise SpecError(f"{p}: no such results file")
-    import h5py
+
+    def groups(q: Path) -> bool:
+        with open_read(q) as f:
+            return "results" in f and "jobs" in f
 
     try:
-        with h5py.File(p, "r") as f:
-            if "results" not in f or "jobs" not in f:
-                raise SpecError(f"{p}: not a cao-sweep results file (no /jobs, /results)")
+        ok = read_consistent(p, groups)
     except OSError:
         raise SpecError(f"{p}: cannot be opened as HDF5 (damaged? `cao-sweep run` "
                         f"rebuilds it from its parts)") from None
+    if not ok:
+        raise SpecError(f"{p}: not a cao-sweep results file (no /jobs, /results)")
     return p
+
+
+def in_progress(path: Path) -> str | None:
+    """``in progress: a run (pid .. on host ..) is writing this file``, or None."""
+    from caosweep.store.lock import describe, holder
+
+    info = holder(path)
+    return None if info is None else f"in progress: a run ({describe(info)}) is writing it"
+
+
+def check_writable_file(path: Path, option: str) -> None:
+    """One-line SpecError if the file ``path`` cannot be created or replaced."""
+    from caosweep.store.space import unwritable_file
+
+    why = unwritable_file(path)
+    if why:
+        raise SpecError(f"{option} {path}: cannot write there ({why})")
+
+
+def check_writable_dir(path: Path, option: str) -> None:
+    """One-line SpecError if files cannot be written into the folder ``path``."""
+    from caosweep.store.space import unwritable_dir
+
+    why = unwritable_dir(path)
+    if why:
+        raise SpecError(f"{option} {path}: cannot write there ({why})")
 
 
 def _dry_run(runner, out_path: Path) -> None:

@@ -225,6 +225,16 @@ def _load_cached(path: Path, use_cache: bool) -> dict | None:
     return None
 
 
+def _save_cached(path: Path, arrays: dict) -> None:
+    """Store a calibration in the cache; a full disk (or a read-only cache) only costs the
+    time of building it again, so a failed write is not an error (atomic: nothing partial
+    is left)."""
+    try:
+        atomic_write(path, lambda fh: np.savez(fh, **arrays))
+    except OSError:
+        pass
+
+
 def coarse_stage2_key(cfg: SystemConfig) -> str:
     """Cache key of the fast path's binned-pupil stage 2 (:func:`calibrate_coarse_stage2`)."""
     d = dict(calibration_inputs(cfg), coarse_stage2_binning=cfg.fast.pyramid_binning)
@@ -247,7 +257,7 @@ def calibrate_coarse_stage2(cfg: SystemConfig, cache_dir: Path | None = None,
     if cached is None and use_cache:
         arrays["inputs_json"] = np.array(json.dumps(
             dict(calibration_inputs(cfg), coarse_stage2_binning=b), sort_keys=True))
-        atomic_write(path, lambda fh: np.savez(fh, **arrays))
+        _save_cached(path, arrays)
     return stage
 
 
@@ -267,7 +277,7 @@ def calibrate(cfg: SystemConfig, cache_dir: Path | None = None,
         stages.append(_calibrate_stage(cfg, i, pupil, cached, arrays))
     if cached is None and use_cache:
         arrays["inputs_json"] = np.array(json.dumps(calibration_inputs(cfg), sort_keys=True))
-        atomic_write(path, lambda fh: np.savez(fh, **arrays))
+        _save_cached(path, arrays)
     return Calibration(pupil=pupil, stage1=stages[0], stage2=stages[1], key=key,
                        loaded_from_cache=cached is not None,
                        wall_s=time.perf_counter() - t0)

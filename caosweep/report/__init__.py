@@ -20,6 +20,7 @@ from caosweep.report.data import SweepData, load_sweep
 from caosweep.report.figures import FigureOut, plan
 from caosweep.report.html import render_index
 from caosweep.report.tables import best_table, status_counts, to_markdown
+from caosweep.store.hdf5 import read_consistent
 from caosweep.store.heatmaps import CURVES, STATUS_CODES
 
 __all__ = ["Report", "build_report", "default_out_dir", "heatmap_frame", "load_sweep"]
@@ -98,7 +99,7 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> Report:
     caosweep.sweep.spec.SpecError
         If ``path`` is missing or not a results file (one-line message).
     """
-    data = load_sweep(path)
+    data = read_consistent(Path(path), load_sweep)       # a running sweep: between writes
     out = Path(out_dir) if out_dir is not None else default_out_dir(path)
     out.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []

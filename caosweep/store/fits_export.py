@@ -31,10 +31,9 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import h5py
 import numpy as np
 
-from caosweep.store.hdf5 import read_attrs, read_table
+from caosweep.store.hdf5 import open_read, read_attrs, read_table
 from caosweep.store.images import ImageGeometry, config_from_attrs, image_geometry
 
 #: Message of the ImportError raised when astropy is missing.
@@ -245,7 +244,7 @@ def export_fits(path, directory, overwrite: bool = True) -> FitsExport:
     config_text = str(attrs.get("base_config_json") or attrs.get("config_json") or "")
     name = str(attrs.get("sweep_name") or path.stem)
     files, index_rows = [], []
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         r = f["results"]
         keys = [k.decode() if isinstance(k, bytes) else str(k) for k in r["key"][()]]
         last = {k: i for i, k in enumerate(keys)}

@@ -21,19 +21,32 @@ Layout (schema version ``SCHEMA_VERSION``; listing in docs/ARCHITECTURE.md)::
 Every array is plain numbers or fixed-length UTF-8 strings: no pickled objects.  Writers
 flush after every batch; the sweep layer keeps write-ahead part files (store.parts) so a
 damaged file can be rebuilt.
+
+Reading while a run writes.  Readers open the file without HDF5's own file locking
+(:func:`open_read`): with it, a reader and the run's writer would each make the other fail
+with ``BlockingIOError: unable to lock file``.  The run marks every write with the file
+:func:`writing_marker`; :func:`read_consistent` reads while no write is going on and checks
+that none happened meanwhile (retrying if one did), so a reader sees the file between two
+writes, never half of one.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import h5py
 import numpy as np
 import pandas as pd
 
 SCHEMA_VERSION = 1
+#: How long :func:`read_consistent` waits for a moment between two writes [s].
+READ_WAIT_S = 60.0
+T = TypeVar("T")
 
 #: Scalar result columns and their units, in the order they are written.
 RESULT_SCALARS = {
@@ -66,6 +79,58 @@ _STR = h5py.string_dtype("utf-8")
 #: The last three are optional outputs requested by a sweep's ``outputs``.
 ROW_ARRAYS = ("contrast", "contrast_mean", "psf", "coronagraphic_psf", "wfe_series_nm",
               "optical_gains", "speckle_corr", "decorrelation_time_s")
+
+
+def open_read(path: Path) -> h5py.File:
+    """Open a results file read-only without HDF5 file locking (see module docstring)."""
+    return h5py.File(path, "r", locking=False)
+
+
+def writing_marker(path: Path) -> Path:
+    """``<file>.writing``: exists exactly while a run writes to ``path`` (or after a run was
+    killed during a write: the next run then rebuilds the file from its parts)."""
+    path = Path(path)
+    return path.with_name(path.name + ".writing")
+
+
+def _file_state(path: Path):
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def read_consistent(path: Path, read: Callable[[Path], T],
+                    timeout_s: float = READ_WAIT_S) -> T:
+    """``read(path)`` on a state of the file between two writes of a running sweep.
+
+    Without a live run holding the file (store.lock.holder) this is just ``read(path)``.
+    With one, the read starts when no write is going on (no :func:`writing_marker`) and is
+    repeated if a write began or the file changed meanwhile, or if it failed (a write
+    caught half-way), until ``timeout_s``; then a last plain attempt decides.
+    """
+    from caosweep.store.lock import holder
+
+    path = Path(path)
+    if holder(path) is None:
+        return read(path)
+    marker = writing_marker(path)
+    deadline = time.monotonic() + timeout_s
+    delay = 0.02
+    while time.monotonic() < deadline:
+        before = _file_state(path)
+        if before is not None and not marker.exists():
+            try:
+                result = read(path)
+            except (OSError, KeyError, ValueError, RuntimeError):
+                pass
+            else:
+                if not marker.exists() and _file_state(path) == before:
+                    return result
+        time.sleep(delay)
+        delay = min(2 * delay, 0.5)
+    return read(path)
 
 
 def column_units(name: str) -> str:
@@ -230,12 +295,12 @@ def append_records(path: Path, records: list[dict]) -> None:
 
 def finished_keys(path: Path) -> set[str]:
     """Keys of the jobs already in /results."""
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         return {k.decode() if isinstance(k, bytes) else str(k) for k in f["results/key"][:]}
 
 
 def read_attrs(path: Path) -> dict:
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         return {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
 
 
@@ -246,7 +311,7 @@ def _decode(a: np.ndarray) -> np.ndarray:
 
 
 def read_jobs(path: Path) -> pd.DataFrame:
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         return pd.DataFrame({k: _decode(f["jobs"][k][:]) for k in f["jobs"]})
 
 
@@ -254,7 +319,7 @@ def read_table(path: Path) -> pd.DataFrame:
     """One row per job (parameters from /jobs, scalar results from /results; NaN and
     status "missing" for jobs not yet finished)."""
     jobs = read_jobs(path)
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         r = f["results"]
         cols = ["key", "status", "message"] + list(RESULT_SCALARS)
         res = pd.DataFrame({k: _decode(r[k][:]) for k in cols if k in r})
@@ -267,7 +332,7 @@ def read_table(path: Path) -> pd.DataFrame:
 
 def read_array(path: Path, name: str) -> tuple[list[str], np.ndarray]:
     """(keys, array) of a per-job array dataset under /results (e.g. "contrast")."""
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         keys = list(_decode(f["results/key"][:]))
         if name not in f["results"]:
             return keys, np.zeros((len(keys), 0))
@@ -275,7 +340,7 @@ def read_array(path: Path, name: str) -> tuple[list[str], np.ndarray]:
 
 
 def read_vector(path: Path, name: str) -> np.ndarray | None:
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         return f["results"][name][:] if name in f["results"] else None
 
 

@@ -41,6 +41,8 @@ import h5py
 import numpy as np
 import pandas as pd
 
+from caosweep.store.hdf5 import open_read
+
 HEATMAPS_VERSION = 1
 
 #: Job status -> integer code of ``/heatmaps/status``.
@@ -266,7 +268,7 @@ def _compute(f: h5py.File) -> HeatmapSet:
 
 def compute_heatmaps(path: Path) -> HeatmapSet:
     """Heatmaps of the results file ``path``, computed from its tables (read-only)."""
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         return _compute(f)
 
 
@@ -388,7 +390,7 @@ def read_heatmaps(path: Path) -> HeatmapSet:
     -------
     HeatmapSet
     """
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         if not _fresh(f):
             return _compute(f)
         g = f["heatmaps"]
@@ -460,7 +462,7 @@ def inventory(path: Path) -> dict:
     ValueError
         If it is HDF5 but not a cao-sweep results file (no /jobs, /results).
     """
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         if "jobs" not in f or "results" not in f or "key" not in f["results"]:
             raise ValueError("not a cao-sweep results file (no /jobs, /results)")
         r = f["results"]
@@ -483,7 +485,7 @@ def read_rows(path: Path, name: str, keys) -> dict[str, np.ndarray]:
         Key -> row (the last row of a repeated key); keys without a row are left out, and
         an absent dataset gives an empty dict.
     """
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         r = f["results"]
         if name not in r:
             return {}
@@ -495,7 +497,7 @@ def read_rows(path: Path, name: str, keys) -> dict[str, np.ndarray]:
 
 def read_optima(path: Path) -> pd.DataFrame | None:
     """The /optima table (one row per flux point), or None when the sweep has none."""
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         if "optima" not in f:
             return None
         return pd.DataFrame({c: _strings(f["optima"][c]) for c in f["optima"]})
@@ -505,7 +507,7 @@ def read_group(path: Path, name: str) -> dict[str, tuple[np.ndarray, dict]]:
     """Every dataset under the group ``name`` (e.g. "speckle"): relative name ->
     (array, attributes).  Empty when the group is absent.  Strings are decoded."""
     out: dict[str, tuple[np.ndarray, dict]] = {}
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         if name not in f or not isinstance(f[name], h5py.Group):
             return out
 

@@ -14,6 +14,8 @@ from __future__ import annotations
 import h5py
 import numpy as np
 
+from caosweep.store.hdf5 import open_read
+
 #: Lines longer than this are continued on the next line.
 WIDTH = 96
 
@@ -129,6 +131,6 @@ def h5dump_listing(path, title: str | None = None) -> str:
     from pathlib import Path
 
     path = Path(path)
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         lines = [f'HDF5 "{title or path.name}" {{'] + _group(f, f, "/", "") + ["}"]
     return "\n".join(lines) + "\n"

@@ -36,7 +36,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from caosweep.store.hdf5 import PARAMETER_UNITS, RESULT_SCALARS
+from caosweep.store.hdf5 import PARAMETER_UNITS, RESULT_SCALARS, open_read
 from caosweep.store.images import config_from_attrs, image_geometry
 
 #: Message of the ImportError raised when xarray is missing.
@@ -111,7 +111,7 @@ def _last_rows(keys: np.ndarray) -> dict[str, int]:
 
 def _read(path: Path, images: bool) -> dict:
     """Everything the Dataset is built from, as plain arrays (the file is closed after)."""
-    with h5py.File(path, "r") as f:
+    with open_read(path) as f:
         if "jobs" not in f or "results" not in f:
             raise ValueError(f"{path}: not a cao-sweep results file (no /jobs, /results)")
         attrs = {k: _attr(v) for k, v in f.attrs.items()}

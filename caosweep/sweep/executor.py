@@ -6,6 +6,15 @@ not yet in the .h5 are appended; a results file that cannot be opened, or whose 
 inconsistent, is rebuilt from the parts.  A job that raises becomes a "failed" record and the
 sweep goes on; a diverged loop is an "diverged" record.
 
+One run at a time: :meth:`SweepRunner.run` holds the results file's lock (store.lock) from
+start to end; a second run on the same file stops with :class:`store.lock.LockHeld` before
+touching anything.  A full disk: before every write to the .h5 the runner checks that the
+disk (and the file-size limit, ``ulimit -f``) leaves room for it (twice the largest growth of
+the file seen so far, plus :data:`WRITE_MARGIN_BYTES`); if not, or if a write fails, the
+sweep stops with :class:`SweepStopped` (one line) and the same command resumes it later.
+The check matters: HDF5 does not survive a failed write (the file is left damaged, the
+process may even crash), while a part file fails cleanly (store.parts: written atomically).
+
 Jobs that share one turbulence (engine.loop.turbulence_group: same r0, seed, duration...)
 are sent to a worker together, up to ``batch_size`` at a time (``--batch``), and run in lock
 step (engine.loop.simulate_batch): the atmosphere is computed once per step for the batch,
@@ -29,8 +38,10 @@ import numpy as np
 
 from caosweep.store import hdf5
 from caosweep.store.heatmaps import write_heatmaps
+from caosweep.store.lock import ResultsLock
 from caosweep.store.parts import list_parts, parts_dir, read_part, write_part
 from caosweep.store.provenance import provenance, text_hash
+from caosweep.store.space import fmt_bytes, headroom_bytes
 from caosweep.sweep.backends import job_pool
 from caosweep.sweep.expand import (
     Job,
@@ -41,6 +52,15 @@ from caosweep.sweep.expand import (
     search2_jobs,
 )
 from caosweep.sweep.spec import SpecError, SweepSpec
+
+#: Room kept free beyond the expected growth of the .h5 by one write [bytes].
+WRITE_MARGIN_BYTES = 256 * 1024
+
+
+class SweepStopped(Exception):
+    """The sweep stopped because its results cannot be written (full disk, file-size limit,
+    read-only folder); what finished is kept and the same command resumes (one line)."""
+
 
 JOB_COLUMNS = ("key", "index", "kind", "seed", "mag", "r0", "beam", "split", "gain1", "gain2",
                "stages", "gain1_factor", "gain2_factor")
@@ -137,6 +157,12 @@ def run_batch(cfg_jsons: tuple[str, ...], keys: tuple[str, ...], cache_dir: str 
         return [run_job(c, k, cache_dir, outputs) for c, k in zip(cfg_jsons, keys)]
 
 
+def record_nbytes(rec: dict) -> int:
+    """Bytes of a record's numbers: about what appending it adds to the .h5 at most."""
+    return sum(np.asarray(v).nbytes for v in rec.values()
+               if v is not None and not isinstance(v, str))
+
+
 def make_batches(jobs: list[Job], batch_size: int, n_workers: int) -> list[list[Job]]:
     """Group jobs that share a turbulence into batches of at most ``batch_size`` (smaller
     when there are too few jobs to keep ``n_workers`` busy), in the jobs' order."""
@@ -156,7 +182,8 @@ def make_batches(jobs: list[Job], batch_size: int, n_workers: int) -> list[list[
 class SweepProgress:
     total: int
     done: int = 0
-    failed: int = 0
+    failed: int = 0             # jobs that raised (status "failed")
+    diverged: int = 0           # loops that diverged (status "diverged")
     skipped: int = 0
     t0: float = field(default_factory=time.perf_counter)
 
@@ -184,7 +211,7 @@ def jobs_table(jobs: list[Job]) -> dict[str, list]:
 def _file_ok(path: Path) -> bool:
     """True if the results file opens and its /results columns are consistent."""
     try:
-        with h5py.File(path, "r") as f:
+        with hdf5.open_read(path) as f:
             r = f["results"]
             n = r["key"].shape[0]
             for name in ("status", "message", *hdf5.RESULT_SCALARS):
@@ -216,6 +243,8 @@ class SweepRunner:
         self.on_event = on_event or (lambda kind, info: None)
         self.force_new = force_new
         self.fingerprint = spec_fingerprint(spec)
+        self._calibrated: set[str] = set()      # calibrations announced/built this run
+        self._max_growth = 0                    # largest growth of the .h5 by one write
 
     # ---- file management -----------------------------------------------------------
     def _attrs(self) -> dict:
@@ -255,16 +284,43 @@ class SweepRunner:
     # (a kill during a write) means the .h5 is rebuilt from the part files.
     @property
     def _marker(self) -> Path:
-        return self.out.with_name(self.out.name + ".writing")
+        return hdf5.writing_marker(self.out)
+
+    def _stopped(self, why: str) -> SweepStopped:
+        return SweepStopped(f"{self.out}: cannot write ({why}); the sweep stopped, the jobs "
+                            f"finished so far are kept: make room and run the same command "
+                            f"again to resume")
 
     @contextlib.contextmanager
-    def _writing(self):
-        self._marker.parent.mkdir(parents=True, exist_ok=True)
-        with open(self._marker, "w") as fh:
-            fh.flush()
-            os.fsync(fh.fileno())
-        yield
+    def _writing(self, need_bytes: int = 0):
+        """A write to the .h5 that may grow it by about ``need_bytes`` (see module
+        docstring: refused beforehand if there is no room for it)."""
+        need = max(int(need_bytes), 2 * self._max_growth) + WRITE_MARGIN_BYTES
+        room, limit = headroom_bytes(self.out)
+        if room < need:
+            raise self._stopped(f"{limit} leaves {fmt_bytes(room)}, the next write needs "
+                                f"about {fmt_bytes(need)}")
+        size0 = self.out.stat().st_size if self.out.exists() else 0
+        try:
+            self._marker.parent.mkdir(parents=True, exist_ok=True)
+            with open(self._marker, "w") as fh:
+                fh.flush()
+                os.fsync(fh.fileno())
+            yield
+        except OSError as exc:
+            why = exc.strerror or str(exc).splitlines()[0]
+            if self._marker.exists():
+                why += "; the results file is rebuilt from its parts on resume"
+            raise self._stopped(why) from None
+        if self.out.exists():
+            self._max_growth = max(self._max_growth, self.out.stat().st_size - size0)
         self._marker.unlink()
+
+    def _write_part(self, rec: dict) -> None:
+        try:
+            write_part(self.parts, rec)
+        except OSError as exc:          # atomic: nothing half-written is left behind
+            raise self._stopped(f"part file: {exc.strerror or exc}") from None
 
     def _rewrite_jobs(self, jobs: list[Job]) -> None:
         with self._writing():
@@ -290,29 +346,31 @@ class SweepRunner:
         have = hdf5.finished_keys(self.out)
         missing = [read_part(p) for k, p in parts.items() if k not in have]
         if missing:
-            with self._writing():
+            with self._writing(sum(record_nbytes(r) for r in missing)):
                 hdf5.append_records(self.out, missing)
             have |= {r["key"] for r in missing}
         return have
 
     # ---- execution -------------------------------------------------------------------
     def _precalibrate(self, jobs: list[Job]) -> None:
-        """Build each distinct calibration once in the parent (workers then load it): both
-        stages, and the coarse stage 2 of fast-path CAO jobs."""
+        """Build each distinct calibration once in the parent, before any worker starts
+        (workers then load it from the cache): both stages, and the coarse stage 2 of
+        fast-path CAO jobs.  Announced once per calibration and run, whatever the phases."""
         from caosweep.engine.calibration import (
             cache_files,
             calibrate,
             calibrate_coarse_stage2,
             calibration_key,
+            default_cache_dir,
         )
 
-        seen = set()
+        root = Path(self.cache_dir) if self.cache_dir is not None else default_cache_dir()
         for j in jobs:
-            for k in cache_files(j.config):
-                if k in seen:
+            for k, name in cache_files(j.config).items():
+                if k in self._calibrated:
                     continue
-                seen.add(k)
-                self.on_event("calibrate", {"key": k})
+                self._calibrated.add(k)
+                self.on_event("calibrate", {"key": k, "cached": (root / name).exists()})
                 try:
                     if k == calibration_key(j.config):
                         calibrate(j.config, cache_dir=self.cache_dir)
@@ -322,7 +380,7 @@ class SweepRunner:
                     pass
 
     def _execute(self, jobs: list[Job], finished: set[str], prog: SweepProgress) -> None:
-        with self._writing():
+        with self._writing(self._max_growth):
             write_heatmaps(self.out)          # resume / end of a phase: /heatmaps current
         # jobs sharing a key are one simulation (e.g. stage 1 alone across a gain2 axis)
         todo = list({j.key: j for j in reversed(jobs) if j.key not in finished}.values())[::-1]
@@ -337,14 +395,14 @@ class SweepRunner:
         records = (rec for recs in self._pool.imap_unordered(run_batch, args)  # as they finish
                    for rec in recs)
         for rec in records:
-            write_part(self.parts, rec)
-            with self._writing():
+            self._write_part(rec)
+            with self._writing(record_nbytes(rec)):
                 hdf5.append_records(self.out, [rec])
                 write_heatmaps(self.out)
             finished.add(rec["key"])
             prog.done += 1
-            if rec["status"] != "ok":
-                prog.failed += 1
+            prog.failed += rec["status"] == "failed"
+            prog.diverged += rec["status"] == "diverged"
             self.on_event("job", {"record": rec, "progress": prog})
 
     def optimum(self, kind: str, metric: str, jobs: list[Job]) -> dict[tuple, float]:
@@ -383,9 +441,29 @@ class SweepRunner:
         return [j for j in jobs if j.index in keep or j.kind != "grid"]
 
     def run(self) -> SweepProgress:
-        # one pool (one dask cluster or connection) for all phases (sweep/backends.py)
-        with job_pool(self.backend, self.n_jobs, self.scheduler, self.cache_dir) as self._pool:
-            return self._run_phases()
+        """Run the sweep holding the results file's lock (store.lock).
+
+        Raises
+        ------
+        caosweep.store.lock.LockHeld
+            If another run holds the results file (nothing is changed).
+        SweepStopped
+            If the results cannot be written (finished jobs are kept; rerun to resume).
+        """
+        lock = ResultsLock(self.out)
+        try:
+            note = lock.acquire()
+        except OSError as exc:
+            raise self._stopped(f"lock file {lock.path}: {exc.strerror or exc}") from None
+        try:
+            if note:
+                self.on_event("note", {"message": note})
+            # one pool (one dask cluster or connection) for all phases (sweep/backends.py)
+            with job_pool(self.backend, self.n_jobs, self.scheduler,
+                          self.cache_dir) as self._pool:
+                return self._run_phases()
+        finally:
+            lock.release()
 
     def _run_phases(self) -> SweepProgress:
         # one BLAS / numba thread per worker: set before the workers start (they inherit it)
