@@ -5,6 +5,7 @@ docs/ARCHITECTURE.md ("Reliability") has a test here."""
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import sysconfig
@@ -78,3 +79,277 @@ def test_wheel_installs_outside_the_repository_and_runs(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "telescope" in json.loads(r.stdout)["config"]
     assert not (work / "results").exists()               # a dry run writes nothing
+
+
+# ---- fast specs and a finished results file -------------------------------------------
+
+def tiny_spec_text(axes='mag = [4.0, 9.0]\nstages = [1, 2]', duration=0.02, extra_sweep=""):
+    from conftest import SMALL_SYSTEM
+
+    system = "\n".join(f"{k} = {json.dumps(v)}" for k, v in SMALL_SYSTEM.items())
+    return (f'[sweep]\nname = "t"\nseed = 5\nduration_s = {duration}\nburn_in_s = 0.005\n'
+            f'{extra_sweep}\n[system]\n{system}\n[axes]\n{axes}\n')
+
+
+@pytest.fixture(scope="module")
+def env_cache(tmp_path_factory):
+    """One calibration cache for this module (workers and subprocesses inherit it)."""
+    d = tmp_path_factory.mktemp("reliability-cache")
+    old = os.environ.get("CAOSWEEP_CACHE")
+    os.environ["CAOSWEEP_CACHE"] = str(d)
+    yield d
+    if old is None:
+        os.environ.pop("CAOSWEEP_CACHE", None)
+    else:
+        os.environ["CAOSWEEP_CACHE"] = old
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory, env_cache):
+    """(spec path, results path) of a finished 4-job sweep."""
+    from conftest import run_cli
+
+    d = tmp_path_factory.mktemp("finished")
+    spec = d / "s.toml"
+    spec.write_text(tiny_spec_text())
+    out = d / "r.h5"
+    code, _, err = run_cli(["run", str(spec), "--out", str(out), "--jobs", "1", "-q"])
+    assert code == 0, err
+    return spec, out
+
+
+def _one_line(err: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def _snapshot(directory: Path) -> dict:
+    return {p.relative_to(directory).as_posix(): p.read_bytes()
+            for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+# ---- one run per results file -----------------------------------------------------------
+
+def test_second_run_on_a_locked_file_gets_one_line_and_changes_nothing(finished):
+    import socket
+
+    from conftest import run_cli
+
+    from caosweep.store.lock import ResultsLock, lock_path
+
+    spec, out = finished
+    before = _snapshot(out.parent)
+    lock = ResultsLock(out)                  # "another run" (another open file: flock conflicts)
+    assert lock.acquire() is None
+    try:
+        # --force-new would move the file and the parts away: nothing may happen
+        code, stdout, err = run_cli(["run", str(spec), "--out", str(out), "--force-new"])
+    finally:
+        lock.release()
+    assert code == 2
+    line = _one_line(err)
+    assert str(out) in line and f"pid {os.getpid()}" in line and socket.gethostname() in line
+    after = _snapshot(out.parent)
+    assert after == before                   # same files, same bytes (the lock file too)
+    assert not lock_path(out).exists()
+
+
+def test_stale_lock_of_a_dead_run_is_taken_over_with_a_note(tmp_path, env_cache):
+    import socket
+
+    from conftest import run_cli
+
+    from caosweep.store.hdf5 import read_table
+    from caosweep.store.lock import lock_path
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(tiny_spec_text(axes="mag = [4.0]\nstages = [2]"))
+    out = tmp_path / "r.h5"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()                               # its pid is no longer running
+    lock_path(out).write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname(),
+                                          "started_utc": "2026-01-01T00:00:00Z"}))
+    code, stdout, err = run_cli(["run", str(spec), "--out", str(out), "--jobs", "1"])
+    assert code == 0, err
+    assert f"took over the lock of a run that is no longer running (pid {dead.pid}" in err
+    assert (read_table(out)["status"] == "ok").all()
+    assert not lock_path(out).exists()        # released at the end
+    # progress wording: "N/M done, F failed, D diverged"
+    import re
+
+    assert re.search(r"^1/1 done, 0 failed, 0 diverged  elapsed", err, re.M), err
+
+
+def test_concurrent_run_is_refused_and_readers_work_while_a_run_writes(tmp_path, env_cache):
+    import socket
+
+    from conftest import run_cli
+
+    from caosweep.store.hdf5 import read_table
+    from caosweep.store.lock import lock_path
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(tiny_spec_text(axes="mag = [3.0, 5.0, 7.0, 9.0]\nstages = [1, 2]",
+                                   duration=0.05))
+    import caosweep.report  # noqa: F401  (imported before the run starts: no import delay
+    import caosweep.sweep.executor  # noqa: F401  while it runs)
+    out = tmp_path / "r.h5"
+    cmd = [sys.executable, "-m", "caosweep", "run", str(spec), "--out", str(out), "--jobs",
+           "1", "-q"]
+    a = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    try:
+        import time
+
+        deadline = time.time() + 300
+        while time.time() < deadline and not (out.exists() and lock_path(out).exists()
+                                              and list(tmp_path.glob("r.parts/*.npz"))):
+            assert a.poll() is None, a.stderr.read()
+            time.sleep(0.1)
+        # the second run, while the first is paused (so that it cannot end meanwhile)
+        os.kill(a.pid, signal.SIGSTOP)
+        try:
+            code, _, err = run_cli(cmd[3:])
+        finally:
+            os.kill(a.pid, signal.SIGCONT)
+        assert code == 2
+        line = _one_line(err)
+        assert str(out) in line and f"pid {a.pid}" in line and socket.gethostname() in line
+        # readers while the run writes: never a failure (HDF5 file locking is not used)
+        n_reads = overlapped = 0
+        while a.poll() is None and n_reads < 200:
+            code, text, err = run_cli(["status", str(out)])
+            assert code == 0, err
+            running = a.poll() is None
+            assert "in progress" in text or not running
+            code, _, err = run_cli(["export", str(out), "--csv", str(tmp_path / "x.csv")])
+            assert code == 0, err
+            if n_reads == 1:
+                code, _, err = run_cli(["report", str(out), "--out", str(tmp_path / "rep")])
+                assert code == 0, err
+            n_reads += 1
+            overlapped += running
+        assert overlapped >= 1, "the run ended before the readers could overlap it"
+    finally:
+        if a.poll() is None:
+            a.kill()
+        a.wait()
+    assert a.returncode == 0, a.stderr.read()
+    t = read_table(out)
+    assert len(t) == 8 and (t["status"] == "ok").all()
+    assert not list(tmp_path.glob("r.h5.corrupt-*")) and not lock_path(out).exists()
+
+
+# ---- unwritable outputs -------------------------------------------------------------------
+
+@pytest.mark.parametrize("args,path", [
+    (["run", "{spec}", "--out", "/proc/r.h5"], "/proc/r.h5"),
+    (["export", "{out}", "--csv", "/proc/x.csv"], "/proc/x.csv"),
+    (["export", "{out}", "--fits", "/proc/fits-out"], "/proc/fits-out"),
+    (["export", "{out}", "--fits", "{spec}"], "{spec}"),        # a file, not a folder
+    (["report", "{out}", "--out", "/proc/rep"], "/proc/rep"),
+])
+def test_unwritable_outputs_one_line_exit_2_before_any_work(finished, args, path, monkeypatch):
+    from conftest import run_cli
+
+    import caosweep.report
+    import caosweep.store.fits_export
+    import caosweep.sweep.executor
+
+    spec, out = finished
+
+    def no_work(*a, **k):
+        raise AssertionError("work started before the output was checked")
+
+    monkeypatch.setattr(caosweep.sweep.executor.SweepRunner, "run", no_work)
+    monkeypatch.setattr(caosweep.store.fits_export, "export_fits", no_work)
+    monkeypatch.setattr(caosweep.report, "build_report", no_work)
+    fill = {"spec": str(spec), "out": str(out)}
+    code, stdout, err = run_cli([a.format(**fill) for a in args])
+    assert code == 2
+    line = _one_line(err)
+    assert path.format(**fill) in line and "cannot write there (" in line
+
+
+# ---- a full disk ---------------------------------------------------------------------------
+
+def _limit_file_size(limit_bytes: int):
+    def preexec():
+        import resource
+        import signal
+
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)       # writes fail with EFBIG instead
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, resource.RLIM_INFINITY))
+    return preexec
+
+
+def test_full_disk_stops_with_one_line_file_opens_and_resume_gives_the_same_numbers(
+        tmp_path, finished):
+    import h5py
+    import numpy as np
+    from conftest import run_cli
+
+    from caosweep.store.hdf5 import read_array, read_table
+
+    spec, ref = finished                      # the uninterrupted run of the same spec
+    out = tmp_path / "r.h5"
+    cmd = [sys.executable, "-m", "caosweep", "run", str(spec), "--out", str(out), "--jobs",
+           "1", "-q"]
+    limit = int(0.6 * ref.stat().st_size)     # room for some of the jobs only
+    r = subprocess.run(cmd, capture_output=True, text=True,
+                       preexec_fn=_limit_file_size(limit))
+    assert r.returncode == 1, r.stderr
+    line = _one_line(r.stderr)
+    assert str(out) in line and "cannot write" in line and "file-size limit" in line
+    assert "run the same command again to resume" in line
+    with h5py.File(out, "r") as f:            # the results file still opens, consistent
+        n_rows = f["results/key"].shape[0]
+        assert all(f[f"results/{c}"].shape[0] == n_rows for c in ("status", "wfe_nm"))
+    assert n_rows < 4 and list(tmp_path.glob("r.parts/*.npz"))   # a part awaits the resume
+    code, text, err = run_cli(["status", str(out)])
+    assert code == 0 and "missing" in text, err
+    r = subprocess.run(cmd, capture_output=True, text=True)      # the limit lifted
+    assert r.returncode == 0, r.stderr
+    a = read_table(ref).sort_values("key").reset_index(drop=True)
+    b = read_table(out).sort_values("key").reset_index(drop=True)
+    assert list(a["key"]) == list(b["key"]) and (b["status"] == "ok").all()
+    for col in ("wfe_nm", "wfe_stage1_nm", "wfe_stage2_nm", "contrast_40mas", "strehl"):
+        assert np.array_equal(a[col].to_numpy(), b[col].to_numpy(), equal_nan=True), col
+    ka, ca = read_array(ref, "contrast")
+    kb, cb = read_array(out, "contrast")
+    order = [kb.index(k) for k in ka]
+    assert np.array_equal(ca, cb[order], equal_nan=True)
+
+
+# ---- calibration once per geometry and run, before the workers start ----------------------
+
+def test_each_calibration_is_announced_and_built_once_before_the_workers(tmp_path):
+    from caosweep.engine.calibration import cache_files
+    from caosweep.sweep.executor import SweepRunner
+    from caosweep.sweep.spec import parse_spec_text
+
+    text = tiny_spec_text(axes="mag = [5.0]\ngain1_factor = [1.0]\ngain2_factor = [1.0]\n"
+                               "stages = [1, 2]",
+                          extra_sweep="gain_search1 = [0.3, 0.5]\ngain_search2 = [0.2, 0.5]")
+    spec = parse_spec_text(text, str(tmp_path / "s.toml"))
+    cache = tmp_path / "cache"                # fresh: the parent has to build it
+    events, stats = [], {}
+
+    def on_event(kind, info):
+        events.append((kind, info))
+        if kind == "job" and not stats:       # first job done: the calibration files now
+            stats.update({p.name: (p.stat().st_ino, p.stat().st_mtime_ns)
+                          for p in cache.glob("calib-*.npz")})
+
+    runner = SweepRunner(spec, tmp_path / "r.h5", n_jobs=2, backend="loky",
+                         cache_dir=str(cache), on_event=on_event, batch_size=1)
+    prog = runner.run()
+    assert prog.done == 6 and prog.failed == prog.diverged == 0   # 3 phases of 2 jobs
+    announced = [info["key"] for kind, info in events if kind == "calibrate"]
+    expected = set(cache_files(spec.base))
+    assert sorted(announced) == sorted(expected)                  # once each, all phases
+    assert events[0][0] == "calibrate" and not events[0][1]["cached"]
+    # no worker wrote a calibration again (an atomic rewrite would change inode and mtime)
+    assert stats and stats == {p.name: (p.stat().st_ino, p.stat().st_mtime_ns)
+                               for p in cache.glob("calib-*.npz")}

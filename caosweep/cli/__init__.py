@@ -76,7 +76,7 @@ class UserError(Exception):
 def main() -> None:
     """Console entry point: run the app, turning user errors into one-line messages."""
     try:
-        app(standalone_mode=False)
+        code = app(standalone_mode=False)     # a command's typer.Exit(n) comes back as n
     except (ConfigError, SpecError, UserError, LockHeld) as exc:
         typer.echo(f"cao-sweep: error: {exc}", err=True)
         sys.exit(2)
@@ -90,3 +90,5 @@ def main() -> None:
             exc.show()
             sys.exit(exc.exit_code)
         raise
+    if isinstance(code, int) and code:
+        sys.exit(code)

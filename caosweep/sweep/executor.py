@@ -54,7 +54,7 @@ from caosweep.sweep.expand import (
 from caosweep.sweep.spec import SpecError, SweepSpec
 
 #: Room kept free beyond the expected growth of the .h5 by one write [bytes].
-WRITE_MARGIN_BYTES = 256 * 1024
+WRITE_MARGIN_BYTES = 128 * 1024
 
 
 class SweepStopped(Exception):
@@ -287,9 +287,9 @@ class SweepRunner:
         return hdf5.writing_marker(self.out)
 
     def _stopped(self, why: str) -> SweepStopped:
-        return SweepStopped(f"{self.out}: cannot write ({why}); the sweep stopped, the jobs "
-                            f"finished so far are kept: make room and run the same command "
-                            f"again to resume")
+        return SweepStopped(f"{self.out}: cannot write: {why}; the sweep stopped and keeps the "
+                            f"jobs finished so far: make room and run the same command again "
+                            f"to resume")
 
     @contextlib.contextmanager
     def _writing(self, need_bytes: int = 0):
