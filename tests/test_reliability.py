@@ -353,3 +353,53 @@ def test_each_calibration_is_announced_and_built_once_before_the_workers(tmp_pat
     # no worker wrote a calibration again (an atomic rewrite would change inode and mtime)
     assert stats and stats == {p.name: (p.stat().st_ino, p.stat().st_mtime_ns)
                                for p in cache.glob("calib-*.npz")}
+
+
+# ---- other programs holding the file open with HDF5's own lock ---------------------------
+
+def _hold_open(path: Path, mode: str) -> subprocess.Popen:
+    """A process that opens ``path`` with h5py's default (locking) and keeps it open."""
+    p = subprocess.Popen([sys.executable, "-c", f"import h5py, sys, time\n"
+                          f"f = h5py.File({str(path)!r}, {mode!r})\nprint('open', flush=True)\n"
+                          f"time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "open"
+    return p
+
+
+def test_readers_do_not_fail_on_a_file_another_program_writes(finished, tmp_path):
+    from conftest import run_cli
+
+    out = tmp_path / "r.h5"
+    shutil.copy(finished[1], out)
+    holder = _hold_open(out, "a")             # an exclusive HDF5 lock on the file
+    try:
+        code, text, err = run_cli(["status", str(out)])
+        assert code == 0 and "ok: 4" in text, err
+        code, _, err = run_cli(["export", str(out), "--csv", str(tmp_path / "x.csv")])
+        assert code == 0, err
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_run_blocked_by_another_programs_hdf5_lock_stops_with_one_line(finished, tmp_path,
+                                                                         monkeypatch):
+    from conftest import run_cli
+
+    import caosweep.store.hdf5 as hdf5
+
+    monkeypatch.setattr(hdf5, "WRITE_WAIT_S", 0.5)
+    spec, ref = finished
+    out = tmp_path / "r.h5"
+    shutil.copy(ref, out)
+    holder = _hold_open(out, "r")             # e.g. a notebook reading the results
+    try:
+        code, _, err = run_cli(["run", str(spec), "--out", str(out), "--jobs", "1", "-q"])
+    finally:
+        holder.kill()
+        holder.wait()
+    assert code == 1
+    line = _one_line(err)
+    assert str(out) in line and "another program has it open" in line
+    code, _, err = run_cli(["run", str(spec), "--out", str(out), "--jobs", "1", "-q"])
+    assert code == 0, err                     # closed: the same command carries on

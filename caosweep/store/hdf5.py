@@ -86,6 +86,25 @@ def open_read(path: Path) -> h5py.File:
     return h5py.File(path, "r", locking=False)
 
 
+#: How long :func:`open_write` waits for another program to close the file [s].
+WRITE_WAIT_S = 30.0
+
+
+def open_write(path: Path, wait_s: float | None = None) -> h5py.File:
+    """Open a results file for appending, with HDF5 file locking.  Another program that has
+    it open with HDF5's lock (h5py's default, HDFView...) makes the open fail; it is retried
+    for ``wait_s`` (default :data:`WRITE_WAIT_S`), then an OSError says what to close."""
+    deadline = time.monotonic() + (WRITE_WAIT_S if wait_s is None else wait_s)
+    while True:
+        try:
+            return h5py.File(path, "a")
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                raise OSError(f"{path}: another program has it open (HDF5 file lock): close "
+                              f"it, or open it with h5py.File(..., locking=False)") from None
+            time.sleep(0.2)
+
+
 def writing_marker(path: Path) -> Path:
     """``<file>.writing``: exists exactly while a run writes to ``path`` (or after a run was
     killed during a write: the next run then rebuilds the file from its parts)."""
@@ -148,7 +167,7 @@ def write_columns(group: h5py.Group, columns: dict[str, list]) -> None:
 
 def rewrite_jobs(path: Path, jobs: dict[str, list]) -> None:
     """Replace the /jobs table of the results file ``path`` by ``jobs``."""
-    with h5py.File(path, "a") as f:
+    with open_write(path) as f:
         del f["jobs"]
         write_columns(f.create_group("jobs"), jobs)
 
@@ -246,7 +265,7 @@ def append_records(path: Path, records: list[dict]) -> None:
     """Append finished-job records to /results and flush."""
     if not records:
         return
-    with h5py.File(path, "a") as f:
+    with open_write(path) as f:
         r = f["results"]
         n0 = r["key"].shape[0]
         n1 = n0 + len(records)

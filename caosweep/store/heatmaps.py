@@ -41,7 +41,7 @@ import h5py
 import numpy as np
 import pandas as pd
 
-from caosweep.store.hdf5 import open_read
+from caosweep.store.hdf5 import open_read, open_write
 
 HEATMAPS_VERSION = 1
 
@@ -330,7 +330,7 @@ def write_heatmaps(path: Path) -> None:
     idempotent; datasets are overwritten in place, so repeated calls do not grow the file.
     Does nothing when the tables it would write are already current.
     """
-    with h5py.File(path, "a") as f:
+    with open_write(path) as f:
         sig = _signature(f)
         if "heatmaps" in f and _stored_signature(f["heatmaps"]) == sig \
                 and f["heatmaps"].attrs.get("version") == HEATMAPS_VERSION:

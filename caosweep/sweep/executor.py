@@ -33,7 +33,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from caosweep.store import hdf5
@@ -496,7 +495,7 @@ class SweepRunner:
 
     def _write_optima(self, opt1: dict, opt2: dict) -> None:
         pts = sorted(set(opt1) | set(opt2), key=str)
-        with self._writing(), h5py.File(self.out, "a") as f:
+        with self._writing(), hdf5.open_write(self.out) as f:
             if "optima" in f:
                 del f["optima"]
             g = f.create_group("optima")
