@@ -249,10 +249,12 @@ def test_concurrent_run_is_refused_and_readers_work_while_a_run_writes(tmp_path,
     (["export", "{out}", "--fits", "/proc/fits-out"], "/proc/fits-out"),
     (["export", "{out}", "--fits", "{spec}"], "{spec}"),        # a file, not a folder
     (["report", "{out}", "--out", "/proc/rep"], "/proc/rep"),
+    (["simulate", "--duration", "0.01", "--out", "/proc/s.h5"], "/proc/s.h5"),
 ])
 def test_unwritable_outputs_one_line_exit_2_before_any_work(finished, args, path, monkeypatch):
     from conftest import run_cli
 
+    import caosweep.engine.loop
     import caosweep.report
     import caosweep.store.fits_export
     import caosweep.sweep.executor
@@ -265,6 +267,7 @@ def test_unwritable_outputs_one_line_exit_2_before_any_work(finished, args, path
     monkeypatch.setattr(caosweep.sweep.executor.SweepRunner, "run", no_work)
     monkeypatch.setattr(caosweep.store.fits_export, "export_fits", no_work)
     monkeypatch.setattr(caosweep.report, "build_report", no_work)
+    monkeypatch.setattr(caosweep.engine.loop, "simulate", no_work)
     fill = {"spec": str(spec), "out": str(out)}
     code, stdout, err = run_cli([a.format(**fill) for a in args])
     assert code == 2

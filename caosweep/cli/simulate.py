@@ -84,6 +84,12 @@ def register(app: typer.Typer) -> None:
         cfg = job_config(sets, stages=stages, r0=r0, mag=mag, split=split, dichroic=dichroic,
                          gain1=gain1, gain2=gain2, duration=duration, burn_in=burn_in,
                          seed=seed, noise=noise)
+        if out:
+            from pathlib import Path
+
+            from caosweep.cli.run import check_writable_file
+
+            check_writable_file(Path(out), "--out")     # before the simulation, not after
         prog = _Progress(cfg.run.duration_s) if (not json_out and cfg.run.duration_s > 0.2) \
             else None
         res = simulate(cfg, progress=prog)
