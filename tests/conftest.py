@@ -3,6 +3,7 @@ only with ``CAOSWEEP_SLOW=1`` (``make test-all``) or ``--runslow``."""
 
 import contextlib
 import io
+import json
 import os
 import sys
 
@@ -34,6 +35,27 @@ SMALL_SYSTEM = {
     "stage1.n_modes": 100, "stage1.detector_px": 72, "stage2.n_subap": 6, "stage2.n_act": 7,
     "stage2.n_modes": 20, "stage2.detector_px": 72, "atmosphere.screen_px": 256,
 }
+
+
+def small_spec_text(name="t", axes='mag = [4.0, 9.0]\nstages = [1, 2]', duration=0.02,
+                    extra_sweep=""):
+    """A sweep spec over :data:`SMALL_SYSTEM` with short jobs (fast sweep tests)."""
+    system = "\n".join(f"{k} = {json.dumps(v)}" for k, v in SMALL_SYSTEM.items())
+    return (f'[sweep]\nname = "{name}"\nseed = 5\nduration_s = {duration}\nburn_in_s = 0.005\n'
+            f'{extra_sweep}\n[system]\n{system}\n[axes]\n{axes}\n')
+
+
+def cache_env(tmp_path_factory, name: str):
+    """Generator for a module fixture: a fresh calibration cache in ``$CAOSWEEP_CACHE``
+    (inherited by workers and subprocesses), restored afterwards."""
+    d = tmp_path_factory.mktemp(name)
+    old = os.environ.get("CAOSWEEP_CACHE")
+    os.environ["CAOSWEEP_CACHE"] = str(d)
+    yield d
+    if old is None:
+        os.environ.pop("CAOSWEEP_CACHE", None)
+    else:
+        os.environ["CAOSWEEP_CACHE"] = old
 
 
 @pytest.fixture

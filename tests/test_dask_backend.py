@@ -12,7 +12,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import SMALL_SYSTEM
+from conftest import SMALL_SYSTEM, cache_env
 
 pytest.importorskip("distributed")
 
@@ -78,14 +78,7 @@ def assert_identical(a: Path, b: Path) -> None:
 
 @pytest.fixture(scope="module")
 def env_cache(tmp_path_factory):
-    d = tmp_path_factory.mktemp("dask-cache")
-    old = os.environ.get("CAOSWEEP_CACHE")
-    os.environ["CAOSWEEP_CACHE"] = str(d)
-    yield d
-    if old is None:
-        os.environ.pop("CAOSWEEP_CACHE", None)
-    else:
-        os.environ["CAOSWEEP_CACHE"] = old
+    yield from cache_env(tmp_path_factory, "dask-cache")
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,7 @@ import venv
 from pathlib import Path
 
 import pytest
+from conftest import cache_env, small_spec_text
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -83,25 +84,10 @@ def test_wheel_installs_outside_the_repository_and_runs(tmp_path):
 
 # ---- fast specs and a finished results file -------------------------------------------
 
-def tiny_spec_text(axes='mag = [4.0, 9.0]\nstages = [1, 2]', duration=0.02, extra_sweep=""):
-    from conftest import SMALL_SYSTEM
-
-    system = "\n".join(f"{k} = {json.dumps(v)}" for k, v in SMALL_SYSTEM.items())
-    return (f'[sweep]\nname = "t"\nseed = 5\nduration_s = {duration}\nburn_in_s = 0.005\n'
-            f'{extra_sweep}\n[system]\n{system}\n[axes]\n{axes}\n')
-
-
 @pytest.fixture(scope="module")
 def env_cache(tmp_path_factory):
     """One calibration cache for this module (workers and subprocesses inherit it)."""
-    d = tmp_path_factory.mktemp("reliability-cache")
-    old = os.environ.get("CAOSWEEP_CACHE")
-    os.environ["CAOSWEEP_CACHE"] = str(d)
-    yield d
-    if old is None:
-        os.environ.pop("CAOSWEEP_CACHE", None)
-    else:
-        os.environ["CAOSWEEP_CACHE"] = old
+    yield from cache_env(tmp_path_factory, "reliability-cache")
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +97,7 @@ def finished(tmp_path_factory, env_cache):
 
     d = tmp_path_factory.mktemp("finished")
     spec = d / "s.toml"
-    spec.write_text(tiny_spec_text())
+    spec.write_text(small_spec_text())
     out = d / "r.h5"
     code, _, err = run_cli(["run", str(spec), "--out", str(out), "--jobs", "1", "-q"])
     assert code == 0, err
@@ -165,7 +151,7 @@ def test_stale_lock_of_a_dead_run_is_taken_over_with_a_note(tmp_path, env_cache)
     from caosweep.store.lock import lock_path
 
     spec = tmp_path / "s.toml"
-    spec.write_text(tiny_spec_text(axes="mag = [4.0]\nstages = [2]"))
+    spec.write_text(small_spec_text(axes="mag = [4.0]\nstages = [2]"))
     out = tmp_path / "r.h5"
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()                               # its pid is no longer running
@@ -191,7 +177,7 @@ def test_concurrent_run_is_refused_and_readers_work_while_a_run_writes(tmp_path,
     from caosweep.store.lock import lock_path
 
     spec = tmp_path / "s.toml"
-    spec.write_text(tiny_spec_text(axes="mag = [3.0, 5.0, 7.0, 9.0]\nstages = [1, 2]",
+    spec.write_text(small_spec_text(axes="mag = [3.0, 5.0, 7.0, 9.0]\nstages = [1, 2]",
                                    duration=0.05))
     import caosweep.report  # noqa: F401  (imported before the run starts: no import delay
     import caosweep.sweep.executor  # noqa: F401  while it runs)
@@ -332,7 +318,7 @@ def test_each_calibration_is_announced_and_built_once_before_the_workers(tmp_pat
     from caosweep.sweep.executor import SweepRunner
     from caosweep.sweep.spec import parse_spec_text
 
-    text = tiny_spec_text(axes="mag = [5.0]\ngain1_factor = [1.0]\ngain2_factor = [1.0]\n"
+    text = small_spec_text(axes="mag = [5.0]\ngain1_factor = [1.0]\ngain2_factor = [1.0]\n"
                                "stages = [1, 2]",
                           extra_sweep="gain_search1 = [0.3, 0.5]\ngain_search2 = [0.2, 0.5]")
     spec = parse_spec_text(text, str(tmp_path / "s.toml"))

@@ -1,6 +1,5 @@
 """Sweep specs, expansion, keys and seeds, the executor's crash safety and resume."""
 
-import json
 import os
 import signal
 import subprocess
@@ -10,19 +9,12 @@ import time
 import h5py
 import numpy as np
 import pytest
-from conftest import SMALL_SYSTEM
+from conftest import small_spec_text
 
 from caosweep.store.hdf5 import read_table
 from caosweep.sweep.executor import SweepRunner
 from caosweep.sweep.expand import flux_point, grid_jobs, job_seed, search1_jobs
 from caosweep.sweep.spec import SpecError, load_spec, parse_spec_text
-
-
-def small_spec_text(name="t", axes='mag = [4.0, 9.0]\nstages = [1, 2]', duration=0.02,
-                    extra_sweep=""):
-    system = "\n".join(f"{k} = {json.dumps(v)}" for k, v in SMALL_SYSTEM.items())
-    return (f'[sweep]\nname = "{name}"\nseed = 5\nduration_s = {duration}\nburn_in_s = 0.005\n'
-            f'{extra_sweep}\n[system]\n{system}\n[axes]\n{axes}\n')
 
 
 def write(tmp_path, text, name="spec.toml"):
