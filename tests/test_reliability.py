@@ -4,16 +4,34 @@ docs/ARCHITECTURE.md ("Reliability") has a test here."""
 
 import json
 import os
+import re
+import resource
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import sysconfig
+import time
 import venv
+import zipfile
 from pathlib import Path
 
+import h5py
+import numpy as np
 import pytest
-from conftest import cache_env, small_spec_text
+from conftest import cache_env, run_cli, small_spec_text
+
+import caosweep.engine.loop
+import caosweep.report
+import caosweep.store.fits_export
+import caosweep.store.hdf5 as hdf5
+import caosweep.sweep.executor
+from caosweep.engine.calibration import cache_files
+from caosweep.store.hdf5 import read_array, read_table
+from caosweep.store.lock import ResultsLock, lock_path
+from caosweep.sweep.executor import SweepRunner
+from caosweep.sweep.spec import parse_spec_text
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -48,7 +66,6 @@ def _build_wheel(tmp_path: Path) -> Path:
 def test_wheel_installs_outside_the_repository_and_runs(tmp_path):
     pytest.importorskip("wheel", reason="the test extra installs wheel (build backend)")
     wheel = _build_wheel(tmp_path)
-    import zipfile
 
     assert "caosweep/data/default.toml" in zipfile.ZipFile(wheel).namelist()
     # a fresh venv; its dependencies come from this interpreter's site-packages (a path in a
@@ -93,7 +110,6 @@ def env_cache(tmp_path_factory):
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory, env_cache):
     """(spec path, results path) of a finished 4-job sweep."""
-    from conftest import run_cli
 
     d = tmp_path_factory.mktemp("finished")
     spec = d / "s.toml"
@@ -119,12 +135,6 @@ def _snapshot(directory: Path) -> dict:
 # ---- one run per results file -----------------------------------------------------------
 
 def test_second_run_on_a_locked_file_gets_one_line_and_changes_nothing(finished):
-    import socket
-
-    from conftest import run_cli
-
-    from caosweep.store.lock import ResultsLock, lock_path
-
     spec, out = finished
     before = _snapshot(out.parent)
     lock = ResultsLock(out)                  # "another run" (another open file: flock conflicts)
@@ -143,13 +153,6 @@ def test_second_run_on_a_locked_file_gets_one_line_and_changes_nothing(finished)
 
 
 def test_stale_lock_of_a_dead_run_is_taken_over_with_a_note(tmp_path, env_cache):
-    import socket
-
-    from conftest import run_cli
-
-    from caosweep.store.hdf5 import read_table
-    from caosweep.store.lock import lock_path
-
     spec = tmp_path / "s.toml"
     spec.write_text(small_spec_text(axes="mag = [4.0]\nstages = [2]"))
     out = tmp_path / "r.h5"
@@ -163,31 +166,18 @@ def test_stale_lock_of_a_dead_run_is_taken_over_with_a_note(tmp_path, env_cache)
     assert (read_table(out)["status"] == "ok").all()
     assert not lock_path(out).exists()        # released at the end
     # progress wording: "N/M done, F failed, D diverged"
-    import re
-
     assert re.search(r"^1/1 done, 0 failed, 0 diverged  elapsed", err, re.M), err
 
 
 def test_concurrent_run_is_refused_and_readers_work_while_a_run_writes(tmp_path, env_cache):
-    import socket
-
-    from conftest import run_cli
-
-    from caosweep.store.hdf5 import read_table
-    from caosweep.store.lock import lock_path
-
     spec = tmp_path / "s.toml"
     spec.write_text(small_spec_text(axes="mag = [3.0, 5.0, 7.0, 9.0]\nstages = [1, 2]",
                                    duration=0.05))
-    import caosweep.report  # noqa: F401  (imported before the run starts: no import delay
-    import caosweep.sweep.executor  # noqa: F401  while it runs)
     out = tmp_path / "r.h5"
     cmd = [sys.executable, "-m", "caosweep", "run", str(spec), "--out", str(out), "--jobs",
            "1", "-q"]
     a = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     try:
-        import time
-
         deadline = time.time() + 300
         while time.time() < deadline and not (out.exists() and lock_path(out).exists()
                                               and list(tmp_path.glob("r.parts/*.npz"))):
@@ -238,13 +228,6 @@ def test_concurrent_run_is_refused_and_readers_work_while_a_run_writes(tmp_path,
     (["simulate", "--duration", "0.01", "--out", "/proc/s.h5"], "/proc/s.h5"),
 ])
 def test_unwritable_outputs_one_line_exit_2_before_any_work(finished, args, path, monkeypatch):
-    from conftest import run_cli
-
-    import caosweep.engine.loop
-    import caosweep.report
-    import caosweep.store.fits_export
-    import caosweep.sweep.executor
-
     spec, out = finished
 
     def no_work(*a, **k):
@@ -265,9 +248,6 @@ def test_unwritable_outputs_one_line_exit_2_before_any_work(finished, args, path
 
 def _limit_file_size(limit_bytes: int):
     def preexec():
-        import resource
-        import signal
-
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)       # writes fail with EFBIG instead
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, resource.RLIM_INFINITY))
     return preexec
@@ -275,12 +255,6 @@ def _limit_file_size(limit_bytes: int):
 
 def test_full_disk_stops_with_one_line_file_opens_and_resume_gives_the_same_numbers(
         tmp_path, finished):
-    import h5py
-    import numpy as np
-    from conftest import run_cli
-
-    from caosweep.store.hdf5 import read_array, read_table
-
     spec, ref = finished                      # the uninterrupted run of the same spec
     out = tmp_path / "r.h5"
     cmd = [sys.executable, "-m", "caosweep", "run", str(spec), "--out", str(out), "--jobs",
@@ -314,10 +288,6 @@ def test_full_disk_stops_with_one_line_file_opens_and_resume_gives_the_same_numb
 # ---- calibration once per geometry and run, before the workers start ----------------------
 
 def test_each_calibration_is_announced_and_built_once_before_the_workers(tmp_path):
-    from caosweep.engine.calibration import cache_files
-    from caosweep.sweep.executor import SweepRunner
-    from caosweep.sweep.spec import parse_spec_text
-
     text = small_spec_text(axes="mag = [5.0]\ngain1_factor = [1.0]\ngain2_factor = [1.0]\n"
                                "stages = [1, 2]",
                           extra_sweep="gain_search1 = [0.3, 0.5]\ngain_search2 = [0.2, 0.5]")
@@ -356,8 +326,6 @@ def _hold_open(path: Path, mode: str) -> subprocess.Popen:
 
 
 def test_readers_do_not_fail_on_a_file_another_program_writes(finished, tmp_path):
-    from conftest import run_cli
-
     out = tmp_path / "r.h5"
     shutil.copy(finished[1], out)
     holder = _hold_open(out, "a")             # an exclusive HDF5 lock on the file
@@ -373,10 +341,6 @@ def test_readers_do_not_fail_on_a_file_another_program_writes(finished, tmp_path
 
 def test_a_run_blocked_by_another_programs_hdf5_lock_stops_with_one_line(finished, tmp_path,
                                                                          monkeypatch):
-    from conftest import run_cli
-
-    import caosweep.store.hdf5 as hdf5
-
     monkeypatch.setattr(hdf5, "WRITE_WAIT_S", 0.5)
     spec, ref = finished
     out = tmp_path / "r.h5"
