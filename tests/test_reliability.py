@@ -2,6 +2,7 @@
 results file, unwritable outputs, a full disk, and the progress wording.  Each guarantee of
 docs/ARCHITECTURE.md ("Reliability") has a test here."""
 
+import contextlib
 import json
 import os
 import re
@@ -253,34 +254,63 @@ def _limit_file_size(limit_bytes: int):
     return preexec
 
 
+@contextlib.contextmanager
+def _small_tmpfs(directory: Path, size_bytes: int):
+    """``directory`` as a tmpfs of ``size_bytes`` (skips the test where mounting is not
+    allowed: not root, or no CAP_SYS_ADMIN in a container); yields a function that
+    enlarges it (the space "freed")."""
+    directory.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_bytes}", "tmpfs",
+                        str(directory)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+
+    def enlarge():
+        subprocess.run(["mount", "-o", "remount,size=64m", str(directory)], check=True)
+    try:
+        yield enlarge
+    finally:
+        subprocess.run(["umount", "-l", str(directory)], capture_output=True)
+
+
+@pytest.mark.parametrize("limit", ["ulimit -f", "small tmpfs"])
 def test_full_disk_stops_with_one_line_file_opens_and_resume_gives_the_same_numbers(
-        tmp_path, finished):
+        tmp_path, finished, limit):
     spec, ref = finished                      # the uninterrupted run of the same spec
-    out = tmp_path / "r.h5"
-    cmd = [sys.executable, "-m", "caosweep", "run", str(spec), "--out", str(out), "--jobs",
-           "1", "-q"]
-    limit = int(0.6 * ref.stat().st_size)     # room for some of the jobs only
-    r = subprocess.run(cmd, capture_output=True, text=True,
-                       preexec_fn=_limit_file_size(limit))
-    assert r.returncode == 1, r.stderr
-    line = _one_line(r.stderr)
-    assert str(out) in line and "cannot write" in line and "file-size limit" in line
-    assert "run the same command again to resume" in line
-    with h5py.File(out, "r") as f:            # the results file still opens, consistent
-        n_rows = f["results/key"].shape[0]
-        assert all(f[f"results/{c}"].shape[0] == n_rows for c in ("status", "wfe_nm"))
-    assert n_rows < 4 and list(tmp_path.glob("r.parts/*.npz"))   # a part awaits the resume
-    code, text, err = run_cli(["status", str(out)])
-    assert code == 0 and "missing" in text, err
-    r = subprocess.run(cmd, capture_output=True, text=True)      # the limit lifted
-    assert r.returncode == 0, r.stderr
+    size = ref.stat().st_size
+    with contextlib.ExitStack() as stack:
+        if limit == "ulimit -f":              # room for some of the jobs only
+            out = tmp_path / "r.h5"
+            kw, expect = {"preexec_fn": _limit_file_size(int(0.6 * size))}, "file-size limit"
+        else:                                 # the .h5 and the parts share the space
+            disk = tmp_path / "disk"
+            make_room = stack.enter_context(_small_tmpfs(disk, int(1.2 * size)))
+            out = disk / "r.h5"
+            kw, expect = {}, "free disk space"
+        cmd = [sys.executable, "-m", "caosweep", "run", str(spec), "--out", str(out),
+               "--jobs", "1", "-q"]
+        r = subprocess.run(cmd, capture_output=True, text=True, **kw)
+        assert r.returncode == 1, r.stderr
+        line = _one_line(r.stderr)
+        assert str(out) in line and "cannot write" in line and expect in line
+        assert "run the same command again to resume" in line
+        with h5py.File(out, "r") as f:        # the results file still opens, consistent
+            n_rows = f["results/key"].shape[0]
+            assert all(f[f"results/{c}"].shape[0] == n_rows for c in ("status", "wfe_nm"))
+        assert n_rows < 4 and list(out.parent.glob("r.parts/*.npz"))   # a part awaits
+        code, text, err = run_cli(["status", str(out)])
+        assert code == 0 and "missing" in text, err
+        if limit == "small tmpfs":
+            make_room()
+        r = subprocess.run(cmd, capture_output=True, text=True)      # the limit lifted
+        assert r.returncode == 0, r.stderr
+        b = read_table(out).sort_values("key").reset_index(drop=True)
+        kb, cb = read_array(out, "contrast")
     a = read_table(ref).sort_values("key").reset_index(drop=True)
-    b = read_table(out).sort_values("key").reset_index(drop=True)
     assert list(a["key"]) == list(b["key"]) and (b["status"] == "ok").all()
     for col in ("wfe_nm", "wfe_stage1_nm", "wfe_stage2_nm", "contrast_40mas", "strehl"):
         assert np.array_equal(a[col].to_numpy(), b[col].to_numpy(), equal_nan=True), col
     ka, ca = read_array(ref, "contrast")
-    kb, cb = read_array(out, "contrast")
     order = [kb.index(k) for k in ka]
     assert np.array_equal(ca, cb[order], equal_nan=True)
 
