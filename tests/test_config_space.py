@@ -150,24 +150,36 @@ def test_dm_couplings_calibrate_small_geometry(coupling, tmp_path):
                            atol=1e-6)
 
 
-def test_too_many_modes_for_the_dm_is_one_line_naming_the_key(tmp_path, monkeypatch):
-    # at coupling 0.5 the 13x13 DM produces fewer independent shapes than the SH sees
+@pytest.mark.parametrize("coupling, n_modes", [(0.2, 169), (0.5, 160)])
+def test_modes_that_do_not_exist_are_dropped_with_one_warning(tmp_path, monkeypatch,
+                                                              coupling, n_modes):
+    # more modes than the 12x12 SH senses on the 13x13 DM (168 at most: piston excluded),
+    # or, at coupling 0.5, than the DM produces of them: every mode there is is
+    # controlled, and one warning line says how many
     monkeypatch.setenv("CAOSWEEP_CACHE", str(tmp_path))
-    o = dict(BASE, **{"stage1.dm_coupling": 0.5, "stage1.n_modes": 120})
-    code, _, err = run_cli(["simulate", *sum((["--set", f"{k}={v}"] for k, v in o.items()),
-                                             [])])
-    assert code == 2 and len(err.strip().splitlines()) == 1
-    assert err.startswith("cao-sweep: error: stage1.n_modes: at most ")
+    o = dict(BASE, **{"stage1.dm_coupling": coupling, "stage1.n_modes": n_modes})
+    code, out, err = run_cli(["simulate", "--json",
+                              *sum((["--set", f"{k}={v}"] for k, v in o.items()), [])])
+    assert code == 0, err
+    lines = [ln for ln in err.splitlines() if "n_modes" in ln]
+    assert len(lines) == 1 and lines[0].startswith(
+        f"cao-sweep: warning: stage1.n_modes: {n_modes} requested"), err
+    n_ctrl = int(lines[0].split("controlling ")[1])
+    assert 100 < n_ctrl < n_modes
 
 
 @pytest.mark.slow
-def test_full_size_coupling_03_calibrates_and_runs(tmp_path):
+@pytest.mark.parametrize("coupling", [0.3, 0.5])
+def test_full_size_couplings_calibrate_and_run(tmp_path, coupling):
     from caosweep.engine.calibration import calibrate
     from caosweep.engine.loop import simulate
 
-    cfg = apply_overrides(SystemConfig(), {"stage1.dm_coupling": 0.3,
-                                           "stage2.dm_coupling": 0.3,
+    cfg = apply_overrides(SystemConfig(), {"stage1.dm_coupling": coupling,
+                                           "stage2.dm_coupling": coupling,
                                            "run.duration_s": 0.02, "run.burn_in_s": 0.0})
     cal = calibrate(cfg, cache_dir=tmp_path)
-    assert cal.stage1.basis.n_modes == 800 and cal.stage2.basis.n_modes == 200
+    assert cal.stage1.basis.n_modes == 800
+    # at 0.5 the 19x19 DM produces ~171 of the pyramid's sensed modes: all are controlled
+    assert (cal.stage2.basis.n_modes == 200) if coupling < 0.5 else \
+        (150 < cal.stage2.basis.n_modes <= 200)
     assert simulate(cfg, calibration=cal).status == "ok"

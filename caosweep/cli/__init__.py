@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import importlib
 import sys
+import warnings
 
 import typer
 
 from caosweep import __version__
 from caosweep.cli import output
-from caosweep.config import ConfigError
+from caosweep.config import ConfigError, ConfigWarning
 from caosweep.store.lock import LockHeld
 from caosweep.sweep.spec import SpecError
 
@@ -70,6 +71,16 @@ for _mod in _COMMAND_MODULES:
     importlib.import_module(_mod).register(app)
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    """Configuration warnings (:class:`ConfigWarning`) as one line on stderr; others as
+    Python prints them."""
+    if issubclass(category, ConfigWarning):
+        typer.echo(f"cao-sweep: warning: {message}", err=True)
+    else:
+        print(warnings.formatwarning(message, category, filename, lineno, line),
+              file=file or sys.stderr, end="")
+
+
 class UserError(Exception):
     """An error caused by the user's input: reported as one line, exit code 2."""
 
@@ -77,7 +88,9 @@ class UserError(Exception):
 def main() -> None:
     """Console entry point: run the app, turning user errors into one-line messages."""
     try:
-        code = app(standalone_mode=False)     # a command's typer.Exit(n) comes back as n
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning
+            code = app(standalone_mode=False)     # a command's typer.Exit(n) comes back as n
     except (ConfigError, SpecError, UserError, LockHeld) as exc:
         typer.echo(f"cao-sweep: error: {exc}", err=True)
         sys.exit(2)

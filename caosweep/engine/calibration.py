@@ -28,6 +28,7 @@ import hashlib
 import json
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -35,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from caosweep.atomic import atomic_write
-from caosweep.config import BANDS_M, ConfigError, SystemConfig
+from caosweep.config import BANDS_M, ConfigError, ConfigWarning, SystemConfig
 from caosweep.optics.dm import DeformableMirror, make_dm
 from caosweep.optics.kernels import MatVec32
 from caosweep.optics.modes import ModalBasis, kl_basis, sensed_subspace
@@ -209,25 +210,26 @@ def _calibrate_stage(cfg: SystemConfig, i: int, pupil: Pupil, cached: dict | Non
         zonal = interaction_matrix(wfs, dm, np.eye(dm.n_valid), pupil, lam)
         seen, _ = sensed_subspace(zonal, SENSED_RCOND)
         n_sensed = seen.shape[1] - 1                 # piston is not a mode
-        if st.n_modes > n_sensed:
-            raise ConfigError(f"stage{i}.n_modes: at most {n_sensed} modes are sensed "
-                              f"by this WFS/DM geometry, got {st.n_modes}")
         # every sensed mode the DM can also produce: with broad influence functions
         # (dm_coupling >= 0.3) a few sensed directions have almost no surface and fall
         # below the KL basis's geometric rank (kl_basis, at_most)
         full = kl_basis(pupil, dm, n_sensed, KL_REFERENCE_R0_M, cfg.atmosphere.L0_m,
                         subspace=seen, at_most=True)
-        if st.n_modes > full.n_modes:
-            raise ConfigError(f"stage{i}.n_modes: at most {full.n_modes} modes are sensed "
-                              f"by this WFS and produced by this DM (dm_coupling "
-                              f"{st.dm_coupling:g}), got {st.n_modes}")
+        n_ctrl = st.n_modes
+        if n_ctrl > full.n_modes:
+            # more modes asked for than this WFS senses and this DM produces (a fine
+            # geometry, or broad influence functions): control all there are, and say so
+            n_ctrl = full.n_modes
+            warnings.warn(f"stage{i}.n_modes: {st.n_modes} requested, but this WFS and DM "
+                          f"(dm_coupling {st.dm_coupling:g}) have only {n_ctrl} sensed modes: "
+                          f"controlling {n_ctrl}", ConfigWarning, stacklevel=2)
         D_full = interaction_matrix(wfs, dm, full.commands, pupil, lam)
-        # reconstruct on every sensed mode, control the first n_modes (modal filtering):
+        # reconstruct on every sensed mode, control the first n_ctrl (modal filtering):
         # the sensed but uncontrolled modes then do not alias into the controlled ones
-        R = reconstructor(D_full)[:st.n_modes]
-        D = D_full[:, :st.n_modes]
-        basis = ModalBasis(commands=full.commands[:, :st.n_modes],
-                           variances_rad2=full.variances_rad2[:st.n_modes],
+        R = reconstructor(D_full)[:n_ctrl]
+        D = D_full[:, :n_ctrl]
+        basis = ModalBasis(commands=full.commands[:, :n_ctrl],
+                           variances_rad2=full.variances_rad2[:n_ctrl],
                            r0_m=full.r0_m, L0_m=full.L0_m)
         arrays.update({f"s{i}_commands": basis.commands,
                        f"s{i}_variances": basis.variances_rad2,
