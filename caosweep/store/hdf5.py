@@ -16,6 +16,8 @@ Layout (schema version ``SCHEMA_VERSION``; listing in docs/ARCHITECTURE.md)::
     /results/psf, /results/coronagraphic_psf                 (n_rows, ny, nx), one chunk per
                                                              job, gzip-compressed
     /results/wfe_series_nm                                   (n_rows, n_frames, 3)
+    /results/budget_*                                        optional output "budget"
+                                                             (record_from_budget)
     /heatmaps/<metric>      N-D arrays over the axes (written by store.heatmaps)
 
 Every array is plain numbers or fixed-length UTF-8 strings: no pickled objects.  Writers
@@ -67,18 +69,40 @@ PARAMETER_UNITS = {
 }
 #: Units of the per-job array datasets under /results.
 ARRAY_UNITS = {"contrast": "", "contrast_mean": "", "psf": "", "coronagraphic_psf": "",
-               "wfe_series_nm": "nm"}
+               "wfe_series_nm": "nm", "budget_wfe_nm": "nm", "budget_wfe_difference_nm": "nm",
+               "budget_contrast": "", "budget_annulus_contrast": "",
+               "budget_decorrelation_time_s": "s", "budget_runs_wfe_nm": "nm"}
 #: Dimension labels of the per-job array datasets ("row" = the /results row); the
 #: separation dimension of the curves also has /results/separation_* as dimension scales.
 ARRAY_DIMS = {"contrast": ("row", "separation"), "contrast_mean": ("row", "separation"),
               "psf": ("row", "y", "x"), "coronagraphic_psf": ("row", "y", "x"),
-              "wfe_series_nm": ("row", "frame", "turbulence|stage1|stage2")}
+              "wfe_series_nm": ("row", "frame", "turbulence|stage1|stage2"),
+              "budget_wfe_nm": ("row", "term"), "budget_wfe_difference_nm": ("row", "term"),
+              "budget_contrast": ("row", "term", "separation"),
+              "budget_annulus_contrast": ("row", "term", "annulus"),
+              "budget_decorrelation_time_s": ("row", "term", "annulus"),
+              "budget_runs_wfe_nm": ("row", "run")}
 _STR = h5py.string_dtype("utf-8")
 
+#: The error budget's terms (rows of the /results/budget_* arrays; engine.budget: the total,
+#: its four terms in stacking order, the quadrature sum of the four), its loops (columns of
+#: budget_runs_wfe_nm) and the annuli (columns of the per-annulus arrays).
+BUDGET_TERMS = ("total", "fitting", "servo_lag", "aliasing", "noise", "quadrature_sum")
+BUDGET_RUNS = ("total", "no_noise", "no_noise_no_alias")
+ANNULI = ("A1", "A2", "A3")
+#: The budget arrays of a budget job's row (optional output "budget"; record_from_budget).
+BUDGET_ARRAYS = ("budget_wfe_nm", "budget_wfe_difference_nm", "budget_contrast",
+                 "budget_annulus_contrast", "budget_decorrelation_time_s",
+                 "budget_runs_wfe_nm")
+
 #: Per-job array datasets under /results (one row per job; NaN rows where absent).
-#: The last three are optional outputs requested by a sweep's ``outputs``.
+#: All but the first five are optional outputs requested by a sweep's ``outputs``.
 ROW_ARRAYS = ("contrast", "contrast_mean", "psf", "coronagraphic_psf", "wfe_series_nm",
-              "optical_gains", "speckle_corr", "decorrelation_time_s")
+              "optical_gains", "speckle_corr", "decorrelation_time_s", *BUDGET_ARRAYS)
+#: Vectors written once under /results by the first record holding them (the abscissae of
+#: optional outputs): name -> (units, attributes).
+ONCE_VECTORS = {"speckle_lag_s": ("s", {"annuli": " ".join(ANNULI)}),
+                "budget_separation_lambda_d": ("lambda/D", {})}
 
 
 def open_read(path: Path) -> h5py.File:
@@ -199,9 +223,39 @@ def failed_record(key: str, message: str) -> dict:
     """Record of a job that raised: status "failed", NaN metrics, the error text."""
     rec = {"key": key, "status": "failed", "message": message[:2000]}
     rec.update({name: math.nan for name in RESULT_SCALARS})
-    for name in (*ROW_ARRAYS, "separation_lambda_d", "speckle_lag_s"):
+    for name in (*ROW_ARRAYS, "separation_lambda_d", *ONCE_VECTORS):
         rec[name] = None
     rec["lambda_over_d_mas"] = math.nan
+    return rec
+
+
+def record_from_budget(key: str, budget: dict, section: str, wall_s: float) -> dict:
+    """The record of a budget job: the ``section`` ("stage1" or "cao") of the JSON-ready
+    budget summary (engine.budget.Budget.summary) as plain arrays, one row per term of
+    :data:`BUDGET_TERMS` (None -> NaN).  Scalars: ``wfe_nm`` and ``contrast_A1..3`` are
+    the total's, ``wall_s`` the budget's wall time; the rest NaN."""
+    def num(v) -> float:
+        return math.nan if v is None else float(v)
+
+    terms = budget[section]
+    rec = failed_record(key, "")
+    rec["status"] = "ok"
+    rec["budget_wfe_nm"] = np.array([num(terms[t]["wfe_nm"]) for t in BUDGET_TERMS])
+    rec["budget_wfe_difference_nm"] = np.array([num(terms[t]["wfe_difference_nm"])
+                                                for t in BUDGET_TERMS])
+    rec["budget_contrast"] = np.array([[num(v) for v in terms[t]["contrast"]]
+                                       for t in BUDGET_TERMS])
+    for name, field in (("budget_annulus_contrast", "annulus_contrast"),
+                        ("budget_decorrelation_time_s", "decorrelation_time_s")):
+        rec[name] = np.array([[num(terms[t][field][a]) for a in ANNULI]
+                              for t in BUDGET_TERMS])
+    rec["budget_runs_wfe_nm"] = np.array([num(budget["runs_wfe_nm"][section][r])
+                                          for r in BUDGET_RUNS])
+    rec["budget_separation_lambda_d"] = np.asarray(budget["separation_lambda_d"], float)
+    rec["wfe_nm"] = rec["budget_wfe_nm"][0]
+    for i, a in enumerate(ANNULI):
+        rec[f"contrast_{a}"] = rec["budget_annulus_contrast"][0, i]
+    rec["wall_s"] = float(wall_s)
     return rec
 
 
@@ -286,11 +340,16 @@ def append_records(path: Path, records: list[dict]) -> None:
                 r.create_dataset("separation_mas",
                                  data=rec["separation_lambda_d"] * rec["lambda_over_d_mas"])
                 r["separation_mas"].attrs["units"] = "mas"
-        for rec in records:
-            if rec.get("speckle_lag_s") is not None and "speckle_lag_s" not in r:
-                r.create_dataset("speckle_lag_s", data=np.asarray(rec["speckle_lag_s"], float))
-                r["speckle_lag_s"].attrs["units"] = "s"
-                r["speckle_lag_s"].attrs["annuli"] = "A1 A2 A3"
+        for name, (unit, attrs) in ONCE_VECTORS.items():
+            first = next((rec[name] for rec in records if rec.get(name) is not None), None)
+            if first is not None and name not in r:
+                r.create_dataset(name, data=np.asarray(first, float))
+                r[name].attrs.update(units=unit, **attrs)
+        if "budget_terms" not in r and any(rec.get("budget_wfe_nm") is not None
+                                           for rec in records):
+            for name, labels in (("budget_terms", BUDGET_TERMS), ("budget_runs", BUDGET_RUNS),
+                                 ("budget_annuli", ANNULI)):
+                r.create_dataset(name, data=np.array(labels, dtype=object), dtype=_STR)
         for name in ROW_ARRAYS:
             shapes = {rec[name].shape for rec in records if rec.get(name) is not None}
             if name in r:

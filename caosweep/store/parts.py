@@ -43,9 +43,9 @@ def read_part(path: Path) -> dict:
             if v.ndim == 0:
                 v = v.item()
             rec[k] = v
-    from caosweep.store.hdf5 import ROW_ARRAYS
+    from caosweep.store.hdf5 import ONCE_VECTORS, ROW_ARRAYS
 
-    for name in (*ROW_ARRAYS, "separation_lambda_d", "speckle_lag_s"):
+    for name in (*ROW_ARRAYS, "separation_lambda_d", *ONCE_VECTORS):
         rec.setdefault(name, None)
     return rec
 

@@ -19,6 +19,11 @@ Jobs that share one turbulence (engine.loop.turbulence_group: same r0, seed, dur
 are sent to a worker together, up to ``batch_size`` at a time (``--batch``), and run in lock
 step (engine.loop.simulate_batch): the atmosphere is computed once per step for the batch,
 and each job's numbers are exactly those it gives alone, whatever its batch.
+
+The optional output "budget" (``sweep.outputs``) is a last phase: once the grid is done,
+one error budget (engine.budget, six loops for both sections) per flux point and section,
+with the gains of the best finished grid job there (sweep.expand.budget_jobs), each budget
+job stored like any job (kind "budget", store.hdf5.record_from_budget; resumed the same way).
 """
 
 from __future__ import annotations
@@ -44,8 +49,10 @@ from caosweep.store.space import fmt_bytes, headroom_bytes
 from caosweep.sweep.backends import job_pool
 from caosweep.sweep.expand import (
     Job,
+    budget_jobs,
     flux_point,
     grid_jobs,
+    n_budget_jobs,
     n_grid_jobs,
     search1_jobs,
     search2_jobs,
@@ -154,6 +161,31 @@ def run_batch(cfg_jsons: tuple[str, ...], keys: tuple[str, ...], cache_dir: str 
                 for c, k, r, o in zip(cfgs, keys, results, observers)]
     except Exception:
         return [run_job(c, k, cache_dir, outputs) for c, k in zip(cfg_jsons, keys)]
+
+
+def run_budget_job(cfg_json: str, key: str, cache_dir: str | None) -> dict:
+    """Worker entry point of a budget job: the error budget (engine.budget.run_budget) of
+    the section ``run.stages`` of its configuration selects (1: stage 1 alone, 2: CAO), as
+    a store record (store.hdf5.record_from_budget); never raises."""
+    _set_worker_threads()
+    try:
+        from caosweep.config import config_from_dict
+        from caosweep.engine.budget import SECTIONS, run_budget
+
+        cfg = config_from_dict(json.loads(cfg_json))
+        t0 = time.perf_counter()
+        b = run_budget(cfg, cache_dir=cache_dir, stages=(cfg.run.stages,))
+        return hdf5.record_from_budget(key, b.summary(), SECTIONS[cfg.run.stages],
+                                       time.perf_counter() - t0)
+    except Exception as exc:                          # recorded, the sweep goes on
+        return _failed(key, exc)
+
+
+def run_budget_batch(cfg_jsons: tuple[str, ...], keys: tuple[str, ...],
+                     cache_dir: str | None, outputs: tuple[str, ...] = ()) -> list[dict]:
+    """Worker entry point of budget jobs (run one by one: each budget is a batch of its
+    own loops); ``outputs`` is unused."""
+    return [run_budget_job(c, k, cache_dir) for c, k in zip(cfg_jsons, keys)]
 
 
 def record_nbytes(rec: dict) -> int:
@@ -378,7 +410,8 @@ class SweepRunner:
                 except Exception:   # the jobs will fail one by one with the message
                     pass
 
-    def _execute(self, jobs: list[Job], finished: set[str], prog: SweepProgress) -> None:
+    def _execute(self, jobs: list[Job], finished: set[str], prog: SweepProgress,
+                 worker: Callable = run_batch, batch_size: int | None = None) -> None:
         with self._writing(self._max_growth):
             write_heatmaps(self.out)          # resume / end of a phase: /heatmaps current
         # jobs sharing a key are one simulation (e.g. stage 1 alone across a gain2 axis)
@@ -388,10 +421,10 @@ class SweepRunner:
         if not todo:
             return
         self._precalibrate(todo)
-        batches = make_batches(todo, self.batch_size, self.n_jobs)
+        batches = make_batches(todo, batch_size or self.batch_size, self.n_jobs)
         args = [(tuple(j.config.to_json() for j in b), tuple(j.key for j in b),
                  self.cache_dir, tuple(self.spec.outputs)) for b in batches]
-        records = (rec for recs in self._pool.imap_unordered(run_batch, args)  # as they finish
+        records = (rec for recs in self._pool.imap_unordered(worker, args)  # as they finish
                    for rec in recs)
         for rec in records:
             self._write_part(rec)
@@ -477,9 +510,11 @@ class SweepRunner:
                                                                 for j in s1})
                                   if "gain2_factor" in spec.axes else 0)
         total_est += n_grid if spec.uses_factors else 0
+        total_est += n_budget_jobs(spec)
         prog = SweepProgress(total=total_est)
         if not spec.uses_factors:
             self._execute(known, finished, prog)
+            self._run_budget([j for j in known if j.kind == "grid"], known, finished, prog)
             return prog
         self._execute(s1, finished, prog)
         opt1 = self.optimum("search1", "wfe_stage1_nm", s1)
@@ -491,7 +526,24 @@ class SweepRunner:
         self._rewrite_jobs(grid + s1 + s2)
         self._write_optima(opt1, opt2)
         self._execute(grid, finished, prog)
+        self._run_budget(grid, grid + s1 + s2, finished, prog)
         return prog
+
+    def _run_budget(self, grid: list[Job], others: list[Job], finished: set[str],
+                    prog: SweepProgress) -> None:
+        """The budget phase (module docstring); ``others``: every other job of the sweep
+        (the /jobs table is rewritten with them and the budget jobs)."""
+        if "budget" not in self.spec.outputs:
+            return
+        t = hdf5.read_table(self.out)
+        ok = t[(t["status"] == "ok") & (t["kind"] == "grid")]
+        wfe = dict(zip(ok["key"], ok["wfe_nm"].astype(float)))
+        start = max((j.index for j in others), default=-1) + 1
+        jobs = budget_jobs(self.spec, grid, wfe, start)
+        if not jobs:
+            return
+        self._rewrite_jobs(others + jobs)
+        self._execute(jobs, finished, prog, worker=run_budget_batch, batch_size=1)
 
     def _write_optima(self, opt1: dict, opt2: dict) -> None:
         pts = sorted(set(opt1) | set(opt2), key=str)

@@ -17,13 +17,18 @@
   with that stage-1 gain over ``gain_search2`` and keeps the gain of lowest final WFE (the
   paper's Sec. 3.1 individual optimisation).  The grid jobs then use ``factor x optimum``.
   Search jobs are jobs of the same sweep and are stored with ``kind`` = search1/search2.
+- **Error budget** (``sweep.outputs = ["budget"]``): after the grid, one budget job per flux
+  point and section (:func:`budget_jobs`; ``kind`` = "budget"), with the gains of the best
+  finished grid job there.  Its key (:func:`budget_key`) differs from that of the simulation
+  of the same configuration.
 """
 
 from __future__ import annotations
 
 import hashlib
 import itertools
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -37,7 +42,7 @@ class Job:
     """One simulation of a sweep."""
 
     index: int
-    kind: str                          # "grid", "search1" or "search2"
+    kind: str                          # "grid", "search1", "search2" or "budget"
     params: dict                       # mag, r0, beam, split, gain1, gain2, stages, factors
     axis_index: dict                   # axis name -> index on the axis (grid jobs)
     seed: int
@@ -186,3 +191,51 @@ def n_grid_jobs(spec: SweepSpec) -> int:
     for v in spec.axes.values():
         n *= len(v)
     return n
+
+
+def budget_key(cfg: SystemConfig) -> str:
+    """Content key of the error-budget job of ``cfg``: like :func:`job_key`, but distinct
+    from the key of the simulation of the same configuration."""
+    blob = f"budget|{__version__}|{cfg.to_json()}".encode()
+    return hashlib.sha256(blob).hexdigest()[:20]
+
+
+def budget_jobs(spec: SweepSpec, grid: list[Job], wfe_nm: dict[str, float],
+                start: int) -> list[Job]:
+    """The error-budget jobs of ``sweep.outputs = ["budget"]`` (empty without it).
+
+    Per flux point (magnitude, r0, beam, split; in grid order), at most two jobs: the CAO
+    budget (stages 2) with the configuration of the finished CAO grid job of lowest
+    ``wfe_nm`` there, and the stage-1 budget (stages 1) with that of the stage-1-alone grid
+    job of lowest ``wfe_nm``, or, without one, the stage 1 of that best CAO job (the same
+    loop: stage 1 does not see stage 2).  ``wfe_nm``: key -> final WFE of the finished ok
+    grid jobs (others absent or NaN).  Deterministic: a resumed sweep finds the same jobs.
+    """
+    if "budget" not in spec.outputs:
+        return []
+    best: dict[tuple, tuple[float, Job]] = {}
+    for j in grid:
+        w = wfe_nm.get(j.key, math.nan)
+        if not math.isfinite(w):
+            continue
+        k = (flux_point(j.params), int(j.params["stages"]))
+        if k not in best or w < best[k][0]:
+            best[k] = (w, j)
+    jobs = []
+    for fp in dict.fromkeys(flux_point(j.params) for j in grid):
+        for stages in (1, 2):
+            src = best.get((fp, stages)) or (best.get((fp, 2)) if stages == 1 else None)
+            if src is None:
+                continue
+            j = make_job(spec, start + len(jobs), "budget", dict(src[1].params, stages=stages),
+                         {})
+            jobs.append(replace(j, key=budget_key(j.config)))
+    return jobs
+
+
+def n_budget_jobs(spec: SweepSpec) -> int:
+    """How many budget jobs the whole grid gives at most (for the progress estimate)."""
+    if "budget" not in spec.outputs:
+        return 0
+    stages = spec.axes.get("stages", [spec.base.run.stages])
+    return len(search_points(spec)) * (2 if 2 in stages else 1)

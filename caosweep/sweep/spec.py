@@ -7,7 +7,8 @@ keys are documented in docs/SWEEPS.md; summary:
     [sweep]   name (str, [A-Za-z0-9_.-]), seed (int >= 0), duration_s (> 0), burn_in_s (>= 0,
               < duration_s), description (str), gain_search1 / gain_search2 (lists of gains
               for the individual optimum, used with gain factors), outputs (list of extra
-              per-job outputs: "speckle", "optical_gains"), fidelity ("physical" or
+              per-job outputs: "speckle", "optical_gains"; and "budget", the error budget
+              once per flux point, docs/SWEEPS.md), fidelity ("physical" or
               "fast", docs/FASTPATH.md)
     [system]  configuration overrides: dotted keys or nested tables (stage2.rate_hz = 1000)
     [axes]    mag, r0, split (grey fraction to stage 1), beam ("dichroic" or grey fractions),
@@ -30,7 +31,7 @@ AXES_ORDER = ("mag", "r0", "split", "beam", "gain1", "gain2", "gain1_factor", "g
               "stages")
 SWEEP_KEYS = {"name", "seed", "duration_s", "burn_in_s", "description", "gain_search1",
               "gain_search2", "outputs", "fidelity"}
-OUTPUTS = {"speckle", "optical_gains"}
+OUTPUTS = {"speckle", "optical_gains", "budget"}
 DEFAULT_GAIN_SEARCH1 = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 DEFAULT_GAIN_SEARCH2 = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 
