@@ -877,6 +877,89 @@ def fig_speckle(data: SweepData, out_dir: Path, notes: list[str]) -> list[Figure
 
 
 # ---------------------------------------------------------------------------------------
+# optional output: the error budget per flux point
+# ---------------------------------------------------------------------------------------
+def fig_budget(data: SweepData, out_dir: Path, notes: list[str]) -> list[FigureOut]:
+    """Stacked error budget per (r0, magnitude), from the budget jobs of
+    ``sweep.outputs = ["budget"]`` (/results/budget_*): one panel per r0, per magnitude
+    (and beam/split) two bars side by side, stage 1 alone and CAO, each the WFE^2 of the
+    four terms stacked, with the measured total's WFE^2 marked (the gap is the terms'
+    cross-correlation, engine.budget)."""
+    from caosweep.report.budget import TERM_COLORS
+    from caosweep.store.hdf5 import ANNULI, BUDGET_TERMS
+
+    t = data.table
+    b = t[(t["kind"] == "budget") & (t["status"] == "ok")] if "kind" in t else t.iloc[:0]
+    arrays = {n: read_rows(data.path, f"budget_{n}", b["key"])
+              for n in ("wfe_nm", "wfe_difference_nm", "annulus_contrast",
+                        "decorrelation_time_s")}
+    b = b[b["key"].isin([k for k, v in arrays["wfe_nm"].items() if np.isfinite(v).any()])]
+    if not len(b):
+        notes.append("budget: /results/budget_wfe_nm holds no finished budget.")
+        return []
+    terms = BUDGET_TERMS[1:5]                       # the four stacked terms
+    r0s = sorted(b["r0"].unique())
+    n_points = len(b.drop_duplicates(["r0", "mag", "beam", "split"]))
+    fig = _new_figure(min(18.0, max(6.0, 2.5 + 1.3 * n_points)), 4.6)
+    axes = fig.subplots(1, len(r0s), squeeze=False, sharey=True)[0]
+    rows = []
+    vary = [c for c in ("beam", "split") if b[c].nunique() > 1]
+    for ax, r0 in zip(axes, r0s):
+        sub = b[b["r0"] == r0].sort_values(["mag", "beam", "split", "stages"])
+        points = list(dict.fromkeys(zip(sub["mag"], sub["beam"], sub["split"])))
+        for x, (mag, beam, split) in enumerate(points):
+            at = sub[(sub["mag"] == mag) & (sub["beam"] == beam) & (sub["split"] == split)]
+            for _, row in at.iterrows():
+                cao = int(row["stages"]) == 2
+                xb = x + (0.21 if cao else -0.21)
+                w = arrays["wfe_nm"][row["key"]]
+                bottom = 0.0
+                for i, term in enumerate(BUDGET_TERMS):
+                    v = float(w[i]) if np.isfinite(w[i]) else 0.0
+                    if term in terms:
+                        ax.bar(xb, v ** 2, 0.4, bottom=bottom, color=TERM_COLORS[term],
+                               hatch="//" if cao else None, edgecolor="white", lw=0.5)
+                        bottom += v ** 2
+                    rows.append({"r0": r0, "mag": mag, "beam": beam, "split": split,
+                                 "section": "cao" if cao else "stage1",
+                                 "gain1": row["gain1"], "gain2": row["gain2"] if cao
+                                 else math.nan, "term": term, "wfe_nm": w[i],
+                                 "wfe2_nm2": w[i] ** 2,
+                                 "wfe_difference_nm": arrays["wfe_difference_nm"][
+                                     row["key"]][i],
+                                 **{f"contrast_{a}": arrays["annulus_contrast"][
+                                     row["key"]][i, j] for j, a in enumerate(ANNULI)},
+                                 **{f"decorrelation_time_{a}_s": arrays[
+                                     "decorrelation_time_s"][row["key"]][i, j]
+                                    for j, a in enumerate(ANNULI)}})
+                tot = float(w[0])
+                ax.plot([xb - 0.2, xb + 0.2], [tot ** 2] * 2, color="black", lw=2)
+                ax.text(xb, max(bottom, tot ** 2), "CAO" if cao else "1", ha="center",
+                        va="bottom", fontsize=7)
+        labels = [f"I = {m:g}" + "".join(f"\n{c} {v:g}" if c == "split" else f"\n{v}"
+                                         for c, v in zip(("beam", "split"), (bm, sp))
+                                         if c in vary) for m, bm, sp in points]
+        ax.set_xticks(range(len(points)), labels, fontsize=8)
+        ax.set_title(f"r0 = {r0:.3g} m", fontsize=9)
+        ax.grid(True, axis="y", alpha=0.3)
+    axes[0].set_ylabel("WFE$^2$ [nm$^2$]")
+    handles = [Rectangle((0, 0), 1, 1, color=TERM_COLORS[term], label=term) for term in terms]
+    handles += [Rectangle((0, 0), 1, 1, facecolor="0.8", hatch="//", edgecolor="white",
+                          label="CAO (hatched); 1 = stage 1 alone"),
+                Line2D([], [], color="black", lw=2, label="total (measured)")]
+    axes[-1].legend(handles=handles, fontsize=7)
+    _suptitle(fig, data, "Error budget per (r0, magnitude): stage 1 alone and CAO")
+    png, csv = _save(fig, out_dir, "budget", pd.DataFrame(rows))
+    return [FigureOut("budget", "Error budget", "WFE^2 of the residual's terms (fitting, "
+                      "servo-lag, aliasing, noise; docs/physics/budget.md) stacked, for "
+                      "stage 1 alone and the CAO at each flux point, with the gains of the "
+                      "best grid job there; the black line is the measured total (above or "
+                      "below the stack by the terms' cross-correlation).  The CSV also "
+                      "holds each term's A1-A3 contrast and decorrelation times.", "",
+                      png, csv)]
+
+
+# ---------------------------------------------------------------------------------------
 # which figures a sweep allows
 # ---------------------------------------------------------------------------------------
 FigureFunc = Callable[[SweepData, Path, list], list]
@@ -905,6 +988,9 @@ FIGURES: tuple[tuple[str, FigureFunc, Callable[[SweepData], str]], ...] = (
     ("CORRCOEFF", fig_speckle,
      lambda d: "" if (d.inventory["speckle"] or "speckle_corr" in d.inventory["results_arrays"])
      else "the sweep holds no speckle outputs (sweep.outputs = [\"speckle\"])"),
+    ("budget", fig_budget,
+     lambda d: "" if "budget_wfe_nm" in d.inventory["results_arrays"]
+     else "the sweep holds no error budget (sweep.outputs = [\"budget\"])"),
 )
 
 
