@@ -245,6 +245,35 @@ def test_unwritable_outputs_one_line_exit_2_before_any_work(finished, args, path
     assert path.format(**fill) in line and "cannot write there (" in line
 
 
+@pytest.mark.parametrize("args,path", [
+    (["analyze", "--plot", "/proc/an"], "/proc/an"),
+    (["optical-gains", "--plot", "/proc/og.png"], "/proc/og.png"),
+    (["speckle", "--plot", "/proc/sp"], "/proc/sp"),
+    (["budget", "--plot", "/proc/bu"], "/proc/bu"),
+])
+def test_unwritable_plot_dir_one_line_exit_2_before_any_work(args, path, monkeypatch):
+    """``--plot`` of the single-configuration commands is checked like ``--out`` above."""
+    import caosweep.cli.analyze
+    import caosweep.engine.budget
+    import caosweep.engine.calibration
+    import caosweep.engine.optical_gains
+    import caosweep.engine.speckle
+
+    def no_work(*a, **k):
+        raise AssertionError("work started before the output was checked")
+
+    for mod, name in ((caosweep.cli.analyze, "run_analysis"),
+                      (caosweep.engine.budget, "run_budget"),
+                      (caosweep.engine.calibration, "calibrate"),
+                      (caosweep.engine.optical_gains, "estimate_optical_gains"),
+                      (caosweep.engine.speckle, "run_speckle")):
+        monkeypatch.setattr(mod, name, no_work)
+    code, _, err = run_cli(args)
+    assert code == 2
+    line = _one_line(err)
+    assert f"--plot {path}" in line and "cannot write there (" in line
+
+
 # ---- a full disk ---------------------------------------------------------------------------
 
 def _limit_file_size(limit_bytes: int):

@@ -39,6 +39,8 @@ def write(tmp_path, text, name="spec.toml"):
     ("[sweep]\nname = 'x'\n[axes]\ngain1 = [0.5]\ngain1_factor = [1.0]\n", "not both"),
     ("[sweep]\nname = 'x'\n[axes]\nbeam = ['prism']\n", "axes.beam: values must be"),
     ("[sweep\nname = 'x'\n", "TOML syntax error"),
+    ("[sweep]\nname = 'x'\noutputs = ['budget', 'psd']\n",
+     "sweep.outputs: must be a list of ['budget', 'optical_gains', 'speckle'], got"),
 ])
 def test_bad_specs_name_file_and_key(tmp_path, text, needle):
     p = write(tmp_path, text)
@@ -219,6 +221,58 @@ def test_optional_outputs_speckle_and_optical_gains_are_stored_and_reported(tmp_
     build_report(out, tmp_path / "rep")
     html = (tmp_path / "rep" / "index.html").read_text()
     assert "speckle.png" in html and "optical_gains.png" in html
+
+
+def test_budget_output_is_stored_per_flux_point_and_reported(tmp_path, env_cache):
+    """outputs = ["budget"]: after the grid, one budget job per flux point and section
+    (stage 1 alone, CAO) with the best grid job's gains; its terms are stored as plain
+    arrays in /results (one row per term of BUDGET_TERMS), the report draws them, and a
+    second run finds everything done (resume: same budget keys)."""
+    from caosweep.engine.budget import TERMS
+    from caosweep.report import build_report
+    from caosweep.store.hdf5 import BUDGET_ARRAYS, BUDGET_TERMS
+
+    assert BUDGET_TERMS == ("total", *TERMS, "quadrature_sum")
+    text = small_spec_text(axes="mag = [5.0]\ngain2 = [0.3, 0.6]\nstages = [2]",
+                           duration=0.02, extra_sweep='outputs = ["budget"]')
+    spec = parse_spec_text(text, str(tmp_path / "s.toml"))
+    out = tmp_path / "r.h5"
+    prog = SweepRunner(spec, out, n_jobs=1).run()
+    assert prog.total == prog.done == 4
+    t = read_table(out)
+    assert (t["status"] == "ok").all(), t["message"].tolist()
+    grid, bud = t[t["kind"] == "grid"], t[t["kind"] == "budget"]
+    assert sorted(bud["stages"]) == [1, 2]
+    best = grid.loc[grid["wfe_nm"].idxmin()]
+    assert (bud["gain1"] == best["gain1"]).all()
+    assert bud.loc[bud["stages"] == 2, "gain2"].item() == best["gain2"]
+    assert not set(bud["key"]) & set(grid["key"])
+    with h5py.File(out) as f:
+        r = f["results"]
+        rows = [k.decode() for k in r["key"][:]]
+        n_sep = r["budget_separation_lambda_d"].shape[0]
+        assert [s.decode() for s in r["budget_terms"][:]] == list(BUDGET_TERMS)
+        assert h5py.check_string_dtype(r["budget_terms"].dtype).encoding == "utf-8"
+        assert r["budget_wfe_nm"].shape == (4, 6) and r["budget_contrast"].shape == (4, 6,
+                                                                                     n_sep)
+        assert r["budget_decorrelation_time_s"].shape == (4, 6, 3)
+        assert r["budget_runs_wfe_nm"].shape == (4, 3)
+        assert all(r[n].dtype == np.float64 for n in BUDGET_ARRAYS)
+        w = r["budget_wfe_nm"][:]
+        for key in grid["key"]:
+            assert np.isnan(w[rows.index(key)]).all()
+        for _, row in bud.iterrows():
+            wb = w[rows.index(row["key"])]
+            assert np.all(wb[:5] >= 0) and wb[0] > 0
+            assert wb[-1] == pytest.approx(np.sqrt(np.sum(wb[1:5] ** 2)))
+            assert row["wfe_nm"] == wb[0]
+    rep = build_report(out, tmp_path / "rep")
+    assert "budget" in [f.name for f in rep.figures]
+    assert "budget.png" in (tmp_path / "rep" / "index.html").read_text()
+    csv = (tmp_path / "rep" / "budget.csv").read_text().splitlines()
+    assert len(csv) == 1 + 2 * len(BUDGET_TERMS)
+    again = SweepRunner(spec, out, n_jobs=1).run()
+    assert again.skipped == 4 and len(read_table(out)) == 4
 
 
 def test_jobs_sharing_a_key_run_once(tmp_path, env_cache):

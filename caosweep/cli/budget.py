@@ -47,6 +47,10 @@ def register(app: typer.Typer) -> None:
         """
         from caosweep.engine.budget import SECTIONS, TERMS, run_budget
 
+        if plot:
+            from caosweep.cli.run import check_writable_dir
+
+            check_writable_dir(Path(plot), "--plot")          # before any work
         cfg = job_config(sets, stages=None, r0=r0, mag=mag, split=split, dichroic=dichroic,
                          gain1=gain1, gain2=gain2, duration=duration, burn_in=burn_in,
                          seed=seed, noise=None)

@@ -70,6 +70,9 @@ def register(app: typer.Typer) -> None:
 
         if not spacing > 0:
             raise ConfigError(f"--spacing: must be > 0, got {spacing:g}")
+        if plot:
+            from caosweep.cli.run import check_writable_file
+            check_writable_file(Path(plot), "--plot")         # before any work
         cfg = job_config(sets, stages=None, r0=r0, mag=mag, split=split, dichroic=dichroic,
                          gain1=gain1, gain2=None, duration=None, burn_in=burn_in, seed=seed,
                          noise=None)
