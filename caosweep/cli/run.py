@@ -285,5 +285,8 @@ def _dry_run(runner, out_path: Path) -> None:
     if spec.uses_factors:
         typer.echo("gain factors: the stage-2 search and the grid jobs are listed once the "
                    "individual optima are known (after the stage-1 search below)")
+    if "budget" in spec.outputs:
+        typer.echo("outputs budget: the budget jobs (one per flux point and section) are "
+                   "known once the grid has finished")
     with pd.option_context("display.max_rows", 500, "display.width", 160):
         typer.echo(df.to_string(index=False))
