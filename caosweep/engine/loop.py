@@ -114,7 +114,8 @@ def simulate(cfg: SystemConfig, calibration: Calibration | None = None,
     ``turbulence=False`` runs the loop on a flat wavefront (null tests); ``disturbance``
     replaces the atmosphere by a function of time returning an (n, n) OPD map [m] (step
     tests).  ``observer`` (optional) may define ``stage1_residual(step, opd_m)`` (the
-    stage-1 residual over the pupil pixels, every step after the burn-in) and
+    stage-1 residual over the pupil pixels, every step after the burn-in),
+    ``stage2_residual(step, opd_m)`` (the stage-2 residual the pyramid measures, likewise) and
     ``science_frame(step, psf, coro)`` (every short-exposure science image after the
     burn-in); it must not modify its arguments.  ``keep_step_series`` stores the per-step
     WFE in ``result.wfe_step_series_nm``.  With ``stage2.optical_gain_compensation`` the
@@ -233,6 +234,7 @@ class _Job:
         self.mask = pupil.mask
         self.observer = observer
         self.want_r1 = observer is not None and hasattr(observer, "stage1_residual")
+        self.want_r2 = observer is not None and hasattr(observer, "stage2_residual")
         self.want_frames = observer is not None and hasattr(observer, "science_frame")
         _, rng_n1, rng_n2 = job_seeds(run.seed)
         self.ph1 = photons_per_subap_frame(cfg, 1)
@@ -316,6 +318,8 @@ class _Job:
         if self.two:
             r2 = np.empty(r1.size)
             self.wfe_2[k] = add_std(r1, self.dm2, r2)
+            if self.want_r2 and k >= self.burn_steps:
+                self.observer.stage2_residual(k, r2)
             final = r2
             u2 = self.ctl2.step(self._stage2_signal(r2))
             self.dm2 = self.dm2_mirror.surface_m(self.s2.commands(u2))

@@ -4,9 +4,19 @@ Method (Deo et al. 2018, "A modal approach to optical gain compensation for the 
 wavefront sensor", Proc. SPIE 10703, 1070320; paper Sec. 3.1): the pyramid is a
 non-linear sensor whose response to a small mode shrinks when residual phase is present.
 Its *optical gain* for mode ``i`` is the ratio of the mode's interaction-matrix column
-measured around the residual phase to the one measured on a flat wavefront.  Here the
-residual is the one stage 2 works on: stage-1 residual phase screens ``phi_k`` recorded
-during a stage-1 run (``run.stages = 1``) of the same configuration, after the burn-in.
+measured around the residual phase to the one measured on a flat wavefront.  The residual
+is the one the pyramid sees (``operating_point``):
+
+* ``"cao"`` (default): in closed loop the pyramid sits after DM2 and measures the CAO
+  residual ``r2 = r1 + DM2``.  Screens ``phi_k`` of ``r2`` are recorded during a CAO run
+  (``run.stages = 2``) of the same configuration after the burn-in, and the gains are
+  iterated with compensation on (gains -> compensated loop -> new residual -> gains,
+  :func:`estimate_optical_gains`) until the mean changes by less than
+  ``DEFAULT_TOLERANCE``: the first run is the uncompensated loop, every later one divides
+  the stage-2 modal estimates by the previous gains.
+* ``"stage1"``: stage-1 residual screens from a stage-1 run (``run.stages = 1``), the
+  residual stage 2 would start from (an upper bound of the residual, a lower bound of the
+  gains).
 
 For every mode ``i`` (DM surface ``m_i`` of the KL command ``M[:, i]``) and screen ``k``
 the noise-free push-pull response around ``phi_k`` is
@@ -53,11 +63,17 @@ DEFAULT_SPACING_S = 0.01
 #: Smallest optical gain the compensation divides by (guards against a diverging
 #: 1 / OG for an unsensed mode; never reached at the paper's operating points).
 COMPENSATION_FLOOR = 0.05
+#: The CAO iteration stops when the mean gain changes by less than this fraction (issue 16).
+DEFAULT_TOLERANCE = 0.02
+#: At most this many CAO runs (the first without compensation); measured: 2-3 suffice.
+DEFAULT_MAX_ITERATIONS = 6
+#: Where the residual screens come from (module docstring).
+OPERATING_POINTS = ("cao", "stage1")
 
 
 @dataclass(frozen=True)
 class OpticalGains:
-    """Optical gains of the stage-2 modes around stage-1 residual screens.
+    """Optical gains of the stage-2 modes around residual screens.
 
     Attributes
     ----------
@@ -68,6 +84,10 @@ class OpticalGains:
     r0_m : Fried parameter of the run at 550 nm [m] (NaN if not from a run).
     mag_I : guide-star I magnitude of the run (NaN if not from a run).
     spacing_s : time between screens [s] (NaN if not from a run).
+    operating_point : "cao" (CAO residual screens), "stage1" (stage-1 residual screens) or
+        "" (screens given directly).
+    iteration_means : mean gain after each CAO run of the iteration (the last is
+        ``mean``); one entry for the stage-1 operating point.
     """
 
     gains: np.ndarray
@@ -77,6 +97,13 @@ class OpticalGains:
     r0_m: float = math.nan
     mag_I: float = math.nan
     spacing_s: float = math.nan
+    operating_point: str = ""
+    iteration_means: tuple[float, ...] = ()
+
+    @property
+    def iterations(self) -> int:
+        """Runs of the loop the gains took (CAO: compensated iterations + 1)."""
+        return len(self.iteration_means)
 
     @property
     def n_modes(self) -> int:
@@ -113,6 +140,9 @@ class OpticalGains:
             "residual_rms_rad_at_wfs": float(np.sqrt(np.mean(rad ** 2))),
             "wavelength_m": self.wavelength_m, "r0_m": f(self.r0_m), "mag_I": f(self.mag_I),
             "spacing_s": f(self.spacing_s),
+            "operating_point": self.operating_point or None,
+            "iterations": self.iterations,
+            "iteration_means": [float(v) for v in self.iteration_means],
         }
 
 
@@ -199,19 +229,26 @@ def compensated_reconstructor(reconstructor: np.ndarray, optical_gains: np.ndarr
 
 
 class ResidualScreenCollector:
-    """Loop observer keeping a copy of the stage-1 residual every ``every_steps`` steps
-    after the burn-in (``stage1_residual`` hook of :func:`caosweep.engine.loop.simulate`),
-    at most ``max_screens`` of them."""
+    """Loop observer keeping a copy of the residual of ``stage`` (1: the stage-1 residual
+    ``r1``, 2: the CAO residual ``r2`` the pyramid measures) every ``every_steps`` steps
+    after the burn-in, at most ``max_screens`` of them.  It answers the loop's
+    ``stage1_residual`` or ``stage2_residual`` hook (:func:`caosweep.engine.loop.simulate`),
+    never both."""
 
-    def __init__(self, every_steps: int, max_screens: int):
+    def __init__(self, every_steps: int, max_screens: int, stage: int = 1):
         if every_steps < 1 or max_screens < 1:
             raise ValueError("every_steps and max_screens must be >= 1")
+        if stage not in (1, 2):
+            raise ValueError(f"stage must be 1 or 2, got {stage}")
         self.every_steps = int(every_steps)
         self.max_screens = int(max_screens)
+        self.stage = stage
         self._first: int | None = None
         self.screens: list[np.ndarray] = []
+        # the loop looks the hook up by name: only the one of this stage exists
+        setattr(self, f"stage{stage}_residual", self._record)
 
-    def stage1_residual(self, step: int, opd_m: np.ndarray) -> None:
+    def _record(self, step: int, opd_m: np.ndarray) -> None:
         if self._first is None:
             self._first = step
         if len(self.screens) < self.max_screens and (step - self._first) % self.every_steps \
@@ -225,45 +262,74 @@ class ResidualScreenCollector:
         return np.vstack(self.screens)
 
 
-def stage1_residual_config(cfg: SystemConfig, n_screens: int, spacing_s: float
-                           ) -> SystemConfig:
-    """The stage-1-only run that records ``n_screens`` residual screens ``spacing_s``
-    apart after the burn-in: ``run.stages = 1``, ``run.duration_s = burn-in + n_screens x
-    spacing``, no science images (``science.psf_every_steps`` beyond the run), and no
-    optical-gain compensation (stage 2 is not run)."""
+def residual_config(cfg: SystemConfig, n_screens: int, spacing_s: float,
+                    operating_point: str = "cao", compensate: bool = False) -> SystemConfig:
+    """The run that records ``n_screens`` residual screens ``spacing_s`` apart after the
+    burn-in: ``run.duration_s = burn-in + n_screens x spacing`` (whole stage-1 frames), no
+    science images (``science.psf_every_steps`` beyond the run); ``run.stages = 1`` for the
+    ``"stage1"`` operating point, 2 for ``"cao"``, on the physical path (the screens feed the
+    full-sampling pyramid) with optical-gain compensation if ``compensate``."""
     if n_screens < 1:
         raise ValueError(f"n_screens must be >= 1, got {n_screens}")
+    if operating_point not in OPERATING_POINTS:
+        raise ValueError(f"operating_point must be one of {OPERATING_POINTS}, got "
+                         f"{operating_point!r}")
     every = max(1, int(round(spacing_s / cfg.step_s)))
     n_steps = every * n_screens
     n_steps += (-n_steps) % cfg.rate_ratio           # whole stage-1 frames
     burn = cfg.run.burn_in_s
     duration = burn + (n_steps + cfg.rate_ratio) * cfg.step_s
-    out = apply_overrides(cfg, {"run.stages": 1, "run.duration_s": duration,
-                                "science.psf_every_steps": 100000})
-    return replace(out, stage2=replace(out.stage2, optical_gain_compensation=False))
+    cao = operating_point == "cao"
+    out = apply_overrides(cfg, {"run.stages": 2 if cao else 1, "run.duration_s": duration,
+                                "science.psf_every_steps": 100000,
+                                "run.fidelity": "physical"})
+    return replace(out, stage2=replace(out.stage2,
+                                       optical_gain_compensation=cao and compensate))
+
+
+def stage1_residual_config(cfg: SystemConfig, n_screens: int, spacing_s: float
+                           ) -> SystemConfig:
+    """:func:`residual_config` at the stage-1 operating point (stage 1 alone, no
+    compensation)."""
+    return residual_config(cfg, n_screens, spacing_s, "stage1")
+
+
+def collect_residuals(cfg: SystemConfig, n_screens: int = DEFAULT_N_SCREENS,
+                      spacing_s: float = DEFAULT_SPACING_S,
+                      calibration: Calibration | None = None, cache_dir=None,
+                      operating_point: str = "cao",
+                      optical_gains: np.ndarray | None = None) -> np.ndarray:
+    """Residual screens (n_screens, n_valid) [m] the pyramid works around, from a run of
+    ``cfg`` (same turbulence, star, beam split, gains and seed; :func:`residual_config`):
+    the CAO residual ``r2`` of a CAO run compensated by ``optical_gains`` (uncompensated if
+    None), or the stage-1 residual of a stage-1 run.  Raises RuntimeError if the loop
+    diverges."""
+    from caosweep.engine.loop import simulate
+
+    cao = operating_point == "cao"
+    run_cfg = residual_config(cfg, n_screens, spacing_s, operating_point,
+                              compensate=optical_gains is not None)
+    every = max(1, int(round(spacing_s / cfg.step_s)))
+    obs = ResidualScreenCollector(every, n_screens, stage=2 if cao else 1)
+    res = simulate(run_cfg, calibration=calibration, cache_dir=cache_dir, observer=obs,
+                   optical_gains=optical_gains if cao else None)
+    if res.status != "ok":
+        raise RuntimeError(f"{'CAO' if cao else 'stage-1'} run for the residual screens: "
+                           f"{res.status} ({res.message})")
+    screens = obs.array()
+    if screens.shape[0] < n_screens:
+        raise RuntimeError(f"the run recorded {screens.shape[0]} screens, wanted "
+                           f"{n_screens}")
+    return screens
 
 
 def collect_stage1_residuals(cfg: SystemConfig, n_screens: int = DEFAULT_N_SCREENS,
                              spacing_s: float = DEFAULT_SPACING_S,
                              calibration: Calibration | None = None, cache_dir=None
                              ) -> np.ndarray:
-    """Stage-1 residual screens (n_screens, n_valid) [m] from a stage-1 run of ``cfg``
-    (same turbulence, star, beam split, gains and seed; see :func:`stage1_residual_config`).
-    Raises RuntimeError if the stage-1 loop diverges."""
-    from caosweep.engine.loop import simulate
-
-    run_cfg = stage1_residual_config(cfg, n_screens, spacing_s)
-    every = max(1, int(round(spacing_s / cfg.step_s)))
-    obs = ResidualScreenCollector(every, n_screens)
-    res = simulate(run_cfg, calibration=calibration, cache_dir=cache_dir, observer=obs)
-    if res.status != "ok":
-        raise RuntimeError(f"stage-1 run for the residual screens: {res.status} "
-                           f"({res.message})")
-    screens = obs.array()
-    if screens.shape[0] < n_screens:
-        raise RuntimeError(f"stage-1 run recorded {screens.shape[0]} screens, wanted "
-                           f"{n_screens}")
-    return screens
+    """Stage-1 residual screens (n_screens, n_valid) [m] (:func:`collect_residuals` at the
+    ``"stage1"`` operating point)."""
+    return collect_residuals(cfg, n_screens, spacing_s, calibration, cache_dir, "stage1")
 
 
 def optical_gains_for_screens(calibration: Calibration, residual_screens_m: np.ndarray,
@@ -283,19 +349,42 @@ def optical_gains_for_screens(calibration: Calibration, residual_screens_m: np.n
 
 def estimate_optical_gains(cfg: SystemConfig, n_screens: int = DEFAULT_N_SCREENS,
                            spacing_s: float = DEFAULT_SPACING_S,
-                           calibration: Calibration | None = None, cache_dir=None
-                           ) -> OpticalGains:
+                           calibration: Calibration | None = None, cache_dir=None,
+                           operating_point: str = "cao",
+                           tolerance: float = DEFAULT_TOLERANCE,
+                           max_iterations: int = DEFAULT_MAX_ITERATIONS) -> OpticalGains:
     """Optical gains of the stage-2 pyramid at the operating point of ``cfg``.
 
-    Runs stage 1 alone for ``cfg`` (r0, magnitude, beam split, stage-1 gain, seed),
-    records ``n_screens`` residual screens ``spacing_s`` apart after the burn-in
-    (:func:`collect_stage1_residuals`) and computes the modal optical gains around them
-    (:func:`modal_optical_gains`; Deo et al. 2018).
+    ``operating_point = "cao"`` (default): the residual the pyramid measures in closed loop.
+    A CAO run of ``cfg`` without compensation records ``n_screens`` CAO residual screens
+    ``spacing_s`` apart after the burn-in and gives gains ``OG_1``
+    (:func:`modal_optical_gains`; Deo et al. 2018); run ``j`` compensates the stage-2
+    reconstructor by ``OG_(j-1)`` (``diag(1 / OG) R``) and gives ``OG_j``; the iteration
+    stops when ``|mean OG_j - mean OG_(j-1)| < tolerance x mean OG_(j-1)`` or after
+    ``max_iterations`` runs.  Every run has the same seed, so the screens differ only by the
+    loop's correction.
+
+    ``operating_point = "stage1"``: one stage-1 run of ``cfg`` and the gains around its
+    residual (:func:`collect_stage1_residuals`).
     """
+    if operating_point not in OPERATING_POINTS:
+        raise ValueError(f"operating_point must be one of {OPERATING_POINTS}, got "
+                         f"{operating_point!r}")
+    if max_iterations < 1 or not tolerance > 0:
+        raise ValueError("max_iterations must be >= 1 and tolerance > 0")
     cal = calibration if calibration is not None else calibrate(cfg, cache_dir=cache_dir)
-    screens = collect_stage1_residuals(cfg, n_screens, spacing_s, calibration=cal)
-    return optical_gains_for_screens(cal, screens, r0_m=cfg.atmosphere.r0_m,
-                                     mag_I=cfg.star.mag_I, spacing_s=spacing_s)
+    context = dict(r0_m=cfg.atmosphere.r0_m, mag_I=cfg.star.mag_I, spacing_s=spacing_s,
+                   operating_point=operating_point)
+    gains, means = None, []
+    for _ in range(1 if operating_point == "stage1" else max_iterations):
+        screens = collect_residuals(cfg, n_screens, spacing_s, cal, cache_dir,
+                                    operating_point, optical_gains=gains)
+        og = optical_gains_for_screens(cal, screens, **context)
+        means.append(og.mean)
+        gains = og.gains
+        if len(means) > 1 and abs(means[-1] - means[-2]) < tolerance * means[-2]:
+            break
+    return replace(og, iteration_means=tuple(means))
 
 
 def optical_gain_arrays(og: OpticalGains) -> dict[str, np.ndarray]:
