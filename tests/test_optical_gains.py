@@ -17,6 +17,7 @@ from caosweep.engine.optical_gains import (
     COMPENSATION_FLOOR,
     OpticalGains,
     ResidualScreenCollector,
+    collect_residuals,
     collect_stage1_residuals,
     compensated_reconstructor,
     estimate_optical_gains,
@@ -82,9 +83,11 @@ def test_gains_decrease_as_the_residual_grows(cal, stage1_screens):
 
 def test_better_seeing_gives_larger_gains(cfg, cal):
     good = estimate_optical_gains(apply_overrides(cfg, {"atmosphere.r0_m": 0.157}),
-                                  n_screens=4, spacing_s=0.005, calibration=cal)
+                                  n_screens=4, spacing_s=0.005, calibration=cal,
+                                  operating_point="stage1")
     bad = estimate_optical_gains(apply_overrides(cfg, {"atmosphere.r0_m": 0.10}),
-                                 n_screens=4, spacing_s=0.005, calibration=cal)
+                                 n_screens=4, spacing_s=0.005, calibration=cal,
+                                 operating_point="stage1")
     assert good.summary()["residual_rms_nm"] < bad.summary()["residual_rms_nm"]
     assert good.mean > bad.mean
     assert np.mean(good.gains > bad.gains) > 0.9
@@ -96,6 +99,59 @@ def test_collector_spacing_and_count():
     for k in range(10, 20):
         c.stage1_residual(k, np.full(4, float(k)))
     np.testing.assert_array_equal(c.array()[:, 0], [10.0, 13.0])
+
+
+def test_collector_answers_one_hook_only():
+    """The loop calls a hook if the observer has it: a stage-2 collector must not also
+    collect the stage-1 residual."""
+    c2 = ResidualScreenCollector(every_steps=1, max_screens=3, stage=2)
+    assert hasattr(c2, "stage2_residual") and not hasattr(c2, "stage1_residual")
+    c1 = ResidualScreenCollector(every_steps=1, max_screens=3)
+    assert hasattr(c1, "stage1_residual") and not hasattr(c1, "stage2_residual")
+    with pytest.raises(ValueError):
+        ResidualScreenCollector(1, 1, stage=3)
+
+
+@pytest.fixture(scope="module")
+def good_seeing(cfg):
+    """r0 = 0.3 m, no noise: the reduced stage 2 then clearly lowers the residual."""
+    return apply_overrides(cfg, {"atmosphere.r0_m": 0.3, "run.noise": False})
+
+
+def test_cao_screens_are_the_cao_residual(good_seeing, cal):
+    """CAO screens have the RMS of the CAO residual of a run of the same configuration
+    (same seed), below the stage-1 residual the pyramid would see without DM2."""
+    screens = collect_residuals(good_seeing, n_screens=4, spacing_s=0.005, calibration=cal)
+    res = simulate(apply_overrides(good_seeing, {"run.stages": 2, "run.duration_s": 0.08,
+                                                 "science.psf_every_steps": 100000}),
+                   calibration=cal)
+    rms = screens.std(axis=1) * 1e9
+    assert screens.shape == (4, cal.pupil.n_valid)
+    assert rms.mean() == pytest.approx(res.wfe_stage2_nm, rel=0.3)
+    s1 = collect_stage1_residuals(good_seeing, n_screens=4, spacing_s=0.005,
+                                  calibration=cal)
+    assert rms.mean() < 0.97 * (s1.std(axis=1) * 1e9).mean()
+
+
+def test_cao_operating_point_iterates_with_compensation(good_seeing, cal):
+    """Default operating point: CAO residual, iterated until the mean changes by < 2 %;
+    a smaller residual than stage 1's gives larger gains (Strehl law)."""
+    cao = estimate_optical_gains(good_seeing, n_screens=4, spacing_s=0.005,
+                                 calibration=cal)
+    s1 = estimate_optical_gains(good_seeing, n_screens=4, spacing_s=0.005,
+                                calibration=cal, operating_point="stage1")
+    assert cao.operating_point == "cao" and s1.operating_point == "stage1"
+    assert s1.iterations == 1 and 2 <= cao.iterations < 6
+    m = cao.iteration_means
+    assert abs(m[-1] - m[-2]) < 0.02 * m[-2] and cao.mean == m[-1]
+    assert cao.mean > s1.mean
+    assert cao.summary()["residual_rms_nm"] < s1.summary()["residual_rms_nm"]
+    # one run only when asked: the first, uncompensated one
+    one = estimate_optical_gains(good_seeing, n_screens=4, spacing_s=0.005,
+                                 calibration=cal, max_iterations=1)
+    assert one.iterations == 1 and one.mean == pytest.approx(m[0], rel=1e-12)
+    with pytest.raises(ValueError):
+        estimate_optical_gains(good_seeing, calibration=cal, operating_point="nowhere")
 
 
 def test_stage1_screens_are_the_stage1_residual(cfg, cal, stage1_screens):
@@ -183,10 +239,28 @@ def test_cli_json_and_plot(tmp_path, cache_dir, monkeypatch):
     assert len(doc["optical_gains"]) == SMALL_SYSTEM["stage2.n_modes"]
     assert doc["mean"] == pytest.approx(np.mean(doc["optical_gains"]))
     assert doc["r0_m"] == 0.157 and doc["n_screens"] == 2
+    assert doc["operating_point"] == "cao" and doc["iterations"] >= 1
+    assert len(doc["iteration_means"]) == doc["iterations"]
+    assert 0 < doc["stage1_mean"] < 1 and doc["stage1_residual_rms_nm"] > 0
     assert png.stat().st_size > 0
+    text = CliRunner().invoke(app, ["optical-gains", "--r0", "0.157", "--screens", "1",
+                                    "--burn-in", "0.05", "--operating-point", "stage1",
+                                    "--json", *sets])
+    assert text.exit_code == 0, text.output
+    doc1 = json.loads(text.output)
+    assert doc1["operating_point"] == "stage1" and doc1["iterations"] == 1
+    assert doc1["stage1_mean"] == doc1["mean"]
     text = CliRunner().invoke(app, ["optical-gains", "--r0", "0.157", "--screens", "1",
                                     "--burn-in", "0.05", *sets])
     assert text.exit_code == 0 and "mean optical gain over 20 modes" in text.output
+    assert "around the stage-1 residual instead" in text.output
+
+
+def test_cli_rejects_an_unknown_operating_point():
+    from conftest import run_cli
+
+    code, out, err = run_cli(["optical-gains", "--operating-point", "dm2"])
+    assert code == 2 and "--operating-point" in err and "Traceback" not in err
 
 
 @pytest.mark.slow
@@ -196,6 +270,7 @@ def test_full_size_gains_between_zero_and_one_and_ordered_by_seeing():
     cfg = SystemConfig()
     cal = calibrate(cfg)
     g = {r0: estimate_optical_gains(apply_overrides(cfg, {"atmosphere.r0_m": r0}),
-                                    calibration=cal) for r0 in (0.10, 0.157)}
+                                    calibration=cal, operating_point="stage1")
+         for r0 in (0.10, 0.157)}
     assert 0 < g[0.10].mean < g[0.157].mean < 1
     assert g[0.157].gains.shape == (200,)

@@ -1,8 +1,11 @@
 """``cao-sweep optical-gains``: modal optical gains of the stage-2 pyramid (paper Sec. 3.1,
 Fig. "OpticalGain"; method of Deo et al. 2018, ``docs/physics/optical_gains.md``).
 
-Runs stage 1 alone at the requested operating point, records stage-1 residual screens after
-the burn-in and prints the optical gain of every stage-2 KL mode around them; ``--plot FILE``
+At the pyramid's real operating point (default ``--operating-point cao``): runs the CAO,
+records the CAO residual screens the pyramid measures after the burn-in, computes the gain
+of every stage-2 KL mode around them and iterates with optical-gain compensation until the
+mean changes by less than 2 %; the value around the stage-1 residual (stage 1 alone) is
+printed beside it.  ``--operating-point stage1`` computes only the latter.  ``--plot FILE``
 draws the gain against the mode index.
 """
 
@@ -61,25 +64,42 @@ def register(app: typer.Typer) -> None:
         sets: list[str] = typer.Option(None, "--set", help="Override KEY=VALUE (repeatable)."),
         json_out: bool = typer.Option(False, "--json", help="Print one JSON object."),
         plot: str = typer.Option(None, "--plot", help="Write the gain curve to FILE.png."),
+        operating_point: str = typer.Option(
+            "cao", "--operating-point",
+            help="Residual the gains are computed around: 'cao' (closed-loop CAO "
+                 "residual, iterated with compensation) or 'stage1' (stage-1 residual)."),
     ):
-        """Optical gain of each stage-2 KL mode around stage-1 residual screens.
+        """Optical gain of each stage-2 KL mode around the residual the pyramid sees.
 
         Example: cao-sweep optical-gains --r0 0.10 --mag 7.41 --json
         """
-        from caosweep.engine.optical_gains import estimate_optical_gains
+        from caosweep.engine.optical_gains import OPERATING_POINTS, estimate_optical_gains
 
         if not spacing > 0:
             raise ConfigError(f"--spacing: must be > 0, got {spacing:g}")
+        if operating_point not in OPERATING_POINTS:
+            raise ConfigError(f"--operating-point: must be one of "
+                              f"{', '.join(OPERATING_POINTS)}, got {operating_point!r}")
         cfg = job_config(sets, stages=None, r0=r0, mag=mag, split=split, dichroic=dichroic,
                          gain1=gain1, gain2=None, duration=None, burn_in=burn_in, seed=seed,
                          noise=None)
-        og = estimate_optical_gains(cfg, n_screens=screens, spacing_s=spacing)
+        from caosweep.engine.calibration import calibrate
+
+        cal = calibrate(cfg)
+        og = estimate_optical_gains(cfg, n_screens=screens, spacing_s=spacing,
+                                    calibration=cal, operating_point=operating_point)
+        s1 = og if operating_point == "stage1" else estimate_optical_gains(
+            cfg, n_screens=screens, spacing_s=spacing, calibration=cal,
+            operating_point="stage1")
         doc = og.summary()
+        where = "closed-loop CAO residual screens (iterated with compensation)" \
+            if operating_point == "cao" else "stage-1 residual screens"
         doc.update(beam=cfg.beam.mode, split=cfg.beam.split if cfg.beam.mode == "grey"
-                   else None, gain1=cfg.stage1.gain, seed=cfg.run.seed,
+                   else None, gain1=cfg.stage1.gain, gain2=cfg.stage2.gain,
+                   seed=cfg.run.seed, stage1_mean=s1.mean,
+                   stage1_residual_rms_nm=s1.summary()["residual_rms_nm"],
                    method="Deo et al. 2018 modal: projection of the push-pull response "
-                          "around stage-1 residual screens onto the flat interaction "
-                          "matrix column")
+                          f"around {where} onto the flat interaction matrix column")
         title = (f"stage-2 pyramid optical gains, r0 = {cfg.atmosphere.r0_m:g} m, "
                  f"I = {cfg.star.mag_I:g}")
         if plot:
@@ -90,11 +110,18 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"r0: {cfg.atmosphere.r0_m:g} m   I mag: {cfg.star.mag_I:g}   beam: "
                    f"{cfg.beam.mode}" + (f" {cfg.beam.split:g}/{1 - cfg.beam.split:g}"
                                          if cfg.beam.mode == "grey" else ""))
-        typer.echo(f"stage-1 residual: {doc['residual_rms_nm']:.1f} nm RMS "
+        name = "CAO residual" if operating_point == "cao" else "stage-1 residual"
+        typer.echo(f"{name}: {doc['residual_rms_nm']:.1f} nm RMS "
                    f"({doc['residual_rms_rad_at_wfs']:.2f} rad at "
                    f"{og.wavelength_m * 1e9:.0f} nm), {og.n_screens} screens "
                    f"{spacing:g} s apart")
+        if operating_point == "cao":
+            typer.echo("mean after each CAO run (the first uncompensated): " +
+                       ", ".join(f"{v:.3f}" for v in og.iteration_means))
         typer.echo(f"mean optical gain over {og.n_modes} modes: {og.mean:.3f}")
+        if operating_point == "cao":
+            typer.echo(f"around the stage-1 residual instead "
+                       f"({doc['stage1_residual_rms_nm']:.1f} nm RMS): {s1.mean:.3f}")
         typer.echo("optical gain per mode (mode number: gain):")
         for a in range(0, og.n_modes, 10):
             typer.echo("  " + "  ".join(f"{i + 1:3d}:{og.gains[i]:.3f}"
