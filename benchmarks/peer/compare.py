@@ -80,10 +80,11 @@ def run_ours(cfg) -> dict:
             "wall_ms_per_simulated_ms": res.loop_wall_s / n_ms}
 
 
-def run_theirs(cfg, cache_dir: Path, seed: int) -> dict:
+def run_theirs(cfg, cache_dir: Path, seed: int, reconstructor: str) -> dict:
     from oopao_model import run_peer
 
-    out = run_peer(cfg, cache_dir, noise=cfg.run.noise, seed=seed)
+    out = run_peer(cfg, cache_dir, noise=cfg.run.noise, seed=seed,
+                   reconstructor=reconstructor)
     out["contrast"] = at_separations(out.pop("separation_lambda_d"), out["contrast"])
     return out
 
@@ -126,6 +127,10 @@ def main(argv=None) -> int:
     p.add_argument("--no-noise", action="store_true")
     p.add_argument("--tiny", action="store_true", help="reduced geometry (development)")
     p.add_argument("--set", action="append", help="KEY=VALUE configuration override")
+    p.add_argument("--peer-reconstructor", choices=["controlled", "all"],
+                   default="controlled",
+                   help="peer: invert the controlled modes only (OOPAO practice) or all "
+                        "KL modes keeping the controlled rows (ours)")
     p.add_argument("--only", choices=["ours", "theirs"], help="run one code only")
     p.add_argument("--cache", type=Path, default=HERE.parents[1] / ".cache" / "peer")
     p.add_argument("--json", type=Path, help="write the numbers to this file")
@@ -141,7 +146,7 @@ def main(argv=None) -> int:
             f"burn-in), noise {'on' if cfg.run.noise else 'off'}"
         print(f"# {label}", flush=True)
         ours = run_ours(cfg) if args.only != "theirs" else {}
-        theirs = run_theirs(cfg, args.cache, args.seed) if args.only != "ours" else {}
+        theirs = run_theirs(cfg, args.cache, args.seed, args.peer_reconstructor) if args.only != "ours" else {}
         doc["runs"][str(stages)] = {"label": label, "ours": ours, "theirs": theirs}
         if ours and theirs:
             print(table(label, ours, theirs), flush=True)

@@ -111,14 +111,44 @@ def _cache_path(cache_dir: Path, name: str, doc: dict) -> Path:
     return cache_dir / f"oopao-{name}-{h}.npz"
 
 
-def build_stage(cfg, stage: int, pupil, atm_tel, atm, cache_dir: Path,
-                push_pull_rad: float, photons: float) -> PeerStage:
+#: OOPAO's KL basis diagonalises the phase covariance over the pupil pixels: a dense
+#: (n_pixels x n_pixels) matrix, 10 GB at our 216 px.  It is computed on a pupil sampled
+#: this many times coarser; the result is a matrix in actuator space (modes -> commands),
+#: and OOPAO selects the valid actuators by radius alone, so the same commands drive the
+#: full-resolution DM.  (The DM's influence functions are resampled, the basis barely.)
+KL_BINNING = 2
+
+
+def kl_commands(cfg, st, diameter_m: float) -> np.ndarray:
+    """OOPAO's KL basis (piston removed, (n_act_valid, n_kl)) of the DM of stage ``st``,
+    computed on the pupil binned by ``KL_BINNING`` with an atmosphere of ``cfg``."""
+    from OOPAO.calibration.compute_KL_modal_basis import compute_KL_basis
+    from OOPAO.DeformableMirror import DeformableMirror
+    from OOPAO.Telescope import Telescope
+
+    from caosweep.optics.pupil import make_pupil
+
+    t = cfg.telescope
+    n = t.pupil_px // KL_BINNING
+    with quiet():
+        tel = Telescope(resolution=n, diameter=diameter_m, samplingTime=cfg.step_s,
+                        centralObstruction=t.obstruction_m / t.diameter_m)
+        tel.pupil = make_pupil(t.diameter_m, t.obstruction_m, n).mask.astype(float)
+        atm, _ = build_atmosphere(cfg, tel, 0)
+        dm = DeformableMirror(tel, nSubap=st.n_act - 1, mechCoupling=st.dm_coupling)
+        return np.asarray(compute_KL_basis(tel, atm, dm))
+
+
+def build_stage(cfg, stage: int, pupil, cache_dir: Path,
+                push_pull_rad: float, photons: float,
+                reconstructor: str = "controlled") -> PeerStage:
     """One stage from OOPAO objects on our pupil: telescope at the stage's frame rate,
     source with our photon count, DM (Gaussian influence functions, our coupling), OOPAO's
-    KL basis, WFS, interaction matrix (push-pull ``push_pull_rad`` RMS at the WFS
-    wavelength) and least-squares reconstructor of the controlled modes."""
+    KL basis, WFS, interaction matrix of every KL mode (push-pull ``push_pull_rad`` RMS at
+    the WFS wavelength) and a least-squares reconstructor: of the controlled modes alone
+    (``reconstructor="controlled"``, OOPAO's usual practice) or on every mode, keeping the
+    controlled rows (``"all"``, cao-sweep's method)."""
     from OOPAO.calibration.CalibrationVault import CalibrationVault
-    from OOPAO.calibration.compute_KL_modal_basis import compute_KL_basis
     from OOPAO.calibration.InteractionMatrix import InteractionMatrix
     from OOPAO.DeformableMirror import DeformableMirror
     from OOPAO.Pyramid import Pyramid
@@ -160,32 +190,42 @@ def build_stage(cfg, stage: int, pupil, atm_tel, atm, cache_dir: Path,
     doc = {"stage": stage, "n": n, "n_act": st.n_act, "coupling": st.dm_coupling,
            "n_modes": st.n_modes, "wfs": st.wfs, "n_subap": st.n_subap, "band": band,
            "gap": st.pyramid_gap_px, "push_pull": push_pull_rad,
-           "min_illum": st.min_illumination, "L0": cfg.atmosphere.L0_m, "v": 1}
+           "min_illum": st.min_illumination, "L0": cfg.atmosphere.L0_m,
+           "kl_binning": KL_BINNING, "v": 3}
     path = _cache_path(cache_dir, f"stage{stage}", doc)
     if path.exists():
         with np.load(path, allow_pickle=False) as z:
-            m2c, D = z["m2c"], z["D"]
+            m2c_all, D_all = z["m2c"], z["D"]
     else:
         t0 = time.perf_counter()
-        with quiet():
-            m2c_full = np.asarray(compute_KL_basis(atm_tel, atm, dm))   # piston removed
-        m2c = m2c_full[:, :st.n_modes]
+        m2c_all = kl_commands(cfg, st, tel_cfg.diameter_m)
+        if m2c_all.shape[0] != dm.nValidAct:
+            raise RuntimeError("KL basis on the binned pupil has another actuator set")
         # push-pull amplitude: push_pull_rad RMS at the WFS wavelength per mode
-        rms = np.array([surf.surface(m2c[:, i])[pupil.mask].std()
-                        for i in range(m2c.shape[1])])
-        m2c = m2c / rms[None, :]                 # unit-RMS (1 m) modes, like ours
+        rms = np.array([surf.surface(m2c_all[:, i])[pupil.mask].std()
+                        for i in range(m2c_all.shape[1])])
+        m2c_all = m2c_all / rms[None, :]         # unit-RMS (1 m) modes, like ours
         stroke = push_pull_rad * src.wavelength / (2 * np.pi)
         with quiet():
-            calib = InteractionMatrix(ngs=src, tel=tel, dm=dm, wfs=wfs, M2C=m2c,
+            calib = InteractionMatrix(ngs=src, tel=tel, dm=dm, wfs=wfs, M2C=m2c_all,
                                       stroke=stroke, nMeasurements=25, noise="off",
                                       invert=False, single_pass=False)
-        D = np.asarray(calib.D)
+        D_all = np.asarray(calib.D)
         cache_dir.mkdir(parents=True, exist_ok=True)
-        np.savez(path, m2c=m2c, D=D)
-        print(f"  peer stage {stage}: KL basis and interaction matrix "
-              f"{time.perf_counter() - t0:.0f} s (cached in {path})", flush=True)
-    with quiet():
-        R = np.asarray(CalibrationVault(D, nTrunc=0, invert=True).M)
+        np.savez(path, m2c=m2c_all, D=D_all)
+        print(f"  peer stage {stage}: KL basis ({m2c_all.shape[1]} modes) and interaction "
+              f"matrix {time.perf_counter() - t0:.0f} s (cached in {path})", flush=True)
+    nm = st.n_modes
+    m2c = m2c_all[:, :nm]
+    if reconstructor == "controlled":
+        # OOPAO's usual practice: invert the interaction matrix of the controlled modes
+        with quiet():
+            R = np.asarray(CalibrationVault(D_all[:, :nm], nTrunc=0, invert=True).M)
+    elif reconstructor == "all":
+        # ours: invert on every KL mode, keep the rows of the controlled ones
+        R = np.linalg.pinv(D_all, rcond=1e-3)[:nm]
+    else:
+        raise ValueError(f"reconstructor: 'controlled' or 'all', got {reconstructor!r}")
     # the noise-free frame of a flat wavefront for the photon count
     _measure(src, tel, wfs, np.zeros((n, n)))
     ph = _frame_photons_per_subap(wfs, st.n_subap, kind)
@@ -228,7 +268,7 @@ def build_atmosphere(cfg, tel, seed: int):
 
 
 def run_peer(cfg, cache_dir: Path, noise: bool = True, seed: int = 1,
-             progress: bool = True) -> dict:
+             progress: bool = True, reconstructor: str = "controlled") -> dict:
     """Run the peer model of ``cfg`` (stages, duration, burn-in, gains, photometry from the
     configuration) and return WFE per stage [nm], the contrast curve, the photon counts
     and the wall time per simulated ms."""
@@ -254,8 +294,9 @@ def run_peer(cfg, cache_dir: Path, noise: bool = True, seed: int = 1,
                             centralObstruction=tel_cfg.obstruction_m / tel_cfg.diameter_m)
         atm_tel.pupil = mask.astype(float)
     atm, atm_src = build_atmosphere(cfg, atm_tel, seed)
-    s1 = build_stage(cfg, 1, pupil, atm_tel, atm, cache_dir, PUSH_PULL_RAD, ph1)
-    s2 = build_stage(cfg, 2, pupil, atm_tel, atm, cache_dir, PUSH_PULL_RAD, ph2) \
+    s1 = build_stage(cfg, 1, pupil, cache_dir, PUSH_PULL_RAD, ph1, reconstructor)
+    s2 = build_stage(cfg, 2, pupil, cache_dir, PUSH_PULL_RAD, ph2,
+                     reconstructor) \
         if two else None
     for s, st in ((s1, cfg.stage1), (s2, cfg.stage2)):
         if s is not None:
