@@ -7,7 +7,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 
-.PHONY: install test test-all test-slow run report paper paper-quick bench lint clean
+.PHONY: install test test-all test-slow run report paper paper-quick bench peer lint clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (set PYTHON=...)"; exit 1; }
@@ -53,8 +53,24 @@ bench: $(STAMP)
 	$(PY) benchmarks/run.py
 	$(PY) benchmarks/throughput.py
 
+# cao-sweep beside a peer code (OOPAO) on the same configuration: stage 1 alone and the CAO at
+# I = 5, r0 = 0.157 m, grey 80/20, gains 0.5/0.5 (docs/VALIDATION.md).  Its own venv, so the
+# peer's dependencies never reach .venv or `make test`; tens of minutes on two cores.
+PEER_VENV  := .venv-peer
+PEER_STAMP := $(PEER_VENV)/.installed
+$(PEER_STAMP): pyproject.toml
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (set PYTHON=...)"; exit 1; }
+	$(PYTHON) -m venv $(PEER_VENV)
+	$(PEER_VENV)/bin/python -m pip install -q --upgrade pip
+	$(PEER_VENV)/bin/python -m pip install -q -e '.[peer]'
+	@touch $(PEER_STAMP)
+
+peer: $(PEER_STAMP)
+	nice $(PEER_VENV)/bin/python benchmarks/peer/compare.py --stages 2 1 --duration 0.15 \
+		--burn-in 0.05 --json results/peer/cao-I5-r0157.json
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check caosweep tests benchmarks
 
 clean:
-	rm -rf $(VENV) .cache .pytest_cache
+	rm -rf $(VENV) $(PEER_VENV) .cache .pytest_cache
