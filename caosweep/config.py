@@ -187,6 +187,10 @@ class StageConfig:
     sh_threshold_e: float = 0.0
     # Open choice: pyramid field, pupil images separated by this many pupil pixels.
     pyramid_gap_px: int = 24
+    # Open choice: pyramid focal plane; 0 = continuous (M -> infinity, default), else the
+    # FFT grid M of the Fourier-filtering model (even, >= 2 (n + gap); docs/VALIDATION.md
+    # uses 2 (n + gap), the peer code's grid, to isolate the effect of the sampling).
+    pyramid_fft_px: int = 0
     # Optional compensation of pyramid optical gains in the reconstructor (off: paper).
     optical_gain_compensation: bool = False
 
@@ -209,6 +213,7 @@ class StageConfig:
         _check(section, "sh_nyquist", self.sh_nyquist, ge=0.5, le=8)
         _check(section, "sh_threshold_e", self.sh_threshold_e, ge=-1, le=1e6)
         _check(section, "pyramid_gap_px", self.pyramid_gap_px, ge=0, le=1024, integer=True)
+        _check(section, "pyramid_fft_px", self.pyramid_fft_px, ge=0, le=16384, integer=True)
         if self.n_modes > self.n_act ** 2:
             raise ConfigError(f"{section}.n_modes: must be <= n_act^2 = {self.n_act ** 2}, "
                               f"got {self.n_modes}")
@@ -326,6 +331,11 @@ class SystemConfig:
             if self.telescope.pupil_px % st.n_subap:
                 raise ConfigError(f"telescope.pupil_px: must be a multiple of {name}.n_subap "
                                   f"= {st.n_subap}, got {self.telescope.pupil_px}")
+            if st.wfs == "pyramid" and st.pyramid_fft_px:
+                c4 = 4 * ((self.telescope.pupil_px + st.pyramid_gap_px + 1) // 2)
+                if st.pyramid_fft_px % 2 or st.pyramid_fft_px < c4:
+                    raise ConfigError(f"{name}.pyramid_fft_px: must be 0 (continuous) or "
+                                      f"even and >= {c4}, got {st.pyramid_fft_px}")
             if st.detector_px % st.n_subap and st.wfs == "shack-hartmann":
                 raise ConfigError(f"{name}.detector_px: must be a multiple of {name}.n_subap "
                                   f"= {st.n_subap}, got {st.detector_px}")

@@ -63,3 +63,23 @@ def test_cli_bad_set_is_one_line_exit_2():
                        capture_output=True, text=True)
     assert p.returncode == 2
     assert p.stderr.strip() == "cao-sweep: error: stage2.ron_e: must be >= 0, got -1"
+
+
+def test_pyramid_fft_grid_option():
+    """stage2.pyramid_fft_px: 0 (continuous focal plane) by default, leaving the calibration
+    key unchanged; otherwise an even FFT grid holding the four pupil images (>= 4 c)."""
+    from caosweep.engine.calibration import _build_wfs, calibration_inputs, calibration_key
+    from caosweep.optics.pupil import make_pupil
+
+    base = SystemConfig()
+    assert base.stage2.pyramid_fft_px == 0
+    assert "fft_px" not in json.dumps(calibration_inputs(base))
+    with pytest.raises(ConfigError, match="stage2.pyramid_fft_px.*>= 480"):
+        apply_overrides(base, {"stage2.pyramid_fft_px": 478})
+    small = apply_overrides(base, {"telescope.pupil_px": 72, "stage1.n_subap": 12,
+                                   "stage1.detector_px": 72, "stage2.n_subap": 6,
+                                   "stage2.pyramid_fft_px": 192})
+    assert calibration_key(small) != calibration_key(
+        apply_overrides(small, {"stage2.pyramid_fft_px": 0}))
+    wfs, _ = _build_wfs(small, make_pupil(8.0, 1.16, 72), 2)
+    assert wfs.fft_px == 192 and wfs.focal_samples_per_lambda_d == pytest.approx(192 / 72)

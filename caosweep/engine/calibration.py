@@ -122,6 +122,8 @@ def calibration_inputs(cfg: SystemConfig) -> dict:
                           "coupling": st.dm_coupling, "min_illum": st.min_illumination,
                           "nyquist": st.sh_nyquist, "threshold": st.sh_threshold_e, "gap": st.pyramid_gap_px,
                           "wavelength_m": BANDS_M[cfg.beam.band(i)][0]}
+        if st.pyramid_fft_px:                # only when set: default keys are unchanged
+            d[f"stage{i}"]["fft_px"] = st.pyramid_fft_px
     return d
 
 
@@ -151,8 +153,9 @@ def _build_wfs(cfg: SystemConfig, pupil: Pupil, i: int):
                                    if st.sh_threshold_e >= 0 else None), lam
     # the gap is given at the full sampling: scaled on a binned pupil (the fast path)
     gap = st.pyramid_gap_px * pupil.n // cfg.telescope.pupil_px
+    fft = st.pyramid_fft_px * pupil.n // cfg.telescope.pupil_px or None
     return make_pyramid(pupil, st.n_subap, lam, gap_px=gap,
-                        min_illumination=st.min_illumination), lam
+                        min_illumination=st.min_illumination, fft_px=fft), lam
 
 
 def interaction_matrix(wfs, dm: DeformableMirror, commands: np.ndarray, pupil: Pupil,
