@@ -77,7 +77,7 @@ def run_ours(cfg) -> dict:
             "stage1_photons_per_subap_frame": res.stage1_photons_per_subap_frame,
             "stage2_photons_per_subap_frame": res.stage2_photons_per_subap_frame
             if cfg.run.stages == 2 else float("nan"),
-            "wall_ms_per_simulated_ms": res.loop_wall_s / n_ms}
+            "wall_ms_per_simulated_ms": res.loop_wall_s * 1e3 / n_ms}
 
 
 def run_theirs(cfg, cache_dir: Path, seed: int, reconstructor: str) -> dict:
@@ -103,7 +103,7 @@ def table(label: str, ours: dict, theirs: dict) -> str:
                             "%.1f"),
                            ("stage2_photons_per_subap_frame", "stage-2 photons/subap/frame",
                             "%.1f"),
-                           ("wall_ms_per_simulated_ms", "wall ms per simulated ms", "%.1f")):
+                           ("wall_ms_per_simulated_ms", "wall ms per simulated ms", "%.0f")):
         a, b = ours.get(key), theirs.get(key)
         ratio = a / b if a is not None and b and not math.isnan(a) and not math.isnan(b) \
             else float("nan")

@@ -369,4 +369,4 @@ def run_peer(cfg, cache_dir: Path, noise: bool = True, seed: int = 1,
             "stage1_n_signal": int(s1.wfs.nSignal),
             "stage2_n_signal": int(s2.wfs.nSignal) if two else 0,
             "loop_wall_s": loop_wall, "build_wall_s": t_build,
-            "wall_ms_per_simulated_ms": loop_wall / (n_steps * cfg.step_s * 1e3)}
+            "wall_ms_per_simulated_ms": loop_wall * 1e3 / (n_steps * cfg.step_s * 1e3)}
