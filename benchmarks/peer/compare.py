@@ -80,11 +80,12 @@ def run_ours(cfg) -> dict:
             "wall_ms_per_simulated_ms": res.loop_wall_s * 1e3 / n_ms}
 
 
-def run_theirs(cfg, cache_dir: Path, seed: int, reconstructor: str) -> dict:
+def run_theirs(cfg, cache_dir: Path, seed: int, reconstructor: str,
+               pyramid_edge_px: int | None = None) -> dict:
     from oopao_model import run_peer
 
     out = run_peer(cfg, cache_dir, noise=cfg.run.noise, seed=seed,
-                   reconstructor=reconstructor)
+                   reconstructor=reconstructor, pyramid_edge_px=pyramid_edge_px)
     out["contrast"] = at_separations(out.pop("separation_lambda_d"), out["contrast"])
     return out
 
@@ -131,6 +132,10 @@ def main(argv=None) -> int:
                    default="controlled",
                    help="peer: invert the controlled modes only (OOPAO practice) or all "
                         "KL modes keeping the controlled rows (ours)")
+    p.add_argument("--peer-pyramid-edge", type=int, default=None,
+                   help="peer: detector pixels of zero padding around the pyramid's pupil "
+                        "images (OOPAO default: half the separation, 1 px, i.e. its FFT grid "
+                        "M = 480); 20 gives M = 936, close to a continuous focal plane")
     p.add_argument("--only", choices=["ours", "theirs"], help="run one code only")
     p.add_argument("--cache", type=Path, default=HERE.parents[1] / ".cache" / "peer")
     p.add_argument("--json", type=Path, help="write the numbers to this file")
@@ -146,7 +151,8 @@ def main(argv=None) -> int:
             f"burn-in), noise {'on' if cfg.run.noise else 'off'}"
         print(f"# {label}", flush=True)
         ours = run_ours(cfg) if args.only != "theirs" else {}
-        theirs = run_theirs(cfg, args.cache, args.seed, args.peer_reconstructor) if args.only != "ours" else {}
+        theirs = run_theirs(cfg, args.cache, args.seed, args.peer_reconstructor,
+                            args.peer_pyramid_edge) if args.only != "ours" else {}
         doc["runs"][str(stages)] = {"label": label, "ours": ours, "theirs": theirs}
         if ours and theirs:
             print(table(label, ours, theirs), flush=True)

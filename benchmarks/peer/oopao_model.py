@@ -141,7 +141,8 @@ def kl_commands(cfg, st, diameter_m: float) -> np.ndarray:
 
 def build_stage(cfg, stage: int, pupil, cache_dir: Path,
                 push_pull_rad: float, photons: float,
-                reconstructor: str = "controlled") -> PeerStage:
+                reconstructor: str = "controlled",
+                pyramid_edge_px: int | None = None) -> PeerStage:
     """One stage from OOPAO objects on our pupil: telescope at the stage's frame rate,
     source with our photon count, DM (Gaussian influence functions, our coupling), OOPAO's
     KL basis, WFS, interaction matrix of every KL mode (push-pull ``push_pull_rad`` RMS at
@@ -184,7 +185,7 @@ def build_stage(cfg, stage: int, pupil, cache_dir: Path,
             wfs = Pyramid(nSubap=st.n_subap, telescope=tel, modulation=0.0,
                           lightRatio=st.min_illumination,
                           n_pix_separation=st.pyramid_gap_px / (n / st.n_subap),
-                          psfCentering=True)
+                          n_pix_edge=pyramid_edge_px, psfCentering=True)
             kind = "pyr"
     surf = SparseDM(dm, (n, n))
     doc = {"stage": stage, "n": n, "n_act": st.n_act, "coupling": st.dm_coupling,
@@ -192,6 +193,8 @@ def build_stage(cfg, stage: int, pupil, cache_dir: Path,
            "gap": st.pyramid_gap_px, "push_pull": push_pull_rad,
            "min_illum": st.min_illumination, "L0": cfg.atmosphere.L0_m,
            "kl_binning": KL_BINNING, "v": 3}
+    if pyramid_edge_px is not None and st.wfs == "pyramid":
+        doc["edge"] = pyramid_edge_px
     path = _cache_path(cache_dir, f"stage{stage}", doc)
     if path.exists():
         with np.load(path, allow_pickle=False) as z:
@@ -268,7 +271,8 @@ def build_atmosphere(cfg, tel, seed: int):
 
 
 def run_peer(cfg, cache_dir: Path, noise: bool = True, seed: int = 1,
-             progress: bool = True, reconstructor: str = "controlled") -> dict:
+             progress: bool = True, reconstructor: str = "controlled",
+             pyramid_edge_px: int | None = None) -> dict:
     """Run the peer model of ``cfg`` (stages, duration, burn-in, gains, photometry from the
     configuration) and return WFE per stage [nm], the contrast curve, the photon counts
     and the wall time per simulated ms."""
@@ -296,7 +300,7 @@ def run_peer(cfg, cache_dir: Path, noise: bool = True, seed: int = 1,
     atm, atm_src = build_atmosphere(cfg, atm_tel, seed)
     s1 = build_stage(cfg, 1, pupil, cache_dir, PUSH_PULL_RAD, ph1, reconstructor)
     s2 = build_stage(cfg, 2, pupil, cache_dir, PUSH_PULL_RAD, ph2,
-                     reconstructor) \
+                     reconstructor, pyramid_edge_px) \
         if two else None
     for s, st in ((s1, cfg.stage1), (s2, cfg.stage2)):
         if s is not None:
