@@ -202,6 +202,10 @@ class StageConfig:
     sh_centroid: str = "expected-flux"
     # Open choice: pyramid field, pupil images separated by this many pupil pixels.
     pyramid_gap_px: int = 24
+    # Open choice: pyramid focal plane; 0 = continuous (M -> infinity, default), else the
+    # FFT grid M of the Fourier-filtering model (even, >= 2 (n + gap); docs/VALIDATION.md
+    # uses 2 (n + gap), the peer code's grid, to isolate the effect of the sampling).
+    pyramid_fft_px: int = 0
     # Optional compensation of pyramid optical gains in the reconstructor (off: paper).
     optical_gain_compensation: bool = False
     # SH only: full width of a square field stop in the WFS focal plane before the lenslet
@@ -236,6 +240,7 @@ class StageConfig:
         if self.spatial_filter_lambda_d and self.wfs != "shack-hartmann":
             raise ConfigError(f"{section}.spatial_filter_lambda_d: only for a Shack-Hartmann "
                               f"(0 for {self.wfs!r}), got {self.spatial_filter_lambda_d:g}")
+        _check(section, "pyramid_fft_px", self.pyramid_fft_px, ge=0, le=16384, integer=True)
         if self.n_modes > self.n_act ** 2:
             raise ConfigError(f"{section}.n_modes: must be <= n_act^2 = {self.n_act ** 2}, "
                               f"got {self.n_modes}")
@@ -386,6 +391,11 @@ class SystemConfig:
             if self.telescope.pupil_px % st.n_subap:
                 raise ConfigError(f"telescope.pupil_px: must be a multiple of {name}.n_subap "
                                   f"= {st.n_subap}, got {self.telescope.pupil_px}")
+            if st.wfs == "pyramid" and st.pyramid_fft_px:
+                c4 = 4 * ((self.telescope.pupil_px + st.pyramid_gap_px + 1) // 2)
+                if st.pyramid_fft_px % 2 or st.pyramid_fft_px < c4:
+                    raise ConfigError(f"{name}.pyramid_fft_px: must be 0 (continuous) or "
+                                      f"even and >= {c4}, got {st.pyramid_fft_px}")
             if st.detector_px % st.n_subap and st.wfs == "shack-hartmann":
                 raise ConfigError(f"{name}.detector_px: must be a multiple of {name}.n_subap "
                                   f"= {st.n_subap}, got {st.detector_px}")

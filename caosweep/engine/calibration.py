@@ -126,6 +126,8 @@ def calibration_inputs(cfg: SystemConfig) -> dict:
                           "wavelength_m": BANDS_M[cfg.beam.band(i)][0]}
         if st.spatial_filter_lambda_d:          # keys without a filter stay as before
             d[f"stage{i}"]["spatial_filter_lambda_d"] = st.spatial_filter_lambda_d
+        if st.pyramid_fft_px:                # only when set: default keys are unchanged
+            d[f"stage{i}"]["fft_px"] = st.pyramid_fft_px
     return d
 
 
@@ -157,8 +159,9 @@ def _build_wfs(cfg: SystemConfig, pupil: Pupil, i: int):
                                    expected_flux=st.sh_centroid == "expected-flux"), lam
     # the gap is given at the full sampling: scaled on a binned pupil (the fast path)
     gap = st.pyramid_gap_px * pupil.n // cfg.telescope.pupil_px
+    fft = st.pyramid_fft_px * pupil.n // cfg.telescope.pupil_px or None
     return make_pyramid(pupil, st.n_subap, lam, gap_px=gap,
-                        min_illumination=st.min_illumination), lam
+                        min_illumination=st.min_illumination, fft_px=fft), lam
 
 
 def interaction_matrix(wfs, dm: DeformableMirror, commands: np.ndarray, pupil: Pupil,

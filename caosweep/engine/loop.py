@@ -122,7 +122,8 @@ def simulate(cfg: SystemConfig, calibration: Calibration | None = None,
     ``turbulence=False`` runs the loop on a flat wavefront (null tests); ``disturbance``
     replaces the atmosphere by a function of time returning an (n, n) OPD map [m] (step
     tests).  ``observer`` (optional) may define ``stage1_residual(step, opd_m)`` (the
-    stage-1 residual over the pupil pixels, every step after the burn-in) and
+    stage-1 residual over the pupil pixels, every step after the burn-in),
+    ``stage2_residual(step, opd_m)`` (the stage-2 residual the pyramid measures, likewise) and
     ``science_frame(step, psf, coro)`` (every short-exposure science image after the
     burn-in) and ``science_residual(step, residual_m, turbulence_m)`` (the final residual
     and the turbulence over the pupil pixels at each of those frames, before the images);
@@ -243,6 +244,7 @@ class _Job:
         self.mask = pupil.mask
         self.observer = observer
         self.want_r1 = observer is not None and hasattr(observer, "stage1_residual")
+        self.want_r2 = observer is not None and hasattr(observer, "stage2_residual")
         self.want_frames = observer is not None and hasattr(observer, "science_frame")
         self.want_residual = observer is not None and hasattr(observer, "science_residual")
         _, rng_n1, rng_n2 = job_seeds(run.seed)
@@ -337,6 +339,8 @@ class _Job:
         if self.two:
             r2 = np.empty(r1.size)
             self.wfe_2[k] = add_std(r1, self.dm2, r2)
+            if self.want_r2 and k >= self.burn_steps:
+                self.observer.stage2_residual(k, r2)
             final = r2
             u2 = self.ctl2.step(self._stage2_signal(r2))
             self.dm2 = self.dm2_mirror.surface_m(self.s2.commands(u2))
