@@ -137,12 +137,16 @@ def register(app: typer.Typer) -> None:
             "n_pixels": first.n_pixels, "n_frames": first.n_frames,
             "frame_interval_s": first.frame_interval_s,
             "annuli_lambda_d": {k: list(v) for k, v in first.annuli_lambda_d.items()},
+            "two_component": {k: {n: fit.summary() for n, fit in c.two_component().items()}
+                              for k, c in curves.items()},
             "wfe_nm": {k: r.wfe_nm for k, r in results.items()},
             "r0_m": r0, "wind_scale": wind_scale, "duration_s": duration,
             "mag_I": next(iter(cfgs.values())).star.mag_I,
             "definition": "first lag where the pixel-averaged mean-removed temporal "
                           "autocorrelation falls to 1/e (linear interpolation); 'pooled': "
-                          "the same for the variance-weighted average",
+                          "the same for the variance-weighted average; 'two_component': "
+                          "least-squares fit F exp(-tau/t_fast) + (1-F) exp(-tau/t_slow) "
+                          "of the pixel-averaged curve (fast_fraction F, slow_time_s)",
         }
         if plot:
             zoom = min(max_lag, 0.02)
@@ -164,5 +168,11 @@ def register(app: typer.Typer) -> None:
                 typer.echo(f"  {k + suffix:<16}" + "".join(
                     f"{v * 1e3:10.2f}" if math.isfinite(v) else f"{'> max lag':>10}"
                     for v in vals))
+        typer.echo("two components (fast fraction / slow time [ms]):")
+        for k, c in curves.items():
+            fits = c.two_component()
+            typer.echo(f"  {k:<16}" + "".join(
+                f"{fits[n].fast_fraction:5.2f}/{fits[n].slow_time_s * 1e3:<7.1f}"
+                if math.isfinite(fits[n].slow_time_s) else f"{'n/a':>13}" for n in names))
         if plot:
             typer.echo(f"plot: {path}")

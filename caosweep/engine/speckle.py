@@ -85,6 +85,97 @@ def decorrelation_time(lag_s: np.ndarray, correlation: np.ndarray,
     return float(lag[j - 1] + (c0 - level) / (c0 - c1) * (lag[j] - lag[j - 1]))
 
 
+@dataclass(frozen=True)
+class TwoComponentFit:
+    """Least-squares fit of ``rho(tau) = F exp(-tau / t_fast) + (1 - F) exp(-tau / t_slow)``
+    (:func:`two_component_fit`): ``fast_fraction`` F, ``fast_time_s``, ``slow_time_s``
+    [s] and ``rms_residual`` of the fit over the lags used (NaN when the curve cannot be
+    fitted)."""
+
+    fast_fraction: float
+    fast_time_s: float
+    slow_time_s: float
+    rms_residual: float
+
+    def summary(self) -> dict:
+        """JSON-ready dict (NaN -> None)."""
+        return {k: (None if not math.isfinite(v) else float(v))
+                for k, v in (("fast_fraction", self.fast_fraction),
+                             ("fast_time_s", self.fast_time_s),
+                             ("slow_time_s", self.slow_time_s),
+                             ("rms_residual", self.rms_residual))}
+
+
+#: Lags used by :func:`two_component_fit`: at most this many, spaced geometrically.
+TWO_COMPONENT_FIT_LAGS = 200
+
+
+def _two_exp(tau, f, t_fast, t_slow):
+    return f * np.exp(-tau / t_fast) + (1.0 - f) * np.exp(-tau / t_slow)
+
+
+def two_component_fit(lag_s: np.ndarray, correlation: np.ndarray) -> TwoComponentFit:
+    """Fast fraction and slow time of a speckle autocorrelation curve.
+
+    Model (an open choice, docs/physics/speckle.md): a sum of a fast and a slow
+    exponential with weights ``F`` and ``1 - F`` (so ``rho(0) = 1``), fitted by least
+    squares (scipy ``curve_fit``, ``0 <= F <= 1``, ``t_fast <= t_slow``) on up to
+    :data:`TWO_COMPONENT_FIT_LAGS` lags spaced geometrically between the first and the
+    largest lag, so that a component of a few frames and one of hundreds weigh alike.
+    A curve made of a part that decorrelates within a few frames and a part that lasts
+    (the paper's "a few ms" and "0.15 s") gives ``F`` = the fraction of the intensity
+    variance in the fast part and ``t_slow`` = the slow part's 1/e time.  Several starting
+    points are tried and the best fit kept.  If the fitted times differ by less than 2x
+    the curve is one component: a single exponential is fitted instead and reported as
+    ``F = 0`` with ``t_slow`` its time (``t_fast`` NaN).  NaN fields if fewer than 4
+    finite lags."""
+    from scipy.optimize import curve_fit
+
+    lag = np.asarray(lag_s, dtype=np.float64)
+    c = np.asarray(correlation, dtype=np.float64)
+    if lag.shape != c.shape:
+        raise ValueError(f"lag_s and correlation shapes differ: {lag.shape} vs {c.shape}")
+    nan = TwoComponentFit(math.nan, math.nan, math.nan, math.nan)
+    n = lag.size
+    if n < 5:
+        return nan
+    idx = np.unique(np.round(np.geomspace(1, n - 1, TWO_COMPONENT_FIT_LAGS)).astype(int))
+    idx = idx[np.isfinite(c[idx])]
+    if idx.size < 4:
+        return nan
+    x, y = lag[idx], c[idx]
+    dt, span = float(lag[1] - lag[0]), float(lag[-1])
+    best = None
+    for f0 in (0.2, 0.5, 0.8):
+        for ts0 in (0.1 * span, span):
+            p0 = (f0, dt, ts0)
+            try:
+                # t_slow = t_fast + extra keeps the ordering with box bounds only
+                popt, _ = curve_fit(lambda t, f, tf, extra: _two_exp(t, f, tf, tf + extra),
+                                    x, y, p0=(p0[0], p0[1], p0[2] - p0[1]),
+                                    bounds=([0.0, 0.05 * dt, 0.0], [1.0, 10 * span,
+                                                                    100 * span]),
+                                    maxfev=4000)
+            except (RuntimeError, ValueError):
+                continue
+            f, tf, extra = popt
+            rms = float(np.sqrt(np.mean((_two_exp(x, f, tf, tf + extra) - y) ** 2)))
+            if best is None or rms < best.rms_residual:
+                best = TwoComponentFit(float(f), float(tf), float(tf + extra), rms)
+    if best is None:
+        return nan
+    if best.slow_time_s < 2.0 * best.fast_time_s:
+        # the two exponentials are not distinguishable: one component, reported as slow
+        try:
+            (ts,), _ = curve_fit(lambda t, a: np.exp(-t / a), x, y, p0=(best.slow_time_s,),
+                                 bounds=([0.05 * dt], [100 * span]), maxfev=2000)
+        except (RuntimeError, ValueError):
+            return nan
+        rms = float(np.sqrt(np.mean((np.exp(-x / ts) - y) ** 2)))
+        return TwoComponentFit(0.0, math.nan, float(ts), rms)
+    return best
+
+
 class StreamingAutocorrelation:
     """Exact mean-removed temporal autocorrelation of many series, streamed in blocks.
 
@@ -252,6 +343,10 @@ class SpeckleCurves:
     correlation_pooled: dict[str, np.ndarray] = field(default_factory=dict)
     decorrelation_time_pooled_s: dict[str, float] = field(default_factory=dict)
 
+    def two_component(self) -> dict[str, TwoComponentFit]:
+        """Annulus name -> :func:`two_component_fit` of its pixel-averaged curve."""
+        return {k: two_component_fit(self.lag_s, c) for k, c in self.correlation.items()}
+
     def summary(self) -> dict:
         """JSON-ready dict (NaN -> None)."""
         def f(x):
@@ -326,6 +421,89 @@ class SpeckleObserver:
             correlation_pooled=pooled,
             decorrelation_time_pooled_s={k: decorrelation_time(lag, c)
                                          for k, c in pooled.items()})
+
+
+def frozen_residual_law(amplitude: np.ndarray, pixel_m: float, psd, velocity_mps,
+                        lag_s: np.ndarray, annuli: dict[str, tuple[float, float]] | None = None,
+                        px_per_lambda_d: float = 2.0, oversample: int = 4
+                        ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Speckle intensity autocorrelation of a frozen residual pattern (theory).
+
+    A residual ``psi(x - v t)`` (a Gaussian pattern translated at ``v``, e.g. the
+    servo-lag residual of a linear shift-invariant loop on one frozen layer,
+    ``psi^(k) = R(k.v) phi^(k)``) gives, for a small phase behind a perfect coronagraph,
+    the focal field ``a(f, t) = i int psi^(k) A^(f - k) exp(-2 pi i k.v t) dk``, so
+
+        <a(f, t) a*(f, t + tau)> = C_f(tau) = int P_psi(k) |A^(f - k)|^2 e^(2 pi i k.v tau) dk
+
+    and, ``a`` being circular Gaussian, the intensity correlation at pixel ``f`` is
+    ``|C_f(tau)|^2 / C_f(0)^2`` (Goodman, *Statistical Optics*, Sec. 3.8).  For a flat
+    ``P_psi`` this is ``gamma(v tau)^2`` (gamma the normalised pupil autocorrelation); a
+    spectrum that varies across the ~1 lambda/D width of ``|A^|^2`` (the servo-lag residual
+    ``|R|^2 ~ (k.v)^2``, zero on the line ``k.v = 0``) decorrelates faster.  Evaluated on
+    the grid of the pupil FFT padded ``oversample`` times (spacing 1/(oversample D)),
+    one FFT convolution per lag.
+
+    Parameters
+    ----------
+    amplitude : (n, n) pupil amplitude; pixel_m : its pixel [m].
+    psd : callable ``psd(kx_cpm, ky_cpm)`` -> the residual's spatial PSD (any units;
+        cycles/m).
+    velocity_mps : (v_x, v_y) [m/s] (x = columns).
+    lag_s : (n_lags,) lags [s].
+    annuli : name -> (r_in, r_out) [lambda/D] (default the paper's A1, A2, A3); pixels
+        on the science grid of ``px_per_lambda_d`` (``oversample`` must be a multiple).
+
+    Returns
+    -------
+    name -> (per-pixel average of the normalised correlation (the paper's estimator),
+    variance-weighted (pooled) correlation), each (n_lags,), without the finite-run bias
+    (:func:`finite_run_bias`).
+    """
+    amp = np.asarray(amplitude, dtype=np.float64)
+    n = amp.shape[0]
+    step = oversample / px_per_lambda_d
+    if abs(step - round(step)) > 1e-9 or step < 1:
+        raise ValueError("oversample must be a multiple of px_per_lambda_d")
+    step = int(round(step))
+    big = oversample * n
+    f_cpm = np.fft.fftfreq(big, d=pixel_m)
+    kx, ky = np.meshgrid(f_cpm, f_cpm)
+    psf = np.abs(np.fft.fft2(amp, s=(big, big))) ** 2
+    psf_hat = np.fft.fft2(psf)
+    p = np.asarray(psd(kx, ky), dtype=np.float64)
+    # pixel f at grid index (iy, ix): C_f = sum_k P(k) E(k) psf(f - k) = (psf * (P E))(f)
+    f_ld = np.fft.fftfreq(big, d=1.0 / big) / oversample         # lambda/D on the grid
+    fx, fy = np.meshgrid(f_ld, f_ld)
+    r = np.hypot(fx, fy)
+    on_science = (np.abs(np.round(fx * oversample)) % step == 0) & \
+        (np.abs(np.round(fy * oversample)) % step == 0)
+    annuli = dict(annuli if annuli is not None else ANNULI_LAMBDA_D)
+    masks = {k: on_science & (r >= a) & (r < b) for k, (a, b) in annuli.items()}
+    vx, vy = (float(v) for v in velocity_mps)
+    phase = kx * vx + ky * vy                                      # k.v [Hz]
+    lag = np.asarray(lag_s, dtype=np.float64)
+    c = {k: np.empty((int(m.sum()), lag.size), dtype=np.complex128) for k, m in masks.items()}
+    for j, tau in enumerate(lag):
+        conv = np.fft.ifft2(psf_hat * np.fft.fft2(p * np.exp(2j * np.pi * phase * tau)))
+        for k, m in masks.items():
+            c[k][:, j] = conv[m]
+    out = {}
+    for k, cf in c.items():
+        i2 = np.abs(cf) ** 2
+        out[k] = ((i2 / i2[:, :1]).mean(axis=0), i2.sum(axis=0) / i2[:, 0].sum())
+    return out
+
+
+def finite_run_bias(correlation: np.ndarray, n_frames: int) -> np.ndarray:
+    """Expected value of the mean-removed estimator for a true correlation ``rho``
+    (sampled every frame, all lags up to where it has decayed) over ``n_frames`` frames:
+    ``(rho - S/T) / (1 - S/T)``, ``S = 1 + 2 sum_{tau >= 1} rho`` (Priestley 1981,
+    Sec. 5.3; the form the frozen-flow tests confirm)."""
+    rho = np.asarray(correlation, dtype=np.float64)
+    s = 1.0 + 2.0 * np.sum(rho[1:])
+    b = s / n_frames
+    return (rho - b) / (1.0 - b)
 
 
 def science_radius_lambda_d(cfg: SystemConfig) -> np.ndarray:
