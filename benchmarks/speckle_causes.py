@@ -34,22 +34,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 
-def lowpassed_atmosphere(atm, cutoff_cpm: float):
-    """A copy of the frozen-flow ``atm`` whose periodic screens keep only the Fourier
-    components with ``|k_x|, |k_y| < cutoff_cpm`` [cycles/m] (exact: the screens are
-    periodic)."""
-    from caosweep.optics.atmosphere import FrozenFlowAtmosphere
-
-    s = np.asarray(atm.screens_opd_m, dtype=np.float64)
-    n = s.shape[-1]
-    f = np.fft.fftfreq(n, d=atm.pixel_m)
-    keep = (np.abs(f)[None, :] < cutoff_cpm) & (np.abs(f)[:, None] < cutoff_cpm)
-    filt = np.real(np.fft.ifft2(np.fft.fft2(s, axes=(-2, -1)) * keep, axes=(-2, -1)))
-    return FrozenFlowAtmosphere.from_screens(filt, atm.pupil_px, atm.pixel_m,
-                                             atm.velocity_mps, atm.r0_m, atm.L0_m,
-                                             atm.layer_weights, atm.altitude_m)
-
-
 def one_layer_config(args):
     from caosweep.config import SystemConfig, apply_overrides
     from caosweep.engine.speckle import speckle_run_config
@@ -70,7 +54,11 @@ def one_layer_config(args):
 def run(args) -> dict:
     from caosweep.engine.calibration import calibrate
     from caosweep.engine.loop import job_seeds, simulate
-    from caosweep.engine.speckle import make_speckle_observer, two_component_fit
+    from caosweep.engine.speckle import (
+        lowpassed_atmosphere,
+        make_speckle_observer,
+        two_component_fit,
+    )
     from caosweep.optics.atmosphere import make_atmosphere
 
     cfg = one_layer_config(args)

@@ -17,10 +17,14 @@ from caosweep.engine.speckle import (
     SpeckleObserver,
     StreamingAutocorrelation,
     decorrelation_time,
+    finite_run_bias,
+    frozen_residual_law,
+    lowpassed_atmosphere,
     make_speckle_observer,
     run_speckle,
     speckle_arrays,
     speckle_run_config,
+    two_component_fit,
 )
 from caosweep.optics.atmosphere import FrozenFlowAtmosphere
 from caosweep.optics.pupil import make_pupil
@@ -263,3 +267,164 @@ def test_paper_run_cao_shortens_the_speckle_lifetime_inside_the_control_radius()
     for name in ("A1", "A2"):
         assert out[2][name] < 0.5 * out[1][name], (name, out)
     assert 2 / 3 < out[2]["A3"] / out[1]["A3"] < 1.5, out
+
+
+# ---- two-component description and the frozen-residual law (issue 15, part 4) ----------
+
+@pytest.mark.parametrize("frac, t_fast, t_slow", [(0.3, 2e-3, 0.15), (0.9, 1e-3, 0.05),
+                                                  (0.6, 1.5e-3, 0.08)])
+def test_two_component_fit_recovers_a_sum_of_two_exponentials(frac, t_fast, t_slow):
+    lag = np.arange(2001) * 2.5e-4
+    rho = frac * np.exp(-lag / t_fast) + (1 - frac) * np.exp(-lag / t_slow)
+    fit = two_component_fit(lag, rho)
+    assert fit.fast_fraction == pytest.approx(frac, abs=1e-3)
+    assert fit.fast_time_s == pytest.approx(t_fast, rel=1e-3)
+    assert fit.slow_time_s == pytest.approx(t_slow, rel=1e-3)
+    # a single exponential is one (slow) component
+    one = two_component_fit(lag, np.exp(-lag / 0.02))
+    assert one.fast_fraction == 0.0 and one.slow_time_s == pytest.approx(0.02, rel=1e-3)
+    assert math.isnan(two_component_fit(lag[:3], rho[:3]).slow_time_s)
+
+
+def test_two_component_fit_of_frozen_speckles_plus_a_white_field(rng):
+    """Focal field = a frozen-flow part (variance s) + an independent part redrawn every
+    frame (variance w), both circular Gaussian: the intensity covariance is
+    |s gamma(v tau) + w delta(tau)|^2, so rho(tau >= 1) = p^2 gamma^2 with p = s / (s + w):
+    the fast fraction is 1 - p^2 and the slow part is the frozen-flow curve."""
+    n, lam, dt = 72, 760e-9, 1e-3
+    px = 8.0 / n
+    pupil = make_pupil(8.0, 1.16, n)
+    cam = make_science_camera(pupil, lam, 2.0, 16.0)
+    sig = 0.1 * lam / (2 * np.pi)
+    screen = np.random.default_rng(5).normal(0.0, sig, (2048, 2048))
+    atm = FrozenFlowAtmosphere.from_screens(screen, n, px, [[2 * px / dt, 0.0]])
+    frozen = SpeckleObserver(cam.radius_lambda_d, dt, 40 * dt)
+    mixed = SpeckleObserver(cam.radius_lambda_d, dt, 40 * dt)
+    p = 0.7
+    w_sig = sig * math.sqrt((1 - p) / p)
+    out = np.empty((n, n))
+    for k in range(1500):
+        opd = atm.opd_m(k * dt, out=out)
+        frozen.science_frame(k, *cam.images(opd))
+        mixed.science_frame(k, *cam.images(opd + rng.normal(0.0, w_sig, (n, n))))
+    slow = frozen.result().two_component()["A1"]
+    fit = mixed.result().two_component()["A1"]
+    assert fit.fast_fraction == pytest.approx(1 - p ** 2, abs=0.06)
+    assert fit.fast_time_s < 1.5 * dt
+    assert fit.slow_time_s == pytest.approx(slow.slow_time_s, rel=0.15)
+
+
+def _pupil_gamma_along_x(amp):
+    return np.array([1.0] + [(amp[:, :-s] * amp[:, s:]).sum() / (amp * amp).sum()
+                             for s in range(1, amp.shape[0])])
+
+
+def test_frozen_residual_law_is_the_squared_pupil_autocorrelation_for_a_flat_spectrum():
+    n = 72
+    px = 8.0 / n
+    amp = make_pupil(8.0, 1.16, n).amplitude
+    lag = np.arange(40) * 1e-3
+    v = px / 1e-3                                  # one pixel per lag
+    law = frozen_residual_law(amp, px, lambda kx, ky: np.ones_like(kx), (v, 0.0), lag,
+                              oversample=2)
+    gamma2 = _pupil_gamma_along_x(amp)[:40] ** 2
+    for name in ANNULI_LAMBDA_D:
+        np.testing.assert_allclose(law[name][0], gamma2, atol=2e-3)
+        np.testing.assert_allclose(law[name][1], gamma2, atol=2e-3)
+    # a servo-lag-like spectrum, ~ (k.v)^2 (zero across the wind), decorrelates faster
+    def servo_like(kx, ky):
+        k2 = kx ** 2 + ky ** 2
+        return kx ** 2 * (k2 + 1.0 / 25.0 ** 2) ** (-11 / 6)
+
+    deriv = frozen_residual_law(amp, px, servo_like, (v, 0.0), lag, oversample=2)
+    assert decorrelation_time(lag, deriv["A1"][0]) < 0.95 * decorrelation_time(lag, gamma2)
+
+
+def test_finite_run_bias_matches_the_streaming_estimator(rng):
+    """AR(1) with a long correlation (T / tau = 25): the estimator's curve follows
+    (rho - S/T) / (1 - S/T)."""
+    a = math.exp(-1.0 / 40.0)
+    T = 1000
+    x = lfilter([1.0], [1.0, -a], rng.normal(size=(400, T + 2000)), axis=1)[:, 2000:]
+    acf = StreamingAutocorrelation(400, 300)
+    acf.push(x)
+    rho = a ** np.arange(301)
+    np.testing.assert_allclose(acf.pooled_correlation()[:150],
+                               finite_run_bias(rho, T)[:150], atol=0.03)
+    assert np.max(np.abs(acf.pooled_correlation()[:150] - rho[:150])) > 0.05
+
+
+def _one_layer_run(base, cache_dir, duration_s, max_lag_s, lowpass, direction_deg=38.0):
+    """Stage 1 alone, noise off, one frozen layer of 15 m/s x 1.5 towards
+    ``direction_deg``, frames at 1 kHz; ``lowpass``: the screen band-limited to the SH
+    Nyquist square |k_x|, |k_y| < 1/(2d) (no aliasing possible).  Returns the curves, the
+    velocity (v_x, v_y) [m/s] and the configuration."""
+    from caosweep.engine.calibration import calibrate
+    from caosweep.engine.loop import job_seeds, simulate
+    from caosweep.optics.atmosphere import make_atmosphere
+
+    cfg = speckle_run_config(apply_overrides(base, {
+        "atmosphere.fractional_r0": [100.0], "atmosphere.altitude_m": [0.0],
+        "atmosphere.wind_speed_mps": [15.0], "atmosphere.wind_direction_deg": [direction_deg],
+        "run.noise": False}), stages=1, duration_s=duration_s, every_steps=4)
+    cal = calibrate(cfg, cache_dir=cache_dir)
+    atm = make_atmosphere(cfg.atmosphere, cal.pupil.n, cal.pupil.pixel_m,
+                          np.random.default_rng(job_seeds(cfg.run.seed)[0]))
+    if lowpass:
+        atm = lowpassed_atmosphere(atm, cfg.stage1.n_subap / (2 * cfg.telescope.diameter_m))
+    buf = np.empty((cal.pupil.n, cal.pupil.n))
+    obs = make_speckle_observer(cfg, max_lag_s)
+    res = simulate(cfg, calibration=cal, observer=obs, disturbance=lambda t: atm.opd_m(t, buf))
+    assert res.status == "ok"
+    return obs.result(), atm.velocity_mps[0], cfg
+
+
+def test_aliasing_makes_single_layer_speckles_recur_at_d_over_v(small, cache_dir):
+    """One frozen layer along +x, noise off: the SH aliases k + m/d onto k, and the aliased
+    part of the speckle field rotates at m v / d relative to the rest, so the A1 curve
+    falls within a few ms and comes back at lag d / v (29.6 ms for d = 8/12 m and
+    v = 22.5 m/s).  Without aliasing (screen band-limited to the SH Nyquist square) the
+    same run's A1 lifetime is at least 5x longer."""
+    curves, vel, cfg = _one_layer_run(small, cache_dir, 0.5, 0.06, lowpass=False,
+                                      direction_deg=0.0)
+    d_over_v = cfg.telescope.diameter_m / cfg.stage1.n_subap / vel[0]
+    lag, c = curves.lag_s, curves.correlation["A1"]
+    window = (lag > 0.5 * d_over_v) & (lag < 1.5 * d_over_v)
+    peak = lag[window][np.argmax(c[window])]
+    assert peak == pytest.approx(d_over_v, abs=2.5e-3)
+    aliased = curves.decorrelation_time_s["A1"]
+    assert aliased < 0.3 * d_over_v
+    clean, _, _ = _one_layer_run(small, cache_dir, 0.5, 0.2, lowpass=True, direction_deg=0.0)
+    assert clean.decorrelation_time_s["A1"] > 5 * aliased
+
+
+@pytest.mark.slow
+def test_single_frozen_layer_without_aliasing_obeys_the_frozen_residual_law(cache_dir):
+    """Full size, one frozen layer (22.5 m/s towards 38 deg), noise off, no aliasing
+    (screen band-limited to the SH Nyquist square), 2.5 s: the A1 lifetime (paper's
+    estimator) is within 30 % of the frozen-residual law for this pupil
+    (:func:`frozen_residual_law` with the servo-lag spectrum |R(k.v)|^2 Phi(k) of the
+    stage-1 integrator, and the finite-run bias of 2500 frames): 78 ms, 0.22 D/v
+    (docs/physics/speckle.md; measured 59 ms).  About 1 min of CPU."""
+    from caosweep.control.analysis import integrator_rtf
+    from caosweep.optics.atmosphere import von_karman_psd
+
+    curves, vel, cfg = _one_layer_run(SystemConfig(), None, 2.5, 0.5, lowpass=True)
+    atm, s1 = cfg.atmosphere, cfg.stage1
+    cut = s1.n_subap / (2 * cfg.telescope.diameter_m)
+
+    def servo_lag(kx, ky):
+        k = np.hypot(kx, ky)
+        return ((np.abs(kx) < cut) & (np.abs(ky) < cut) & (k > 0)) \
+            * von_karman_psd(np.where(k > 0, k, 1.0), atm.r0_m, atm.L0_m) \
+            * np.abs(integrator_rtf(kx * vel[0] + ky * vel[1], s1.rate_hz, s1.gain,
+                                    s1.delay_frames)) ** 2
+
+    pupil = make_pupil(cfg.telescope.diameter_m, cfg.telescope.obstruction_m,
+                       cfg.telescope.pupil_px)
+    lag = curves.lag_s[::2]
+    law = frozen_residual_law(pupil.amplitude, pupil.pixel_m, servo_lag, vel, lag,
+                              oversample=2)["A1"][0]
+    t_law = decorrelation_time(lag, finite_run_bias(law, curves.n_frames // 2))
+    assert t_law == pytest.approx(0.078, rel=0.05)
+    assert curves.decorrelation_time_s["A1"] == pytest.approx(t_law, rel=0.3)

@@ -495,6 +495,24 @@ def frozen_residual_law(amplitude: np.ndarray, pixel_m: float, psd, velocity_mps
     return out
 
 
+def lowpassed_atmosphere(atm, cutoff_cpm: float):
+    """A copy of the frozen-flow atmosphere ``atm`` whose periodic screens keep only the
+    Fourier components with ``|k_x|, |k_y| < cutoff_cpm`` [cycles/m] (exact: the screens
+    are periodic).  With ``cutoff_cpm = 1 / (2 d)`` (d the SH pitch) the WFS has nothing
+    to alias: a perfect anti-aliasing filter on the turbulence (which also removes the
+    fitting error, beyond the DM cut-off); used by the speckle-lifetime experiments
+    (``benchmarks/speckle_causes.py``, ``docs/physics/speckle.md``)."""
+    from caosweep.optics.atmosphere import FrozenFlowAtmosphere
+
+    s = np.asarray(atm.screens_opd_m, dtype=np.float64)
+    f = np.fft.fftfreq(s.shape[-1], d=atm.pixel_m)
+    keep = (np.abs(f)[None, :] < cutoff_cpm) & (np.abs(f)[:, None] < cutoff_cpm)
+    filt = np.real(np.fft.ifft2(np.fft.fft2(s, axes=(-2, -1)) * keep, axes=(-2, -1)))
+    return FrozenFlowAtmosphere.from_screens(filt, atm.pupil_px, atm.pixel_m,
+                                             atm.velocity_mps, atm.r0_m, atm.L0_m,
+                                             atm.layer_weights, atm.altitude_m)
+
+
 def finite_run_bias(correlation: np.ndarray, n_frames: int) -> np.ndarray:
     """Expected value of the mean-removed estimator for a true correlation ``rho``
     (sampled every frame, all lags up to where it has decayed) over ``n_frames`` frames:
