@@ -13,6 +13,7 @@ removes one candidate cause:
   aliased speckles rotate at m . v / d relative to the rest of the field).
 - ``--every 1``: frames at every 4 kHz step instead of one sub-step of each stage-1 frame.
 - ``--noise``: photon + read noise on.
+- ``--paper-profile``: the paper's nine layers (every layer low-passed with ``--lowpass``).
 
 Prints one JSON line: the first 1/e crossings (paper's and pooled estimator), the
 two-component fits, the WFE and the first 60 lags of the A1 curve.  A measurement, never an
@@ -38,9 +39,11 @@ def one_layer_config(args):
     from caosweep.config import SystemConfig, apply_overrides
     from caosweep.engine.speckle import speckle_run_config
 
-    o = {"atmosphere.fractional_r0": [100.0], "atmosphere.altitude_m": [0.0],
-         "atmosphere.wind_speed_mps": [args.speed], "atmosphere.wind_direction_deg":
-         [args.direction], "run.noise": bool(args.noise), "run.seed": args.seed}
+    o = {"run.noise": bool(args.noise), "run.seed": args.seed}
+    if not args.paper_profile:
+        o.update({"atmosphere.fractional_r0": [100.0], "atmosphere.altitude_m": [0.0],
+                  "atmosphere.wind_speed_mps": [args.speed],
+                  "atmosphere.wind_direction_deg": [args.direction]})
     for kv in args.set or []:
         k, v = kv.split("=", 1)
         o[k] = json.loads(v) if v[:1] in "[{" or v in ("true", "false") else (
@@ -77,7 +80,7 @@ def run(args) -> dict:
     res = simulate(cfg, calibration=cal, observer=obs, disturbance=disturbance)
     cpu = time.process_time() - t0
     c = obs.result()
-    v = cfg.atmosphere.wind_speed_mps[0] * cfg.atmosphere.wind_scale
+    v = cfg.atmosphere.wind_speed_mps[0] * cfg.atmosphere.wind_scale   # first layer
     fits = {k: two_component_fit(c.lag_s, c.correlation[k]) for k in c.correlation}
     return {"args": vars(args), "status": res.status, "wfe_nm": res.wfe_nm, "cpu_s": cpu,
             "v_mps": v, "D_over_v_s": cfg.telescope.diameter_m / v,
@@ -104,6 +107,8 @@ def main():
     p.add_argument("--lowpass", type=float, default=0.0,
                    help="screen low-pass at this fraction of the SH Nyquist 1/(2d) (0: off)")
     p.add_argument("--noise", action="store_true")
+    p.add_argument("--paper-profile", action="store_true",
+                   help="the paper's 9 layers instead of one (--speed/--direction ignored)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--set", action="append", help="extra KEY=VALUE override")
     args = p.parse_args()

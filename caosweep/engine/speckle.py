@@ -119,13 +119,13 @@ def two_component_fit(lag_s: np.ndarray, correlation: np.ndarray) -> TwoComponen
 
     Model (an open choice, docs/physics/speckle.md): a sum of a fast and a slow
     exponential with weights ``F`` and ``1 - F`` (so ``rho(0) = 1``), fitted by least
-    squares (scipy ``curve_fit``, ``0 <= F <= 1``, ``t_fast <= t_slow``) on up to
+    squares (a grid of the two times with the closed-form best ``F`` for each, refined by
+    scipy ``curve_fit``; ``0 <= F <= 1``, ``t_fast <= t_slow``) on up to
     :data:`TWO_COMPONENT_FIT_LAGS` lags spaced geometrically between the first and the
     largest lag, so that a component of a few frames and one of hundreds weigh alike.
     A curve made of a part that decorrelates within a few frames and a part that lasts
     (the paper's "a few ms" and "0.15 s") gives ``F`` = the fraction of the intensity
-    variance in the fast part and ``t_slow`` = the slow part's 1/e time.  Several starting
-    points are tried and the best fit kept.  If the fitted times differ by less than 2x
+    variance in the fast part and ``t_slow`` = the slow part's 1/e time.  If the fitted times differ by less than 2x
     the curve is one component: a single exponential is fitted instead and reported as
     ``F = 0`` with ``t_slow`` its time (``t_fast`` NaN).  NaN fields if fewer than 4
     finite lags."""
@@ -145,23 +145,32 @@ def two_component_fit(lag_s: np.ndarray, correlation: np.ndarray) -> TwoComponen
         return nan
     x, y = lag[idx], c[idx]
     dt, span = float(lag[1] - lag[0]), float(lag[-1])
-    best = None
-    for f0 in (0.2, 0.5, 0.8):
-        for ts0 in (0.1 * span, span):
-            p0 = (f0, dt, ts0)
-            try:
-                # t_slow = t_fast + extra keeps the ordering with box bounds only
-                popt, _ = curve_fit(lambda t, f, tf, extra: _two_exp(t, f, tf, tf + extra),
-                                    x, y, p0=(p0[0], p0[1], p0[2] - p0[1]),
-                                    bounds=([0.0, 0.05 * dt, 0.0], [1.0, 10 * span,
-                                                                    100 * span]),
-                                    maxfev=4000)
-            except (RuntimeError, ValueError):
-                continue
-            f, tf, extra = popt
-            rms = float(np.sqrt(np.mean((_two_exp(x, f, tf, tf + extra) - y) ** 2)))
-            if best is None or rms < best.rms_residual:
-                best = TwoComponentFit(float(f), float(tf), float(tf + extra), rms)
+
+    def rms_of(f, tf, ts):
+        return float(np.sqrt(np.mean((_two_exp(x, f, tf, ts) - y) ** 2)))
+
+    # coarse start: for given times the model is linear in F (closed-form least squares)
+    best, start = None, None
+    for tf in np.geomspace(0.25 * dt, span, 40):
+        for ts in np.geomspace(tf * 1.5, 100 * span, 40):
+            ef, es = np.exp(-x / tf), np.exp(-x / ts)
+            g = ef - es
+            f = float(np.clip(np.dot(g, y - es) / max(np.dot(g, g), 1e-300), 0.0, 1.0))
+            r = rms_of(f, tf, ts)
+            if start is None or r < start[3]:
+                start = (f, tf, ts, r)
+    best = TwoComponentFit(start[0], start[1], start[2], start[3])
+    try:
+        # t_slow = t_fast + extra keeps the ordering with box bounds only
+        (f, tf, extra), _ = curve_fit(
+            lambda t, f, tf, extra: _two_exp(t, f, tf, tf + extra), x, y,
+            p0=(start[0], start[1], start[2] - start[1]),
+            bounds=([0.0, 0.05 * dt, 0.0], [1.0, 10 * span, 100 * span]), maxfev=4000)
+        r = rms_of(f, tf, tf + extra)
+        if r < best.rms_residual:
+            best = TwoComponentFit(float(f), float(tf), float(tf + extra), r)
+    except (RuntimeError, ValueError):
+        pass
     if best is None:
         return nan
     if best.slow_time_s < 2.0 * best.fast_time_s:
