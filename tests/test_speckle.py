@@ -249,6 +249,10 @@ def test_cli_json_and_plot(tmp_path, cache_dir, monkeypatch):
         assert set(doc["decorrelation_time_s"][run]) == {"A1", "A2", "A3"}
         assert len(doc["correlation"][run]["A1"]) == len(doc["lag_s"]) == 17
     assert doc["n_frames"] == 80
+    for run in ("stage1", "cao"):                   # the two-component description
+        for name in ("A1", "A2", "A3"):
+            fit = doc["two_component"][run][name]
+            assert 0.0 <= fit["fast_fraction"] <= 1.0 and fit["slow_time_s"] > 0
     assert (tmp_path / "CORRCOEFF.png").stat().st_size > 0
     bad = CliRunner().invoke(app, ["speckle", "--stages", "3", *sets])
     assert bad.exit_code != 0
