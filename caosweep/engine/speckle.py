@@ -126,7 +126,7 @@ def two_component_fit(lag_s: np.ndarray, correlation: np.ndarray) -> TwoComponen
     A curve made of a part that decorrelates within a few frames and a part that lasts
     (the paper's "a few ms" and "0.15 s") gives ``F`` = the fraction of the intensity
     variance in the fast part and ``t_slow`` = the slow part's 1/e time.  If the fitted times differ by less than 2x
-    the curve is one component: a single exponential is fitted instead and reported as
+    (or ``F`` is within 1e-3 of 0 or 1) the curve is one component: a single exponential is fitted instead and reported as
     ``F = 0`` with ``t_slow`` its time (``t_fast`` NaN).  NaN fields if fewer than 4
     finite lags."""
     from scipy.optimize import curve_fit
@@ -173,7 +173,7 @@ def two_component_fit(lag_s: np.ndarray, correlation: np.ndarray) -> TwoComponen
         pass
     if best is None:
         return nan
-    if best.slow_time_s < 2.0 * best.fast_time_s:
+    if best.slow_time_s < 2.0 * best.fast_time_s or not 1e-3 < best.fast_fraction < 1 - 1e-3:
         # the two exponentials are not distinguishable: one component, reported as slow
         try:
             (ts,), _ = curve_fit(lambda t, a: np.exp(-t / a), x, y, p0=(best.slow_time_s,),
