@@ -358,8 +358,9 @@ def test_finite_run_bias_matches_the_streaming_estimator(rng):
     assert np.max(np.abs(acf.pooled_correlation()[:150] - rho[:150])) > 0.05
 
 
-def _one_layer_run(base, cache_dir, duration_s, max_lag_s, lowpass, direction_deg=38.0):
-    """Stage 1 alone, noise off, one frozen layer of 15 m/s x 1.5 towards
+def _one_layer_run(base, cache_dir, duration_s, max_lag_s, lowpass, direction_deg=38.0,
+                   speed_mps=15.0):
+    """Stage 1 alone, noise off, one frozen layer of ``speed_mps`` x 1.5 towards
     ``direction_deg``, frames at 1 kHz; ``lowpass``: the screen band-limited to the SH
     Nyquist square |k_x|, |k_y| < 1/(2d) (no aliasing possible).  Returns the curves, the
     velocity (v_x, v_y) [m/s] and the configuration."""
@@ -369,7 +370,8 @@ def _one_layer_run(base, cache_dir, duration_s, max_lag_s, lowpass, direction_de
 
     cfg = speckle_run_config(apply_overrides(base, {
         "atmosphere.fractional_r0": [100.0], "atmosphere.altitude_m": [0.0],
-        "atmosphere.wind_speed_mps": [15.0], "atmosphere.wind_direction_deg": [direction_deg],
+        "atmosphere.wind_speed_mps": [speed_mps],
+        "atmosphere.wind_direction_deg": [direction_deg],
         "run.noise": False}), stages=1, duration_s=duration_s, every_steps=4)
     cal = calibrate(cfg, cache_dir=cache_dir)
     atm = make_atmosphere(cfg.atmosphere, cal.pupil.n, cal.pupil.pixel_m,
@@ -402,18 +404,14 @@ def test_aliasing_makes_single_layer_speckles_recur_at_d_over_v(small, cache_dir
     assert clean.decorrelation_time_s["A1"] > 5 * aliased
 
 
-@pytest.mark.slow
-def test_single_frozen_layer_without_aliasing_obeys_the_frozen_residual_law(cache_dir):
-    """Full size, one frozen layer (22.5 m/s towards 38 deg), noise off, no aliasing
-    (screen band-limited to the SH Nyquist square), 2.5 s: the A1 lifetime (paper's
-    estimator) is within 30 % of the frozen-residual law for this pupil
-    (:func:`frozen_residual_law` with the servo-lag spectrum |R(k.v)|^2 Phi(k) of the
-    stage-1 integrator, and the finite-run bias of 2500 frames): 78 ms, 0.22 D/v
-    (docs/physics/speckle.md; measured 59 ms).  About 1 min of CPU."""
+def _servo_lag_law(cfg, vel, lag_s, n_frames, lag_step=1):
+    """A1 curve of :func:`frozen_residual_law` for the servo-lag spectrum
+    |R(k.v)|^2 Phi(k) of ``cfg``'s stage-1 integrator, band-limited to the SH Nyquist
+    square, with the bias of ``n_frames`` frames (``lag_s`` sampled every ``lag_step``
+    frames): (paper's estimator, pooled)."""
     from caosweep.control.analysis import integrator_rtf
     from caosweep.optics.atmosphere import von_karman_psd
 
-    curves, vel, cfg = _one_layer_run(SystemConfig(), None, 2.5, 0.5, lowpass=True)
     atm, s1 = cfg.atmosphere, cfg.stage1
     cut = s1.n_subap / (2 * cfg.telescope.diameter_m)
 
@@ -426,9 +424,43 @@ def test_single_frozen_layer_without_aliasing_obeys_the_frozen_residual_law(cach
 
     pupil = make_pupil(cfg.telescope.diameter_m, cfg.telescope.obstruction_m,
                        cfg.telescope.pupil_px)
-    lag = curves.lag_s[::2]
-    law = frozen_residual_law(pupil.amplitude, pupil.pixel_m, servo_lag, vel, lag,
-                              oversample=2)["A1"][0]
-    t_law = decorrelation_time(lag, finite_run_bias(law, curves.n_frames // 2))
+    law = frozen_residual_law(pupil.amplitude, pupil.pixel_m, servo_lag, vel, lag_s,
+                              oversample=2)["A1"]
+    return tuple(decorrelation_time(lag_s, finite_run_bias(c, n_frames // lag_step))
+                 for c in law)
+
+
+#: A 24x24 SH on a 96-px pupil: A1 (2-5 lambda/D) well inside the 12 lambda/D cut-off.
+MEDIUM_SYSTEM = dict(SMALL_SYSTEM, **{
+    "telescope.pupil_px": 96, "stage1.n_subap": 24, "stage1.n_act": 25,
+    "stage1.n_modes": 300, "stage1.detector_px": 96, "stage2.detector_px": 96,
+    "atmosphere.screen_px": 1024, "run.burn_in_s": 0.02})
+
+
+def test_single_frozen_layer_without_aliasing_obeys_the_frozen_residual_law_fast(cache_dir):
+    """24x24 SH, one frozen layer of 40 m/s x 1.5 = 60 m/s (D/v = 0.133 s), noise off, no
+    aliasing (screen band-limited to the SH Nyquist square), 1 s at 1 kHz: the A1 lifetime
+    is that of the frozen servo-lag residual (:func:`frozen_residual_law`, 29.6 ms with
+    the bias of 1000 frames; measured 28.9 / 29.3 / 29.5 ms for seeds 1 / 2 / 3; with
+    aliasing the same run gives 2.9 ms).  About 15 s, most of it the calibration."""
+    base = apply_overrides(SystemConfig(), MEDIUM_SYSTEM)
+    curves, vel, cfg = _one_layer_run(base, cache_dir, 1.0, 0.2, lowpass=True, speed_mps=40.0)
+    t_law, t_law_pooled = _servo_lag_law(cfg, vel, curves.lag_s, curves.n_frames)
+    assert t_law == pytest.approx(0.0296, rel=0.03)
+    assert curves.decorrelation_time_s["A1"] == pytest.approx(t_law, rel=0.15)
+    assert curves.decorrelation_time_pooled_s["A1"] == pytest.approx(t_law_pooled, rel=0.2)
+
+
+@pytest.mark.slow
+def test_single_frozen_layer_without_aliasing_obeys_the_frozen_residual_law(cache_dir):
+    """Full size, one frozen layer (22.5 m/s towards 38 deg), noise off, no aliasing
+    (screen band-limited to the SH Nyquist square), 2.5 s: the A1 lifetime (paper's
+    estimator) is within 30 % of the frozen-residual law for this pupil
+    (:func:`frozen_residual_law` with the servo-lag spectrum |R(k.v)|^2 Phi(k) of the
+    stage-1 integrator, and the finite-run bias of 2500 frames): 78 ms, 0.22 D/v
+    (docs/physics/speckle.md; measured 59 ms for seed 1, 69 and 69 ms for seeds 2, 3).
+    About 2 min of CPU."""
+    curves, vel, cfg = _one_layer_run(SystemConfig(), None, 2.5, 0.5, lowpass=True)
+    t_law, _ = _servo_lag_law(cfg, vel, curves.lag_s[::2], curves.n_frames, lag_step=2)
     assert t_law == pytest.approx(0.078, rel=0.05)
     assert curves.decorrelation_time_s["A1"] == pytest.approx(t_law, rel=0.3)
