@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import warnings
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -27,6 +28,10 @@ BANDS_M = {"I": (790e-9, 150e-9), "J": (1215e-9, 260e-9)}
 
 class ConfigError(ValueError):
     """A configuration value out of its allowed range (message is one line)."""
+
+
+class ConfigWarning(UserWarning):
+    """An accepted configuration with a known bias (message is one line)."""
 
 
 def _check(section: str, name: str, value: Any, *, ge=None, gt=None, le=None, lt=None,
@@ -159,6 +164,10 @@ class BeamConfig:
         return self.split if stage == 1 else 1.0 - self.split
 
 
+#: Shack-Hartmann centroid estimators (stage*.sh_centroid).
+SH_CENTROIDS = ("expected-flux", "cog")
+
+
 @dataclass(frozen=True)
 class StageConfig:
     """One AO stage: WFS geometry and detector, DM, modal basis and integrator."""
@@ -185,15 +194,29 @@ class StageConfig:
     # clipped (0 = clip the negative read-noise values only, which keeps a faint spot's
     # centroid inside the field of view); a negative value disables thresholding.
     sh_threshold_e: float = 0.0
+    # Open choice: SH centroid.  "expected-flux": sum(pixel x) / expected photo-electrons in
+    # the window (raw pixels, no threshold): its slope gain does not depend on the flux
+    # (measured within 2 % from I = 3 to 10, docs/physics/shack_hartmann.md).  "cog": the
+    # centre of gravity with sh_threshold_e, whose gain falls at low flux (0.20 of its bright
+    # value at I = 10 with threshold 0: the clipped read noise is a positive pedestal).
+    sh_centroid: str = "expected-flux"
     # Open choice: pyramid field, pupil images separated by this many pupil pixels.
     pyramid_gap_px: int = 24
     # Optional compensation of pyramid optical gains in the reconstructor (off: paper).
     optical_gain_compensation: bool = False
+    # SH only: full width of a square field stop in the WFS focal plane before the lenslet
+    # array (SPHERE SAXO's spatial filter against aliasing; Poyneer & Macintosh 2004), in
+    # lambda/d at the WFS wavelength, d = subaperture pitch; 0 = none (the paper).  Its flux
+    # loss is modelled (optics.spatial_filter.FieldStop).
+    spatial_filter_lambda_d: float = 0.0
 
     def validate(self, section: str) -> None:
         if self.wfs not in ("shack-hartmann", "pyramid"):
             raise ConfigError(f"{section}.wfs: must be 'shack-hartmann' or 'pyramid', "
                               f"got {self.wfs!r}")
+        if self.sh_centroid not in SH_CENTROIDS:
+            raise ConfigError(f"{section}.sh_centroid: must be one of "
+                              f"{', '.join(SH_CENTROIDS)}, got {self.sh_centroid!r}")
         _check(section, "n_subap", self.n_subap, ge=2, le=200, integer=True)
         _check(section, "n_act", self.n_act, ge=2, le=201, integer=True)
         _check(section, "n_modes", self.n_modes, ge=1, le=40000, integer=True)
@@ -209,6 +232,10 @@ class StageConfig:
         _check(section, "sh_nyquist", self.sh_nyquist, ge=0.5, le=8)
         _check(section, "sh_threshold_e", self.sh_threshold_e, ge=-1, le=1e6)
         _check(section, "pyramid_gap_px", self.pyramid_gap_px, ge=0, le=1024, integer=True)
+        _check(section, "spatial_filter_lambda_d", self.spatial_filter_lambda_d, ge=0, le=100)
+        if self.spatial_filter_lambda_d and self.wfs != "shack-hartmann":
+            raise ConfigError(f"{section}.spatial_filter_lambda_d: only for a Shack-Hartmann "
+                              f"(0 for {self.wfs!r}), got {self.spatial_filter_lambda_d:g}")
         if self.n_modes > self.n_act ** 2:
             raise ConfigError(f"{section}.n_modes: must be <= n_act^2 = {self.n_act ** 2}, "
                               f"got {self.n_modes}")
@@ -232,8 +259,12 @@ class ScienceConfig:
     field_lambda_d: float = 20.0
     annulus_width_lambda_d: float = 0.5
     contrast_separation_mas: float = 40.0
-    # Open choice: one PSF every this many stage-2 steps (4 = every stage-1 frame, 1 kHz).
-    psf_every_steps: int = 4
+    # Open choice: one PSF every this many stage-2 steps.  5 (800 Hz) is co-prime with
+    # F2/F1 = 4, so the frames fall on every stage-2 sub-step of a stage-1 frame in turn
+    # (a multiple of F2/F1, e.g. 4, always takes the same sub-step: the oldest stage-1
+    # command, a stroboscopic bias of ~1.3x on stage 1's raw contrast; docs/PAPER.md).
+    # A cadence sharing a factor with F2/F1 is accepted with a ConfigWarning.
+    psf_every_steps: int = 5
 
     def __post_init__(self):
         s = "science"
@@ -243,6 +274,28 @@ class ScienceConfig:
         _check(s, "annulus_width_lambda_d", self.annulus_width_lambda_d, gt=0, le=10)
         _check(s, "contrast_separation_mas", self.contrast_separation_mas, gt=0, le=1e5)
         _check(s, "psf_every_steps", self.psf_every_steps, ge=1, le=100000, integer=True)
+
+
+@dataclass(frozen=True)
+class PhotometryConfig:
+    """Multiplicative scales of the band zero points (docs/physics/photometry.md).
+
+    The defaults (1) keep the physical zero points of Bessell, Castelli & Plez (1998); a
+    scale s multiplies every photon count in that band (a change of -2.5 log10 s in the
+    zero-point magnitude), e.g. to match an instrument's measured counts or the paper's
+    (sweeps/presets/paper-photometry.toml)."""
+
+    zero_point_scale_I: float = 1.0
+    zero_point_scale_J: float = 1.0
+
+    def __post_init__(self):
+        for band in ("I", "J"):
+            _check("photometry", f"zero_point_scale_{band}",
+                   getattr(self, f"zero_point_scale_{band}"), gt=0, le=100)
+
+    def scale(self, band: str) -> float:
+        """The zero-point scale of ``band`` ("I" or "J")."""
+        return self.zero_point_scale_I if band == "I" else self.zero_point_scale_J
 
 
 #: Simulation fidelities (run.fidelity).
@@ -258,8 +311,9 @@ class FastConfig:
     # The stage-2 pyramid sees the residual OPD sampled on a pupil b times coarser (its cost
     # scales as n^3: b = 2 is 8x cheaper); its own calibration on the coarse pupil.
     pyramid_binning: int = 2
-    # One science PSF every this many stage-2 steps (physical: science.psf_every_steps).
-    psf_every_steps: int = 8
+    # One science PSF every this many stage-2 steps (physical: science.psf_every_steps);
+    # 9 is co-prime with F2/F1 = 4 (every sub-step sampled equally, see ScienceConfig).
+    psf_every_steps: int = 9
     # Detector pixels whose expected count is at least this [e-] get Gaussian photon noise
     # N(lambda, lambda) instead of Poisson(lambda) (0 disables the approximation).
     gaussian_photon_noise_above_e: float = 30.0
@@ -285,6 +339,11 @@ class RunConfig:
     seed: int = 1
     stages: int = 2                    # 1 = stage 1 alone, 2 = CAO
     noise: bool = True                 # photon + read-out noise on both WFS
+    # Error-budget switch (docs/physics/budget.md): a perfect anti-aliasing filter on each
+    # WFS input -- the OPD the WFS sees is low-passed to |fx|, |fy| < 1 / (2 pitch) of its
+    # stage's DM (FFT on the pupil map, caosweep.optics.spatial_filter.PhaseLowPass).  Not
+    # an optical component: off for every physical result.
+    anti_aliasing: bool = False
     # A loop whose residual RMS over the last 20 stage-1 frames is at least this multiple of
     # the turbulence RMS does not correct: it is stopped and reported "diverged".
     divergence_factor: float = 1.0
@@ -317,6 +376,7 @@ class SystemConfig:
     science: ScienceConfig = field(default_factory=ScienceConfig)
     run: RunConfig = field(default_factory=RunConfig)
     fast: FastConfig = field(default_factory=FastConfig)
+    photometry: PhotometryConfig = field(default_factory=PhotometryConfig)
 
     def __post_init__(self):
         self.stage1.validate("stage1")
@@ -342,6 +402,28 @@ class SystemConfig:
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ConfigError(f"stage2.rate_hz: must be an integer multiple of stage1.rate_hz "
                               f"= {self.stage1.rate_hz:g}, got {self.stage2.rate_hz:g}")
+        bias = self.science_cadence_bias()
+        if bias:
+            warnings.warn(bias, ConfigWarning, stacklevel=3)
+
+    def science_cadence_bias(self) -> str:
+        """A one-line description of the stroboscopic bias of the science cadence, or "".
+
+        A science frame every ``e`` stage-2 steps falls on ``n / gcd(e, n)`` of the
+        ``n = F2/F1`` sub-steps of a stage-1 frame; all are sampled equally (each once
+        every ``n`` frames) iff ``gcd(e, n) = 1``.  Ignored when the run holds fewer than
+        two frames (e.g. ``psf_every_steps = 100000``: no science images)."""
+        n = self.rate_ratio
+        fast = self.run.fidelity == "fast"
+        key = "fast.psf_every_steps" if fast else "science.psf_every_steps"
+        e = self.fast.psf_every_steps if fast else self.science.psf_every_steps
+        g = math.gcd(e, n)
+        n_steps = (self.run.duration_s - self.run.burn_in_s) * self.stage2.rate_hz
+        if g == 1 or 2 * e > n_steps:
+            return ""
+        return (f"{key} = {e} shares a factor {g} with F2/F1 = {n}: science frames sample "
+                f"{n // g} of the {n} stage-2 sub-steps of a stage-1 frame (stroboscopic "
+                f"bias); a cadence co-prime with {n} samples them all")
 
     # ---- derived quantities -------------------------------------------------------
     @property

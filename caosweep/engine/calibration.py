@@ -28,6 +28,7 @@ import hashlib
 import json
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -35,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from caosweep.atomic import atomic_write
-from caosweep.config import BANDS_M, SystemConfig
+from caosweep.config import BANDS_M, ConfigError, ConfigWarning, SystemConfig
 from caosweep.optics.dm import DeformableMirror, make_dm
 from caosweep.optics.kernels import MatVec32
 from caosweep.optics.modes import ModalBasis, kl_basis, sensed_subspace
@@ -120,8 +121,11 @@ def calibration_inputs(cfg: SystemConfig) -> dict:
         d[f"stage{i}"] = {"wfs": st.wfs, "n_subap": st.n_subap, "n_act": st.n_act,
                           "n_modes": st.n_modes, "detector_px": st.detector_px,
                           "coupling": st.dm_coupling, "min_illum": st.min_illumination,
-                          "nyquist": st.sh_nyquist, "threshold": st.sh_threshold_e, "gap": st.pyramid_gap_px,
+                          "nyquist": st.sh_nyquist, "threshold": st.sh_threshold_e,
+                          "centroid": st.sh_centroid, "gap": st.pyramid_gap_px,
                           "wavelength_m": BANDS_M[cfg.beam.band(i)][0]}
+        if st.spatial_filter_lambda_d:          # keys without a filter stay as before
+            d[f"stage{i}"]["spatial_filter_lambda_d"] = st.spatial_filter_lambda_d
     return d
 
 
@@ -148,7 +152,9 @@ def _build_wfs(cfg: SystemConfig, pupil: Pupil, i: int):
                                    // st.n_subap, nyquist=st.sh_nyquist,
                                    min_illumination=st.min_illumination,
                                    threshold_e=st.sh_threshold_e
-                                   if st.sh_threshold_e >= 0 else None), lam
+                                   if st.sh_threshold_e >= 0 else None,
+                                   spatial_filter_lambda_d=st.spatial_filter_lambda_d,
+                                   expected_flux=st.sh_centroid == "expected-flux"), lam
     # the gap is given at the full sampling: scaled on a binned pupil (the fast path)
     gap = st.pyramid_gap_px * pupil.n // cfg.telescope.pupil_px
     return make_pyramid(pupil, st.n_subap, lam, gap_px=gap,
@@ -161,14 +167,19 @@ def interaction_matrix(wfs, dm: DeformableMirror, commands: np.ndarray, pupil: P
     actuator vector each, e.g. the identity for a zonal matrix or KL modes of unit RMS),
     applied with ``amplitude_rad`` x lambda / 2 pi; signal per metre of command."""
     amp_m = amplitude_rad * wavelength_m / (2 * np.pi)
+    # a thresholded CoG (threshold in e-) is calibrated on a bright source (threshold 1e-6 of
+    # the subaperture's flux): at 1 photon a threshold of ~0.2 e- would blank every window
+    t = getattr(wfs, "threshold_e", None) if getattr(wfs, "expected_flux", None) is None \
+        else None
+    photons = 1.0 if not t else 1e6 * t
     cols = []
     opd = np.zeros(pupil.mask.shape)
     for j in range(commands.shape[1]):
         shape = dm.surface_m(commands[:, j])
         opd[pupil.mask] = amp_m * shape
-        plus = wfs.measure(opd, 1.0)
+        plus = wfs.measure(opd, photons)
         opd[pupil.mask] = -amp_m * shape
-        minus = wfs.measure(opd, 1.0)
+        minus = wfs.measure(opd, photons)
         cols.append((plus - minus) / (2 * amp_m))
     return np.column_stack(cols)
 
@@ -185,6 +196,10 @@ def _calibrate_stage(cfg: SystemConfig, i: int, pupil: Pupil, cached: dict | Non
     st = cfg.stage(i)
     dm = make_dm(pupil, st.n_act, coupling=st.dm_coupling)
     wfs, lam = _build_wfs(cfg, pupil, i)
+    if wfs.n_valid == 0:
+        raise ConfigError(f"stage{i}.min_illumination: no subaperture is at least "
+                          f"{st.min_illumination:g} illuminated with telescope.obstruction_m "
+                          f"= {cfg.telescope.obstruction_m:g}, got {st.min_illumination:g}")
     if cached is not None:
         basis = ModalBasis(commands=cached[f"s{i}_commands"],
                            variances_rad2=cached[f"s{i}_variances"],
@@ -195,18 +210,26 @@ def _calibrate_stage(cfg: SystemConfig, i: int, pupil: Pupil, cached: dict | Non
         zonal = interaction_matrix(wfs, dm, np.eye(dm.n_valid), pupil, lam)
         seen, _ = sensed_subspace(zonal, SENSED_RCOND)
         n_sensed = seen.shape[1] - 1                 # piston is not a mode
-        if st.n_modes > n_sensed:
-            raise ValueError(f"stage{i}.n_modes: at most {n_sensed} modes are sensed "
-                             f"by this WFS/DM geometry, got {st.n_modes}")
+        # every sensed mode the DM can also produce: with broad influence functions
+        # (dm_coupling >= 0.3) a few sensed directions have almost no surface and fall
+        # below the KL basis's geometric rank (kl_basis, at_most)
         full = kl_basis(pupil, dm, n_sensed, KL_REFERENCE_R0_M, cfg.atmosphere.L0_m,
-                        subspace=seen)
+                        subspace=seen, at_most=True)
+        n_ctrl = st.n_modes
+        if n_ctrl > full.n_modes:
+            # more modes asked for than this WFS senses and this DM produces (a fine
+            # geometry, or broad influence functions): control all there are, and say so
+            n_ctrl = full.n_modes
+            warnings.warn(f"stage{i}.n_modes: {st.n_modes} requested, but this WFS and DM "
+                          f"(dm_coupling {st.dm_coupling:g}) have only {n_ctrl} sensed modes: "
+                          f"controlling {n_ctrl}", ConfigWarning, stacklevel=2)
         D_full = interaction_matrix(wfs, dm, full.commands, pupil, lam)
-        # reconstruct on every sensed mode, control the first n_modes (modal filtering):
+        # reconstruct on every sensed mode, control the first n_ctrl (modal filtering):
         # the sensed but uncontrolled modes then do not alias into the controlled ones
-        R = reconstructor(D_full)[:st.n_modes]
-        D = D_full[:, :st.n_modes]
-        basis = ModalBasis(commands=full.commands[:, :st.n_modes],
-                           variances_rad2=full.variances_rad2[:st.n_modes],
+        R = reconstructor(D_full)[:n_ctrl]
+        D = D_full[:, :n_ctrl]
+        basis = ModalBasis(commands=full.commands[:, :n_ctrl],
+                           variances_rad2=full.variances_rad2[:n_ctrl],
                            r0_m=full.r0_m, L0_m=full.L0_m)
         arrays.update({f"s{i}_commands": basis.commands,
                        f"s{i}_variances": basis.variances_rad2,
@@ -223,6 +246,16 @@ def _load_cached(path: Path, use_cache: bool) -> dict | None:
         except (OSError, ValueError):
             return None                       # corrupted cache: rebuild
     return None
+
+
+def _save_cached(path: Path, arrays: dict) -> None:
+    """Store a calibration in the cache; a full disk (or a read-only cache) only costs the
+    time of building it again, so a failed write is not an error (atomic: nothing partial
+    is left)."""
+    try:
+        atomic_write(path, lambda fh: np.savez(fh, **arrays))
+    except OSError:
+        pass
 
 
 def coarse_stage2_key(cfg: SystemConfig) -> str:
@@ -247,7 +280,7 @@ def calibrate_coarse_stage2(cfg: SystemConfig, cache_dir: Path | None = None,
     if cached is None and use_cache:
         arrays["inputs_json"] = np.array(json.dumps(
             dict(calibration_inputs(cfg), coarse_stage2_binning=b), sort_keys=True))
-        atomic_write(path, lambda fh: np.savez(fh, **arrays))
+        _save_cached(path, arrays)
     return stage
 
 
@@ -267,7 +300,7 @@ def calibrate(cfg: SystemConfig, cache_dir: Path | None = None,
         stages.append(_calibrate_stage(cfg, i, pupil, cached, arrays))
     if cached is None and use_cache:
         arrays["inputs_json"] = np.array(json.dumps(calibration_inputs(cfg), sort_keys=True))
-        atomic_write(path, lambda fh: np.savez(fh, **arrays))
+        _save_cached(path, arrays)
     return Calibration(pupil=pupil, stage1=stages[0], stage2=stages[1], key=key,
                        loaded_from_cache=cached is not None,
                        wall_s=time.perf_counter() - t0)
