@@ -359,9 +359,10 @@ def test_finite_run_bias_matches_the_streaming_estimator(rng):
 
 
 def _one_layer_run(base, cache_dir, duration_s, max_lag_s, lowpass, direction_deg=38.0,
-                   speed_mps=15.0, anti_aliasing=False):
+                   speed_mps=15.0, anti_aliasing=False, every_steps=5):
     """Stage 1 alone, noise off, one frozen layer of ``speed_mps`` x 1.5 towards
-    ``direction_deg``, frames every 5 steps (800 Hz, co-prime with F2/F1 = 4);
+    ``direction_deg``, frames every ``every_steps`` steps (5: 800 Hz, co-prime with
+    F2/F1 = 4; 4: 1 kHz, always the last sub-step of a stage-1 frame);
     ``lowpass``: the screen band-limited to the SH
     Nyquist square |k_x|, |k_y| < 1/(2d) (no aliasing possible); ``anti_aliasing``: the
     loop's perfect anti-aliasing filter on the WFS input instead (``run.anti_aliasing``,
@@ -376,7 +377,7 @@ def _one_layer_run(base, cache_dir, duration_s, max_lag_s, lowpass, direction_de
         "atmosphere.wind_speed_mps": [speed_mps],
         "atmosphere.wind_direction_deg": [direction_deg],
         "run.noise": False, "run.anti_aliasing": anti_aliasing}), stages=1,
-        duration_s=duration_s, every_steps=5)
+        duration_s=duration_s, every_steps=every_steps)
     cal = calibrate(cfg, cache_dir=cache_dir)
     atm = make_atmosphere(cfg.atmosphere, cal.pupil.n, cal.pupil.pixel_m,
                           np.random.default_rng(job_seeds(cfg.run.seed)[0]))
@@ -443,14 +444,22 @@ MEDIUM_SYSTEM = dict(SMALL_SYSTEM, **{
     "atmosphere.screen_px": 1024, "run.burn_in_s": 0.02})
 
 
+#: The law is that of the residual at one sub-step of each stage-1 frame (the DM is held
+#: for the frame while the layer moves: sampling every sub-step adds that 1-kHz sawtooth,
+#: which shortens the full-size A1 time from 59 to 47 ms, docs/physics/speckle.md).
+_FRAME_SYNCHRONOUS = pytest.mark.filterwarnings("ignore:science.psf_every_steps")
+
+
+@_FRAME_SYNCHRONOUS
 def test_single_frozen_layer_without_aliasing_obeys_the_frozen_residual_law_fast(cache_dir):
     """24x24 SH, one frozen layer of 40 m/s x 1.5 = 60 m/s (D/v = 0.133 s), noise off, no
-    aliasing (screen band-limited to the SH Nyquist square), 1 s at 800 Hz: the A1 lifetime
+    aliasing (screen band-limited to the SH Nyquist square), 1 s at 1 kHz: the A1 lifetime
     is that of the frozen servo-lag residual (:func:`frozen_residual_law`, 29.6 ms with
-    the run's bias; measured 28.9 / 29.3 / 29.5 ms at 1 kHz for seeds 1 / 2 / 3; with
+    the run's bias; measured 28.9 / 29.3 / 29.5 ms for seeds 1 / 2 / 3; with
     aliasing the same run gives 2.9 ms).  About 15 s, most of it the calibration."""
     base = apply_overrides(SystemConfig(), MEDIUM_SYSTEM)
-    curves, vel, cfg = _one_layer_run(base, cache_dir, 1.0, 0.2, lowpass=True, speed_mps=40.0)
+    curves, vel, cfg = _one_layer_run(base, cache_dir, 1.0, 0.2, lowpass=True, speed_mps=40.0,
+                                      every_steps=4)
     t_law, t_law_pooled = _servo_lag_law(cfg, vel, curves.lag_s, curves.n_frames)
     assert t_law == pytest.approx(0.0296, rel=0.03)
     assert curves.decorrelation_time_s["A1"] == pytest.approx(t_law, rel=0.15)
@@ -458,6 +467,7 @@ def test_single_frozen_layer_without_aliasing_obeys_the_frozen_residual_law_fast
 
 
 @pytest.mark.slow
+@_FRAME_SYNCHRONOUS
 @pytest.mark.parametrize("how", ["band-limited screen", "run.anti_aliasing"])
 def test_single_frozen_layer_without_aliasing_obeys_the_frozen_residual_law(how):
     """Full size, one frozen layer (22.5 m/s towards 38 deg), noise off, no aliasing
@@ -470,7 +480,7 @@ def test_single_frozen_layer_without_aliasing_obeys_the_frozen_residual_law(how)
     for seeds 2, 3), 66 ms with run.anti_aliasing).  About 2 min of CPU each."""
     aa = how == "run.anti_aliasing"
     curves, vel, cfg = _one_layer_run(SystemConfig(), None, 2.5, 0.5, lowpass=not aa,
-                                      anti_aliasing=aa)
+                                      anti_aliasing=aa, every_steps=4)
     t_law, _ = _servo_lag_law(cfg, vel, curves.lag_s[::2], curves.n_frames, lag_step=2)
     assert t_law == pytest.approx(0.078, rel=0.05)
     assert curves.decorrelation_time_s["A1"] == pytest.approx(t_law, rel=0.3)
