@@ -2,7 +2,7 @@
 
 The root options ``cao-sweep --quiet`` and ``cao-sweep --verbose`` set the verbosity for the
 whole invocation (:func:`set_verbosity`); commands write their messages on stderr through
-:func:`info` (hidden by ``--quiet``) and :func:`detail` (shown only with ``--verbose``), and
+:func:`info` (hidden by ``--quiet``; commands add extra lines when :func:`is_verbose`), and
 write their results on stdout as before (never hidden).  Errors are never hidden.
 
 **Plain mode.**  Redrawn progress bars, cursor movement and colours are used only on an
@@ -96,10 +96,4 @@ def plain(stream: TextIO | None = None) -> bool:
 def info(message: str) -> None:
     """A note or progress line on stderr, unless ``--quiet``."""
     if _state["level"] >= NORMAL:
-        typer.echo(message, err=True)
-
-
-def detail(message: str) -> None:
-    """A detail line on stderr, only with ``--verbose``."""
-    if _state["level"] >= VERBOSE:
         typer.echo(message, err=True)

@@ -230,28 +230,10 @@ def integrator_characteristic_polynomial(gain: float, delay_frames: int = 2) -> 
     return p
 
 
-def double_integrator_open_loop(f_hz, rate_hz: float, gain: float, alpha: float,
-                                delay_frames: int = 2):
-    """Open loop of the double integrator with lead-lag,
-    ``L(z) = g (1 + alpha (1 - z^-1)) z^-d / (1 - z^-1)^2`` (paper, Sec. 2.2).
-
-    Parameters
-    ----------
-    f_hz : frequencies [Hz]; rate_hz : F [Hz]; gain : g; alpha : lead-lag parameter;
-    delay_frames : d.
-
-    Returns
-    -------
-    complex ndarray : L(exp(i 2 pi f / F)).
-    """
-    zi = z_inverse(f_hz, rate_hz)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return gain * (1.0 + alpha * (1.0 - zi)) * zi ** delay_frames / (1.0 - zi) ** 2
-
-
 def double_integrator_rtf(f_hz, rate_hz: float, gain: float, alpha: float,
                           delay_frames: int = 2):
-    """Rejection of the double integrator,
+    """Rejection of the double integrator with lead-lag, ``R = 1 / (1 + L)`` with the open
+    loop ``L(z) = g (1 + alpha (1 - z^-1)) z^-d / (1 - z^-1)^2`` (paper, Sec. 2.2):
     ``R(z) = (1 - z^-1)^2 / ((1 - z^-1)^2 + g (1 + alpha (1 - z^-1)) z^-d)``.
 
     Low-frequency asymptote ``|R| ~ (2 pi f / F)^2 / g`` (40 dB/decade).

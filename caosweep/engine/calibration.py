@@ -24,9 +24,7 @@ metres of OPD RMS.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import time
 import warnings
 from dataclasses import dataclass
@@ -37,6 +35,7 @@ import numpy as np
 
 from caosweep.atomic import atomic_write
 from caosweep.config import BANDS_M, ConfigError, ConfigWarning, SystemConfig
+from caosweep.keys import cache_root, content_key
 from caosweep.optics.dm import DeformableMirror, make_dm
 from caosweep.optics.kernels import MatVec32
 from caosweep.optics.modes import ModalBasis, kl_basis, sensed_subspace
@@ -58,12 +57,6 @@ RECONSTRUCTOR_RCOND = 1e-3
 SENSED_RCOND = 0.04
 #: r0 used to order the KL modes (variances scale as r0^(-5/3)) [m at 550 nm].
 KL_REFERENCE_R0_M = 0.1
-
-
-def default_cache_dir() -> Path:
-    """``$CAOSWEEP_CACHE`` or ``~/.cache/caosweep`` (calibration cache folder)."""
-    env = os.environ.get("CAOSWEEP_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "caosweep"
 
 
 @dataclass(frozen=True)
@@ -132,8 +125,7 @@ def calibration_inputs(cfg: SystemConfig) -> dict:
 
 
 def calibration_key(cfg: SystemConfig) -> str:
-    blob = json.dumps(calibration_inputs(cfg), sort_keys=True).encode()
-    return hashlib.sha256(blob).hexdigest()[:16]
+    return content_key(calibration_inputs(cfg), 16)
 
 
 def cache_files(cfg: SystemConfig) -> dict[str, str]:
@@ -264,7 +256,7 @@ def _save_cached(path: Path, arrays: dict) -> None:
 def coarse_stage2_key(cfg: SystemConfig) -> str:
     """Cache key of the fast path's binned-pupil stage 2 (:func:`calibrate_coarse_stage2`)."""
     d = dict(calibration_inputs(cfg), coarse_stage2_binning=cfg.fast.pyramid_binning)
-    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+    return content_key(d, 16)
 
 
 def calibrate_coarse_stage2(cfg: SystemConfig, cache_dir: Path | None = None,
@@ -275,7 +267,7 @@ def calibrate_coarse_stage2(cfg: SystemConfig, cache_dir: Path | None = None,
     tel = cfg.telescope
     b = cfg.fast.pyramid_binning
     pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px // b)
-    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    cache_dir = cache_root(cache_dir)
     path = cache_dir / cache_files(cfg)[coarse_stage2_key(cfg)]
     cached = _load_cached(path, use_cache)
     arrays: dict = {}
@@ -294,7 +286,7 @@ def calibrate(cfg: SystemConfig, cache_dir: Path | None = None,
     tel = cfg.telescope
     pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px)
     key = calibration_key(cfg)
-    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    cache_dir = cache_root(cache_dir)
     path = cache_dir / cache_files(cfg)[key]
     cached = _load_cached(path, use_cache)
     stages = []

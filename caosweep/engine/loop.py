@@ -41,13 +41,10 @@ sees the residual sampled on a pupil ``fast.pyramid_binning`` times coarser (its
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict
-from pathlib import Path
 
 import numpy as np
 
@@ -59,10 +56,10 @@ from caosweep.engine.calibration import (
     calibrate_coarse_stage2,
     calibration_key,
     coarse_stage2_key,
-    default_cache_dir,
 )
 from caosweep.engine.result import JobResult
 from caosweep.engine.screens import cached_atmosphere
+from caosweep.keys import cache_root, content_key
 from caosweep.optics.atmosphere import pupil_runs
 from caosweep.optics.kernels import MatVec32, add_std, add_std_accumulate, pupil_std
 from caosweep.optics.photometry import photons_per_subap_frame
@@ -81,7 +78,7 @@ def screens_cache_dir(cache_dir):
     ``$CAOSWEEP_SCREEN_CACHE`` is "0" (always regenerate)."""
     if os.environ.get("CAOSWEEP_SCREEN_CACHE", "1") == "0":
         return None
-    return (Path(cache_dir) if cache_dir is not None else default_cache_dir()) / "screens"
+    return cache_root(cache_dir) / "screens"
 
 
 #: Minimum number of stage-1 frames before the divergence tests apply.
@@ -109,7 +106,7 @@ def turbulence_group(cfg: SystemConfig) -> str:
            "seed": cfg.run.seed, "duration_s": cfg.run.duration_s,
            "burn_in_s": cfg.run.burn_in_s, "rate1_hz": cfg.stage1.rate_hz,
            "rate2_hz": cfg.stage2.rate_hz}
-    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+    return content_key(doc, 16)
 
 
 def simulate(cfg: SystemConfig, calibration: Calibration | None = None,

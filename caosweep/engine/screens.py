@@ -10,14 +10,13 @@ read with ``allow_pickle=False``.
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
 
 from caosweep.atomic import atomic_write
 from caosweep.config import AtmosphereConfig
+from caosweep.keys import content_key
 from caosweep.optics.atmosphere import (
     FrozenFlowAtmosphere,
     atmosphere_from_padded_screens,
@@ -33,7 +32,7 @@ def screens_key(cfg: AtmosphereConfig, pupil_px: int, pixel_m: float, seed_entro
     doc = {"v": SCREENS_VERSION, "seed": str(seed_entropy), "screen_px": cfg.screen_px,
            "pupil_px": pupil_px, "pixel_m": pixel_m, "r0": cfg.r0_m, "L0": cfg.L0_m,
            "w": list(cfg.layer_weights)}
-    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:20]
+    return content_key(doc, 20)
 
 
 def cached_atmosphere(cfg: AtmosphereConfig, pupil_px: int, pixel_m: float,

@@ -132,12 +132,6 @@ class DeformableMirror:
                          st.group, st.origin_y, st.origin_x, st.pupil_index, st.map_px, out)
         return out
 
-    def surface_map_m(self, commands_m: np.ndarray) -> np.ndarray:
-        """OPD [m] as an (n, n) map, zero outside the pupil."""
-        out = np.zeros(self.pupil_mask.shape)
-        out[self.pupil_mask] = self.surface_m(commands_m)
-        return out
-
 
 def gaussian_influence(r_m: np.ndarray, pitch_m: float, coupling: float) -> np.ndarray:
     """Gaussian influence function ``coupling ** ((r / pitch)**2)`` (1 at the actuator)."""

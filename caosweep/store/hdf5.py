@@ -1,4 +1,5 @@
-"""The one HDF5 schema of cao-sweep results (the only module that touches .h5 files).
+"""The one HDF5 schema of cao-sweep results: the file layout, opening for reading and writing,
+and the readers and writers of /jobs and /results (the other store/ modules open files here).
 
 Layout (schema version ``SCHEMA_VERSION``; listing in docs/ARCHITECTURE.md)::
 
@@ -34,7 +35,6 @@ writes, never half of one.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable
@@ -420,7 +420,3 @@ def read_array(path: Path, name: str) -> tuple[list[str], np.ndarray]:
 def read_vector(path: Path, name: str) -> np.ndarray | None:
     with open_read(path) as f:
         return f["results"][name][:] if name in f["results"] else None
-
-
-def attrs_json(value) -> str:
-    return json.dumps(value, sort_keys=True)

@@ -26,6 +26,7 @@ import os
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
+from caosweep.keys import cache_root
 from caosweep.sweep.spec import SpecError
 
 BACKENDS = ("loky", "sequential", "dask")
@@ -59,12 +60,6 @@ def check_backend(backend: str, scheduler: str | None = None) -> None:
         raise SpecError(DASK_MISSING)
 
 
-def _cache_root(cache_dir) -> Path:
-    from caosweep.engine.calibration import default_cache_dir
-
-    return Path(cache_dir) if cache_dir is not None else default_cache_dir()
-
-
 def numba_cache_dir() -> str | None:
     """The numba cache folder LocalCluster workers share: the parent's ``NUMBA_CACHE_DIR``;
     None (numba's default, the ``__pycache__`` beside the package's modules or the user-wide
@@ -79,7 +74,7 @@ def _calibration_files(args: list[tuple], cache_dir) -> dict[str, Path]:
     from caosweep.config import config_from_dict
     from caosweep.engine.calibration import cache_files
 
-    root = _cache_root(cache_dir)
+    root = cache_root(cache_dir)
     out = {}
     for a in args:
         for cfg_json in a[0]:
@@ -107,7 +102,7 @@ def _worker_plugin_class():
         def setup(self, worker):
             from caosweep.atomic import atomic_write
 
-            path = _cache_root(self.cache_dir) / self.file_name
+            path = cache_root(self.cache_dir) / self.file_name
             data, self.data = self.data, b""      # the worker's copy is not needed after
             try:
                 if not (path.exists() and path.stat().st_size == len(data)):

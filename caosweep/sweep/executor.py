@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from caosweep.keys import cache_root
 from caosweep.store import hdf5
 from caosweep.store.heatmaps import write_heatmaps
 from caosweep.store.lock import ResultsLock
@@ -392,10 +393,9 @@ class SweepRunner:
             calibrate,
             calibrate_coarse_stage2,
             calibration_key,
-            default_cache_dir,
         )
 
-        root = Path(self.cache_dir) if self.cache_dir is not None else default_cache_dir()
+        root = cache_root(self.cache_dir)
         for j in jobs:
             for k, name in cache_files(j.config).items():
                 if k in self._calibrated:

@@ -25,7 +25,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 import math
 from dataclasses import dataclass, field, replace
@@ -34,6 +33,7 @@ import numpy as np
 
 from caosweep import __version__
 from caosweep.config import ConfigError, SystemConfig, apply_overrides
+from caosweep.keys import content_key
 from caosweep.sweep.spec import AXES_ORDER, SpecError, SweepSpec
 
 
@@ -56,11 +56,10 @@ def job_seed(root_seed: int, stream: int = 0) -> int:
     return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
 
-def job_key(cfg: SystemConfig, kind: str = "") -> str:
+def job_key(cfg: SystemConfig) -> str:
     """Content key of a job: its resolved configuration and the package version (not its
     kind: a grid job identical to a search job is the same simulation and runs once)."""
-    blob = f"{__version__}|{cfg.to_json()}".encode()
-    return hashlib.sha256(blob).hexdigest()[:20]
+    return content_key(f"{__version__}|{cfg.to_json()}", 20)
 
 
 def _beam_params(spec: SweepSpec, point: dict) -> dict:
@@ -96,7 +95,7 @@ def make_job(spec: SweepSpec, index: int, kind: str, params: dict, axis_index: d
     except ConfigError as exc:
         raise SpecError(f"{spec.path}: job {index} ({kind}): {exc}") from None
     return Job(index=index, kind=kind, params=dict(params), axis_index=dict(axis_index),
-               seed=seed, config=cfg, key=job_key(cfg, kind))
+               seed=seed, config=cfg, key=job_key(cfg))
 
 
 def grid_points(spec: SweepSpec) -> list[tuple[dict, dict]]:
@@ -196,8 +195,7 @@ def n_grid_jobs(spec: SweepSpec) -> int:
 def budget_key(cfg: SystemConfig) -> str:
     """Content key of the error-budget job of ``cfg``: like :func:`job_key`, but distinct
     from the key of the simulation of the same configuration."""
-    blob = f"budget|{__version__}|{cfg.to_json()}".encode()
-    return hashlib.sha256(blob).hexdigest()[:20]
+    return content_key(f"budget|{__version__}|{cfg.to_json()}", 20)
 
 
 def budget_jobs(spec: SweepSpec, grid: list[Job], wfe_nm: dict[str, float],
