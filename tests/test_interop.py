@@ -258,6 +258,26 @@ def test_open_sweep_rejects_inconsistent_indices(tmp_path):
         open_sweep(path)
 
 
+def test_grid_cells_and_axis_names_are_the_one_grid_reader(tmp_path):
+    """store.hdf5.grid_cells / axis_names, used by the heatmaps, open_sweep and the report."""
+    jobs = {"key": np.array(["a", "s", "b"], object),
+            "kind": np.array(["grid", "search1", "grid"], object), "i_mag": np.array([1, 7, 0])}
+    rows, flat = hdf5.grid_cells(jobs, {"mag": [3.0, 9.0]})
+    assert rows.tolist() == [0, 2] and flat.tolist() == [1, 0]     # search row not a cell
+    rows, flat = hdf5.grid_cells({"key": np.array(["a"], object)}, {})
+    assert rows.tolist() == [0] and flat.tolist() == [0]            # no axes: one cell
+    with pytest.raises(ValueError, match="no column i_r0 for the axis 'r0'"):
+        hdf5.grid_cells(jobs, {"mag": [3.0, 9.0], "r0": [0.1]})
+    with pytest.raises(ValueError, match="i_mag: index 1 outside the axis 'mag'"):
+        hdf5.grid_cells(jobs, {"mag": [3.0]})
+    # a file without the "axes" attribute: the /grid names, sorted
+    path = tmp_path / "no-axes.h5"
+    hdf5.create_file(path, {}, AXES, _jobs())
+    with hdf5.open_read(path) as f:
+        assert hdf5.axis_names(f) == sorted(AXES)
+        assert hdf5.strings(f["grid"]["beam"]).tolist() == AXES["beam"]
+
+
 def test_open_sweep_without_xarray_names_the_extra(synthetic, monkeypatch):
     import caosweep
 

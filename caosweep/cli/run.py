@@ -214,18 +214,13 @@ def register(app: typer.Typer) -> None:
 
 
 def _existing(path: str) -> Path:
-    from caosweep.store.hdf5 import open_read, read_consistent
+    from caosweep.store.hdf5 import has_tables
 
     p = Path(path)
     if not p.exists():
         raise SpecError(f"{p}: no such results file")
-
-    def groups(q: Path) -> bool:
-        with open_read(q) as f:
-            return "results" in f and "jobs" in f
-
     try:
-        ok = read_consistent(p, groups)
+        ok = has_tables(p)
     except OSError:
         raise SpecError(f"{p}: cannot be opened as HDF5 (damaged? `cao-sweep run` "
                         f"rebuilds it from its parts)") from None

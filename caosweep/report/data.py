@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from caosweep.store import heatmaps as hms
-from caosweep.store.hdf5 import read_attrs, read_table
+from caosweep.store.hdf5 import grid_cells, read_attrs, read_table
 from caosweep.sweep.spec import SpecError, SweepSpec, parse_spec_text
 
 #: The paper's Proxima Centauri case (I = 7.41): the magnitude of the contrast/PSF figures.
@@ -117,18 +117,13 @@ class SweepData:
 
 
 def _cell_rows(table: pd.DataFrame, axes: dict) -> np.ndarray:
+    """The ``table`` row of the grid job of each cell (-1 where none; the last of two)."""
     shape = tuple(len(v) for v in axes.values())
-    out = np.full(shape, -1, np.int64)
-    grid = table["kind"] == "grid" if "kind" in table else pd.Series(True, index=table.index)
-    rows = np.flatnonzero(grid.to_numpy())
-    if not len(rows):
-        return out
-    if not axes:                                   # no axes: the one job is the one cell
-        out[()] = rows[-1]
-        return out
-    idx = tuple(table[f"i_{a}"].to_numpy(np.int64)[rows] for a in axes)
-    out[idx] = rows
-    return out
+    out = np.full(shape, -1, np.int64).reshape(-1)
+    cols = ["key", "kind"] + [f"i_{a}" for a in axes]
+    rows, flat = grid_cells({c: table[c].to_numpy() for c in cols if c in table}, axes)
+    out[flat] = rows
+    return out.reshape(shape)
 
 
 def load_sweep(path: str | Path) -> SweepData:
@@ -156,6 +151,7 @@ def load_sweep(path: str | Path) -> SweepData:
         hm = hms.read_heatmaps(p)
         table = read_table(p)
         optima = hms.read_optima(p)
+        cell_row = _cell_rows(table, hm.axes)
     except (KeyError, ValueError, OSError) as exc:
         raise SpecError(f"{p}: inconsistent results file ({type(exc).__name__}: {exc})") \
             from None
@@ -171,5 +167,5 @@ def load_sweep(path: str | Path) -> SweepData:
         base = {}
     name = str(attrs.get("sweep_name") or p.stem)
     return SweepData(path=p, name=name, attrs=attrs, spec=spec, hm=hm, table=table,
-                     cell_row=_cell_rows(table, hm.axes), optima=optima, inventory=inv,
+                     cell_row=cell_row, optima=optima, inventory=inv,
                      base=base)

@@ -35,6 +35,7 @@ writes, never half of one.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable
@@ -382,15 +383,96 @@ def read_attrs(path: Path) -> dict:
         return {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
 
 
-def _decode(a: np.ndarray) -> np.ndarray:
-    if a.dtype.kind in "OS":
-        return np.array([v.decode() if isinstance(v, bytes) else v for v in a], dtype=object)
-    return a
+def strings(ds: h5py.Dataset) -> np.ndarray:
+    """A dataset's values, strings decoded to a ``str`` object array (other dtypes as
+    stored)."""
+    if ds.dtype.kind in "OS" or h5py.check_string_dtype(ds.dtype) is not None:
+        return np.asarray(ds.asstr()[()], dtype=object)
+    return ds[()]
+
+
+def axis_names(f: h5py.File) -> list[str]:
+    """The sweep's axes in spec order: the root attribute ``axes`` (JSON list), or, in a
+    file without it, the names under /grid in sorted order; only names /grid holds."""
+    raw = f.attrs.get("axes")
+    if raw is not None:
+        names = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
+    else:
+        names = sorted(f["grid"]) if "grid" in f else []
+    return [n for n in names if "grid" in f and n in f["grid"]]
+
+
+def grid_cells(jobs: dict, axes: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(rows of the grid jobs, their flat cell index over ``axes``, C order).
+
+    ``jobs``: the /jobs columns (arrays) ``key``, ``i_<axis>`` for every axis and, optionally,
+    ``kind`` (rows other than "grid" are not cells; absent: every row is).  With no axes
+    every grid job is the one cell 0.  Raises ValueError if a column is missing or a grid
+    job's index lies outside its axis.
+    """
+    grid = np.ones(len(jobs["key"]), bool)
+    if "kind" in jobs:
+        grid = np.asarray(jobs["kind"], dtype=object) == "grid"
+    rows = np.flatnonzero(grid)
+    shape = tuple(len(v) for v in axes.values())
+    idx = []
+    for name, n in zip(axes, shape):
+        col = f"i_{name}"
+        if col not in jobs:
+            raise ValueError(f"/jobs has no column {col} for the axis {name!r}")
+        i = np.asarray(jobs[col], np.int64)[rows]
+        bad = (i < 0) | (i >= n)
+        if bad.any():
+            raise ValueError(f"/jobs/{col}: index {int(i[bad][0])} outside the axis "
+                             f"{name!r} (length {n})")
+        idx.append(i)
+    flat = np.ravel_multi_index(tuple(idx), shape) if idx else np.zeros(len(rows), np.int64)
+    return rows, np.asarray(flat, np.int64)
+
+
+def results_file_ok(path: Path) -> bool:
+    """True if ``path`` opens and its /results columns are consistent (same length, no
+    empty key)."""
+    try:
+        with open_read(path) as f:
+            r = f["results"]
+            n = r["key"].shape[0]
+            for name in ("status", "message", *RESULT_SCALARS):
+                if r[name].shape[0] != n:
+                    return False
+            keys = r["key"][:]
+            return all(len(k) > 0 for k in keys)
+    except Exception:
+        return False
+
+
+def has_tables(path: Path) -> bool:
+    """True if the HDF5 file ``path`` has the /results and /jobs groups (OSError if it is
+    not HDF5); safe while a run writes it."""
+    def groups(q: Path) -> bool:
+        with open_read(q) as f:
+            return "results" in f and "jobs" in f
+
+    return read_consistent(path, groups)
+
+
+def write_optima(path: Path, columns: dict[str, list]) -> None:
+    """Replace /optima by ``columns`` (mag, r0, beam, split, gain1_opt, gain2_opt: one
+    entry per flux point; ``beam`` as strings)."""
+    with open_write(path) as f:
+        if "optima" in f:
+            del f["optima"]
+        g = f.create_group("optima")
+        for name, values in columns.items():
+            if name == "beam":
+                g.create_dataset(name, data=values, dtype=_STR)
+            else:
+                g.create_dataset(name, data=values)
 
 
 def read_jobs(path: Path) -> pd.DataFrame:
     with open_read(path) as f:
-        return pd.DataFrame({k: _decode(f["jobs"][k][:]) for k in f["jobs"]})
+        return pd.DataFrame({k: strings(f["jobs"][k]) for k in f["jobs"]})
 
 
 def read_table(path: Path) -> pd.DataFrame:
@@ -400,7 +482,7 @@ def read_table(path: Path) -> pd.DataFrame:
     with open_read(path) as f:
         r = f["results"]
         cols = ["key", "status", "message"] + list(RESULT_SCALARS)
-        res = pd.DataFrame({k: _decode(r[k][:]) for k in cols if k in r})
+        res = pd.DataFrame({k: strings(r[k]) for k in cols if k in r})
     res = res.drop_duplicates("key", keep="last")
     df = jobs.merge(res, on="key", how="left")
     df["status"] = df["status"].fillna("missing")
@@ -411,7 +493,7 @@ def read_table(path: Path) -> pd.DataFrame:
 def read_array(path: Path, name: str) -> tuple[list[str], np.ndarray]:
     """(keys, array) of a per-job array dataset under /results (e.g. "contrast")."""
     with open_read(path) as f:
-        keys = list(_decode(f["results/key"][:]))
+        keys = list(strings(f["results/key"]))
         if name not in f["results"]:
             return keys, np.zeros((len(keys), 0))
         return keys, f["results"][name][:]

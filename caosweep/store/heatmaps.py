@@ -41,7 +41,7 @@ import h5py
 import numpy as np
 import pandas as pd
 
-from caosweep.store.hdf5 import open_read, open_write
+from caosweep.store.hdf5 import axis_names, grid_cells, open_read, open_write, strings
 
 HEATMAPS_VERSION = 1
 
@@ -147,25 +147,11 @@ def build_heatmaps(axes: dict, jobs: dict, results: dict, curves: dict | None = 
     shape = tuple(len(v) for v in axes.values())
     size = int(np.prod(shape, dtype=np.int64))
     keys = np.asarray(jobs["key"], dtype=object)
-    grid = np.ones(len(keys), bool)
-    if "kind" in jobs:
-        grid = np.asarray(jobs["kind"], dtype=object) == "grid"
-    flat = np.zeros(len(keys), np.int64)
-    stride = 1
-    for name, n in reversed(list(zip(axes, shape))):
-        idx = np.asarray(jobs[f"i_{name}"], np.int64)
-        bad = grid & ((idx < 0) | (idx >= n))
-        if bad.any():
-            raise ValueError(f"/jobs/i_{name}: index {idx[bad][0]} outside the axis "
-                             f"(length {n})")
-        flat += idx * stride
-        stride *= n
-    rows = np.flatnonzero(grid)
+    rows, cells = grid_cells(jobs, axes)
 
     row_of = {str(k): i for i, k in enumerate(np.asarray(results["key"], dtype=object))}
     res_status = np.asarray(results["status"], dtype=object)
     job_row = np.array([row_of.get(str(keys[j]), -1) for j in rows], np.int64)
-    cells = flat[rows]
 
     status = np.full(size, STATUS_CODES["missing"], np.int8)
     done = job_row >= 0
@@ -213,54 +199,40 @@ def build_heatmaps(axes: dict, jobs: dict, results: dict, curves: dict | None = 
 # ---------------------------------------------------------------------------------------
 # reading the inputs
 # ---------------------------------------------------------------------------------------
-def _strings(ds: h5py.Dataset) -> np.ndarray:
-    if ds.dtype.kind in "OS" or h5py.check_string_dtype(ds.dtype) is not None:
-        return np.asarray(ds.asstr()[()], dtype=object)
-    return ds[()]
-
-
-def _axis_names(f: h5py.File) -> list[str]:
-    raw = f.attrs.get("axes")
-    if raw is not None:
-        names = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
-    else:                                           # files without the attribute
-        names = sorted(f["grid"]) if "grid" in f else []
-    return [n for n in names if "grid" in f and n in f["grid"]]
-
-
 def _signature(f: h5py.File) -> str:
     """Cheap fingerprint of what the heatmaps are built from."""
     h = hashlib.sha1()
     for name in ("key", "kind"):
         if name in f["jobs"]:
-            h.update("|".join(map(str, _strings(f["jobs"][name]))).encode())
+            h.update("|".join(map(str, strings(f["jobs"][name]))).encode())
     r = f["results"]
     n = r["key"].shape[0]
     h.update(f"results:{n}".encode())
     if n:
-        h.update(str(_strings(r["key"])[-1]).encode())
+        h.update(str(strings(r["key"])[-1]).encode())
     if "optima" in f:
         for name in sorted(f["optima"]):
-            h.update(np.ascontiguousarray(_strings(f["optima"][name])).astype(str).tobytes())
+            h.update(np.ascontiguousarray(strings(f["optima"][name])).astype(str).tobytes())
     return h.hexdigest()
 
 
 def _compute(f: h5py.File) -> HeatmapSet:
-    names = _axis_names(f)
-    axes = {n: _strings(f["grid"][n]) for n in names}
+    names = axis_names(f)
+    axes = {n: strings(f["grid"][n]) for n in names}
     j = f["jobs"]
-    jobs = {c: _strings(j[c]) for c in ("key", "kind", "mag", "r0", "beam", "split") if c in j}
+    jobs = {c: strings(j[c]) for c in ("key", "kind", "mag", "r0", "beam", "split") if c in j}
     for n in names:
-        jobs[f"i_{n}"] = j[f"i_{n}"][()]
+        if f"i_{n}" in j:
+            jobs[f"i_{n}"] = j[f"i_{n}"][()]
     r = f["results"]
-    results = {"key": _strings(r["key"]), "status": _strings(r["status"])}
+    results = {"key": strings(r["key"]), "status": strings(r["status"])}
     for name in METRICS:
         if name in r:
             results[name] = r[name][()]
     curves = {name: r[name][()] for name in CURVES if name in r}
     optima = None
     if "optima" in f:
-        optima = {c: _strings(f["optima"][c]) for c in f["optima"]}
+        optima = {c: strings(f["optima"][c]) for c in f["optima"]}
     sep_l = r["separation_lambda_d"][()] if "separation_lambda_d" in r else None
     sep_m = r["separation_mas"][()] if "separation_mas" in r else None
     return build_heatmaps(axes, jobs, results, curves, optima, sep_l, sep_m)
@@ -395,7 +367,7 @@ def read_heatmaps(path: Path) -> HeatmapSet:
             return _compute(f)
         g = f["heatmaps"]
         names = json.loads(g.attrs["axes"])
-        axes = {n: _strings(f["grid"][n]) for n in names}
+        axes = {n: strings(f["grid"][n]) for n in names}
         maps = {m: np.asarray(g[m][()]) for m in json.loads(g.attrs["metrics"])}
         units = {m: str(g[m].attrs.get("units", "")) for m in maps}
         r = f["results"]
@@ -489,7 +461,7 @@ def read_rows(path: Path, name: str, keys) -> dict[str, np.ndarray]:
         r = f["results"]
         if name not in r:
             return {}
-        all_keys = [str(k) for k in _strings(r["key"])]
+        all_keys = [str(k) for k in strings(r["key"])]
         last = {k: i for i, k in enumerate(all_keys)}
         want = {str(k) for k in keys}
         return {k: r[name][i] for k, i in last.items() if k in want}
@@ -500,7 +472,7 @@ def read_optima(path: Path) -> pd.DataFrame | None:
     with open_read(path) as f:
         if "optima" not in f:
             return None
-        return pd.DataFrame({c: _strings(f["optima"][c]) for c in f["optima"]})
+        return pd.DataFrame({c: strings(f["optima"][c]) for c in f["optima"]})
 
 
 def read_group(path: Path, name: str) -> dict[str, tuple[np.ndarray, dict]]:
@@ -516,7 +488,7 @@ def read_group(path: Path, name: str) -> dict[str, tuple[np.ndarray, dict]]:
                 attrs = {k: (v.decode() if isinstance(v, bytes) else v)
                          for k, v in obj.attrs.items() if k not in ("DIMENSION_LIST",
                                                                     "REFERENCE_LIST")}
-                out[n] = (_strings(obj), attrs)
+                out[n] = (strings(obj), attrs)
 
         f[name].visititems(visit)
     return out

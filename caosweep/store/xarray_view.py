@@ -30,13 +30,19 @@ dependency (``pip install 'caosweep[xarray]'``) imported when :func:`open_sweep`
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from caosweep.store.hdf5 import PARAMETER_UNITS, RESULT_SCALARS, open_read
+from caosweep.store.hdf5 import (
+    PARAMETER_UNITS,
+    RESULT_SCALARS,
+    axis_names,
+    grid_cells,
+    open_read,
+    strings,
+)
 from caosweep.store.images import config_from_attrs, image_geometry
 
 #: Message of the ImportError raised when xarray is missing.
@@ -54,12 +60,6 @@ CURVES = ("contrast", "contrast_mean")
 IMAGES = ("psf", "coronagraphic_psf")
 
 
-def _strings(ds: h5py.Dataset) -> np.ndarray:
-    if h5py.check_string_dtype(ds.dtype) is not None or ds.dtype.kind in "OS":
-        return np.asarray(ds.asstr()[()], dtype=object)
-    return ds[()]
-
-
 def _attr(value):
     """A root attribute as a netCDF-friendly Python value."""
     if isinstance(value, bytes):
@@ -71,37 +71,14 @@ def _attr(value):
     return value
 
 
-def _axis_names(f: h5py.File) -> list[str]:
-    raw = f.attrs.get("axes", "[]")
-    names = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
-    grid = f["grid"] if "grid" in f else {}
-    return [n for n in names if n in grid]
-
-
 def _cells(f: h5py.File, axes: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """(rows of /jobs that are grid jobs, their flat cell index)."""
+    """(rows of /jobs that are grid jobs, their flat cell index); one job per cell."""
     j = f["jobs"]
-    n_jobs = j["key"].shape[0]
-    grid = np.ones(n_jobs, bool)
-    if "kind" in j:
-        grid = _strings(j["kind"]) == "grid"
-    rows = np.flatnonzero(grid)
-    shape = tuple(len(v) for v in axes.values())
-    idx = []
-    for name, n in zip(axes, shape):
-        col = f"i_{name}"
-        if col not in j:
-            raise ValueError(f"/jobs has no column {col} for the axis {name!r}")
-        i = np.asarray(j[col][()], np.int64)[rows]
-        bad = (i < 0) | (i >= n)
-        if bad.any():
-            raise ValueError(f"/jobs/{col}: index {int(i[bad][0])} outside the axis "
-                             f"{name!r} (length {n})")
-        idx.append(i)
-    flat = np.ravel_multi_index(tuple(idx), shape) if idx else np.zeros(len(rows), np.int64)
+    cols = ["key", "kind"] + [f"i_{n}" for n in axes]
+    rows, flat = grid_cells({c: strings(j[c]) for c in cols if c in j}, axes)
     if len(np.unique(flat)) != len(flat):
         raise ValueError("/jobs: two grid jobs point at the same cell")
-    return rows, np.asarray(flat, np.int64)
+    return rows, flat
 
 
 def _last_rows(keys: np.ndarray) -> dict[str, int]:
@@ -115,18 +92,18 @@ def _read(path: Path, images: bool) -> dict:
         if "jobs" not in f or "results" not in f:
             raise ValueError(f"{path}: not a cao-sweep results file (no /jobs, /results)")
         attrs = {k: _attr(v) for k, v in f.attrs.items()}
-        names = _axis_names(f)
-        axes = {n: _strings(f["grid"][n]) for n in names}
+        names = axis_names(f)
+        axes = {n: strings(f["grid"][n]) for n in names}
         axis_units = {n: str(_attr(f["grid"][n].attrs.get("units", PARAMETER_UNITS.get(n, ""))))
                       for n in names}
         rows, flat = _cells(f, axes)
         j = f["jobs"]
-        params = {p: _strings(j[p])[rows] for p in PARAMETERS if p in j and p not in axes}
-        job_keys = _strings(j["key"])[rows]
+        params = {p: strings(j[p])[rows] for p in PARAMETERS if p in j and p not in axes}
+        job_keys = strings(j["key"])[rows]
         r = f["results"]
-        last = _last_rows(_strings(r["key"]))
+        last = _last_rows(strings(r["key"]))
         res_row = np.array([last.get(str(k), -1) for k in job_keys], np.int64)
-        status, message = _strings(r["status"]), _strings(r["message"])
+        status, message = strings(r["status"]), strings(r["message"])
         out = {"attrs": attrs, "axes": axes, "axis_units": axis_units, "flat": flat,
                "params": params, "keys": job_keys, "res_row": res_row,
                "status": np.array([status[i] if i >= 0 else "missing" for i in res_row] or [],

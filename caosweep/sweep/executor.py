@@ -240,21 +240,6 @@ def jobs_table(jobs: list[Job]) -> dict[str, list]:
     return cols
 
 
-def _file_ok(path: Path) -> bool:
-    """True if the results file opens and its /results columns are consistent."""
-    try:
-        with hdf5.open_read(path) as f:
-            r = f["results"]
-            n = r["key"].shape[0]
-            for name in ("status", "message", *hdf5.RESULT_SCALARS):
-                if r[name].shape[0] != n:
-                    return False
-            keys = r["key"][:]
-            return all(len(k) > 0 for k in keys)
-    except Exception:
-        return False
-
-
 class SweepRunner:
     """Runs one spec into one results file (see module docstring)."""
 
@@ -364,7 +349,7 @@ class SweepRunner:
             self._backup_old()
         parts = list_parts(self.parts)
         interrupted = self._marker.exists()
-        if self.out.exists() and (interrupted or not _file_ok(self.out)):
+        if self.out.exists() and (interrupted or not hdf5.results_file_ok(self.out)):
             self.on_event("rebuild", {"path": str(self.out), "parts": len(parts)})
             broken = self.out.with_name(self.out.name + f".corrupt-{time.strftime('%H%M%S')}")
             self.out.rename(broken)
@@ -547,13 +532,9 @@ class SweepRunner:
 
     def _write_optima(self, opt1: dict, opt2: dict) -> None:
         pts = sorted(set(opt1) | set(opt2), key=str)
-        with self._writing(), hdf5.open_write(self.out) as f:
-            if "optima" in f:
-                del f["optima"]
-            g = f.create_group("optima")
-            g.create_dataset("mag", data=[p[0] for p in pts])
-            g.create_dataset("r0", data=[p[1] for p in pts])
-            g.create_dataset("beam", data=[p[2] for p in pts], dtype=hdf5._STR)
-            g.create_dataset("split", data=[p[3] for p in pts])
-            g.create_dataset("gain1_opt", data=[opt1.get(p, np.nan) for p in pts])
-            g.create_dataset("gain2_opt", data=[opt2.get(p, np.nan) for p in pts])
+        with self._writing():
+            hdf5.write_optima(self.out, {
+                "mag": [p[0] for p in pts], "r0": [p[1] for p in pts],
+                "beam": [p[2] for p in pts], "split": [p[3] for p in pts],
+                "gain1_opt": [opt1.get(p, np.nan) for p in pts],
+                "gain2_opt": [opt2.get(p, np.nan) for p in pts]})
