@@ -11,5 +11,13 @@ scalar modal control analysis.
     An independent scalar multi-rate simulation on a fine time grid (numba kernel plus
     a numpy reference) used to check the analytic spectra and variances.
 
+**Sign convention (one for the package).**  The residual is the input plus the DM,
+``residual = phi + u`` (turbulence + DM, as in the simulator, engine/loop.py); the
+integrator state is ``x_k = x_{k-1} - g y_k`` with ``y_k`` the measured residual, so a
+positive residual is removed by a negative command.  The transfer functions (rejection
+``R = 1 / (1 + L)``, noise ``N = L / (1 + L)`` with ``L = g z^-d / (1 - z^-1)``) do not
+depend on the sign; :mod:`~caosweep.control.integrator` and
+:mod:`~caosweep.control.timedomain` both follow it.
+
 The derivations are in ``docs/CONTROL.md``.
 """

@@ -5,7 +5,8 @@ stage-1 residual enters stage 2 (frame T2 = 1/F2 = T1/n, n integer).  Each stage
 
 * a WFS that averages its input over its own frame (and adds white noise of variance
   ``noise_var`` per frame),
-* an integrator ``x_k = x_{k-1} + g y_k``,
+* an integrator ``x_k = x_{k-1} - g y_k`` on the residual ``phi + u`` (the package's sign
+  convention, :mod:`caosweep.control`),
 * a pure delay: the measurement integrated during frame k is applied from the start of
   frame k + d on (``delay_frames`` d = 2 is the paper's "standard two-frame delay" and
   the simulator's convention),
@@ -158,7 +159,7 @@ def z_inverse(f_hz, rate_hz: float) -> np.ndarray:
 def integrator_open_loop(f_hz, rate_hz: float, gain: float, delay_frames: int = 2):
     """Open-loop transfer ``L(z) = g z^-d / (1 - z^-1)`` of an integrator loop.
 
-    Frame-averaged WFS, integrator ``x_k = x_{k-1} + g y_k``, command applied from frame
+    Frame-averaged WFS, integrator ``x_k = x_{k-1} - g y_k``, command applied from frame
     k + d and held (Sec. 2.1 of the paper; Madec 1999).  Infinite at f = 0.
 
     Parameters
@@ -370,7 +371,7 @@ def _hold_paths(f_hz, f1_hz: float, f2_hz: float) -> np.ndarray:
 def multirate_alias_responses(f_hz, params: CascadeParams, stage1_response=None) -> np.ndarray:
     """Alias-component responses from the T2-averaged input to the stage-2 input.
 
-    The stage-2 input (T2 average of phi - u1) at frequency f collects the T2-averaged
+    The stage-2 input (T2 average of phi + u1) at frequency f collects the T2-averaged
     input ``A`` at ``f + m F1``, m = 0..n-1:
     ``Psi(f) = sum_m G_m(f) A(f + m F1)`` with
 

@@ -23,8 +23,9 @@ import numpy as np
 class DelayedIntegrator:
     """Modal integrator ``c <- c - g m`` whose output is delayed by ``delay_frames``.
 
-    The residual convention is ``residual = turbulence + DM``: a positive measured mode is
-    removed by a negative command.
+    The residual convention is ``residual = turbulence + DM`` (the package's one sign
+    convention, :mod:`caosweep.control`): a positive measured mode is removed by a
+    negative command.
     """
 
     def __init__(self, n_modes: int, gain: float, delay_frames: int = 2):

@@ -4,14 +4,14 @@ loop simulated on a fine time grid.
 The fine grid has ``samples_per_frame2`` samples per stage-2 frame T2 and n = F2 / F1
 stage-2 frames per stage-1 frame.  Stage-2 frame j covers fine samples
 ``[j s, (j + 1) s)``; stage-1 frame k covers stage-2 frames ``[k n, (k + 1) n)``.  Each
-WFS averages its input over its frame (stage 1 sees phi - u1 only; stage 2 sees
-phi - u1 - u2), adds white noise, the integrator accumulates ``g y``, and the command is
-applied from frame k + d on and held (the convention of ``caosweep.control.analysis``
-and of the simulator).
+WFS averages its input over its frame (stage 1 sees phi + u1 only; stage 2 sees
+phi + u1 + u2), adds white noise, the integrator subtracts ``g y``, and the command is
+applied from frame k + d on and held (the sign convention and timing of
+:mod:`caosweep.control`, ``caosweep.control.analysis`` and the simulator).
 
 :func:`simulate_cascade` is the numba kernel (explicit time stepping with a command
 pipeline); :func:`simulate_cascade_reference` is a numpy reference that uses the
-closed-loop transfer function ``c = g z^-d / (1 - z^-1 + g z^-d) (y_bar + w)`` with
+closed-loop transfer function ``c = -g z^-d / (1 - z^-1 + g z^-d) (y_bar + w)`` with
 ``scipy.signal.lfilter``.  A test checks that both agree.
 """
 
@@ -35,8 +35,8 @@ class CascadeTimeSeries:
     ----------
     dt_s : fine time step [s].
     phi : input on the fine grid.
-    residual1 : phi - u1 on the fine grid (stage-2 input).
-    residual2 : phi - u1 - u2 on the fine grid.
+    residual1 : phi + u1 on the fine grid (stage-2 input).
+    residual2 : phi + u1 + u2 on the fine grid.
     """
 
     dt_s: float
@@ -123,15 +123,15 @@ def _cascade_kernel(phi, s, n, g1, g2, d, w1, w2):  # pragma: no cover - compile
             acc2 = 0.0
             for q in range(s):
                 i = j * s + q
-                r1 = phi[i] - c1
-                r2 = r1 - c2
+                r1 = phi[i] + c1
+                r2 = r1 + c2
                 res1[i] = r1
                 res2[i] = r2
                 acc1 += r1
                 acc2 += r2
-            x2 += g2 * (acc2 / s + w2[j])       # stage-2 WFS: mean over its frame
+            x2 -= g2 * (acc2 / s + w2[j])       # stage-2 WFS: mean over its frame
             cmd2[j + d] = x2                     # applied from frame j + d, then held
-        x1 += g1 * (acc1 / (s * n) + w1[k])     # stage-1 WFS sees phi - u1 only
+        x1 -= g1 * (acc1 / (s * n) + w1[k])     # stage-1 WFS sees phi + u1 only
         cmd1[k + d] = x1
     return res1, res2
 
@@ -140,8 +140,8 @@ def simulate_cascade(phi, samples_per_frame2: int, params: CascadeParams,
                      noise1=None, noise2=None) -> CascadeTimeSeries:
     """Run the two-stage multi-rate integrator loops on a fine-grid input (numba).
 
-    Stage 1: ``y1_k = mean_{frame k}(phi - u1) + w1_k``, ``x1 += g1 y1_k``, u1 = x1 from
-    frame k + d on.  Stage 2 the same at F2 on ``phi - u1 - u2`` (paper, Sec. 2.1).
+    Stage 1: ``y1_k = mean_{frame k}(phi + u1) + w1_k``, ``x1 -= g1 y1_k``, u1 = x1 from
+    frame k + d on.  Stage 2 the same at F2 on ``phi + u1 + u2`` (paper, Sec. 2.1).
 
     Parameters
     ----------
@@ -164,14 +164,15 @@ def simulate_cascade(phi, samples_per_frame2: int, params: CascadeParams,
 
 
 def _closed_loop_command(y_bar, w, gain, delay):
-    """``c = g z^-d / (1 - z^-1 + g z^-d) (y_bar + w)``: DM command per frame of an
-    integrator loop driven by the frame averages of its input (analysis.integrator_ntf)."""
+    """``c = -g z^-d / (1 - z^-1 + g z^-d) (y_bar + w)``: DM command per frame of an
+    integrator loop driven by the frame averages of its input (analysis.integrator_ntf;
+    the minus sign: residual = input + command)."""
     num = np.zeros(delay + 1)
     num[delay] = gain
     den = np.zeros(delay + 1)
     den[0], den[1] = 1.0, -1.0
     den[delay] += gain
-    return signal.lfilter(num, den, y_bar + w)
+    return -signal.lfilter(num, den, y_bar + w)
 
 
 def simulate_cascade_reference(phi, samples_per_frame2: int, params: CascadeParams,
@@ -182,10 +183,10 @@ def simulate_cascade_reference(phi, samples_per_frame2: int, params: CascadePara
     n = params.ratio
     phi_bar = phi.reshape(-1, s * n).mean(axis=1)
     c1 = _closed_loop_command(phi_bar, w1, params.gain1, params.delay_frames)
-    res1 = phi - np.repeat(c1, s * n)
+    res1 = phi + np.repeat(c1, s * n)
     c2 = _closed_loop_command(res1.reshape(-1, s).mean(axis=1), w2, params.gain2,
                               params.delay_frames)
-    res2 = res1 - np.repeat(c2, s)
+    res2 = res1 + np.repeat(c2, s)
     return CascadeTimeSeries(dt_s=params.t2_s / s, params=params, samples_per_frame2=s,
                              phi=phi, residual1=res1, residual2=res2)
 
