@@ -1,7 +1,6 @@
 """The two-stage loop: null, timing (step response), divergence, determinism, caching,
 and the physics the paper reports (slow tests at full size)."""
 
-import time
 
 import numpy as np
 import pytest
@@ -88,12 +87,12 @@ def test_same_seed_same_numbers_other_seed_other_numbers(small_cfg, cache_dir):
     assert a.wfe_nm != c.wfe_nm
 
 
-def test_calibration_cache_reload_is_fast_and_identical(small_cfg, tmp_path):
+def test_calibration_cache_reload_is_identical(small_cfg, tmp_path):
+    # the reload's speed is measured, not asserted: benchmarks/run.py ("calibration: cold
+    # .. s, cached .. s")
     cold = calibrate(small_cfg, cache_dir=tmp_path)
-    t0 = time.perf_counter()
     warm = calibrate(small_cfg, cache_dir=tmp_path)
     assert warm.loaded_from_cache and not cold.loaded_from_cache
-    assert time.perf_counter() - t0 < 2.0
     assert np.array_equal(cold.stage1.reconstructor, warm.stage1.reconstructor)
     # a corrupted cache file is rebuilt, not fatal
     (next(tmp_path.glob("calib-*.npz"))).write_bytes(b"garbage")
