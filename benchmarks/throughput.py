@@ -3,12 +3,13 @@ fast path on the paper's split-ratio sweep (sweeps/paper-split-ratio.toml, 10 s 
 the scaling with the number of workers.  Printed, never asserted.
 
 Method: the sweep's job mix is read from its spec (stage-1-alone search jobs, CAO search and
-grid jobs; a fast sweep runs its searches for ``fast.search_duration_s``).  For each path and job kind, ``W`` worker processes (W = 1, 2) each run one
-batch of ``B`` jobs that share a turbulence (as the executor batches them; they differ in
-magnitude) for a short simulated time, concurrently; the loop cost is linear in the simulated
-time, so the per-job wall time of a 10 s job is the measured cost per simulated second times
-10 s plus the per-job set-up (calibration from the cache, screens from the screen cache).
-Jobs per hour with W workers = 3600 W / (mean wall time of a job of the mix).
+grid jobs; a fast sweep runs its searches for ``fast.search_duration_s``).  For each path and
+job kind, ``W`` worker processes (W = 1, 2) each run one batch of ``B`` jobs that share a
+turbulence (as the executor batches them; they differ in magnitude) for a short simulated time,
+concurrently; the loop cost is linear in the simulated time, so the per-job wall time of a 10 s
+job is the measured cost per simulated second times 10 s plus the per-job set-up (calibration
+from the cache, screens from the screen cache). Jobs per hour with W workers = 3600 W / (mean
+wall time of a job of the mix).
 
 Run: ``python benchmarks/throughput.py [--quick]``.
 """

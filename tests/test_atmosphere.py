@@ -71,7 +71,8 @@ def test_structure_function_equals_hankel_transform_of_psd(r):
     # K_{5/6} closed form (checks its constants and the numba power series).
     def f(lnk):
         k = math.exp(lnk)
-        return 4 * math.pi * k * k * von_karman_psd(k, R0, L0) * (1 - special.j0(2 * math.pi * k * r))
+        return (4 * math.pi * k * k * von_karman_psd(k, R0, L0)
+                * (1 - special.j0(2 * math.pi * k * r)))
     edges = np.log(np.geomspace(1e-9, 1e3, 200) / r)
     num = sum(integrate.quad(f, a, b, epsrel=1e-11, limit=200)[0]
               for a, b in itertools.pairwise(edges))

@@ -54,12 +54,13 @@ def test_budget_terms_and_json_shape(default_budget):
 def test_fitting_term_follows_the_fitting_law(default_budget):
     """sigma^2 = a (d/r0)^(5/3) rad^2 at 550 nm (r0's wavelength), a = 0.23-0.28 for an
     ideal DM of pitch d (Hudgin 1977; Rigaut et al. 1998).  Here d = 8/12 m, 6 pupil px per
-    pitch.  Accepted: a in [0.12, 0.30] (measured 0.148 for this seed).  The low side is wide for two measured, isolated
-    reasons (docs/physics/budget.md): the pupil sampling cuts the spectrum at 6 x the DM
-    cutoff (static FFT screens fitted by this DM: a = 0.20 over 6 seeds), and the bilinear
-    sub-pixel shifts of the moving screens smooth them (the same fits along a 0.2-s run:
-    a = 0.17, -12 %), and one realisation of the screens (+-10 % between seeds).  The CAO's two DMs fit at least as well as DM1 and DM2 adds little
-    (coarser pitch): CAO fitting within 0.85-1.0 of stage 1's."""
+    pitch.  Accepted: a in [0.12, 0.30] (measured 0.148 for this seed).  The low side is wide
+    for two measured, isolated reasons (docs/physics/budget.md): the pupil sampling cuts the
+    spectrum at 6 x the DM cutoff (static FFT screens fitted by this DM: a = 0.20 over 6 seeds),
+    and the bilinear sub-pixel shifts of the moving screens smooth them (the same fits along a
+    0.2-s run: a = 0.17, -12 %), and one realisation of the screens (+-10 % between seeds).  The
+    CAO's two DMs fit at least as well as DM1 and DM2 adds little (coarser pitch): CAO fitting
+    within 0.85-1.0 of stage 1's."""
     cfg, b = default_budget
     d = cfg.telescope.diameter_m / (cfg.stage1.n_act - 1)
     fit1 = b.sections["stage1"]["fitting"].wfe_nm * 1e-9 / OPD_PER_RAD_M

@@ -91,9 +91,10 @@ def make_sweep(path, text: str, status_of=None, skip=(), seed: int = 0,
                search_records: bool = True):
     """Write a results file for the spec ``text`` with synthetic records.
 
-    ``status_of(job) -> "ok" | "failed" | "diverged"``; grid jobs whose index is in ``skip``
-    get no record (missing), nor does a search job of the same key.  Gain-factor specs get search jobs and /optima as the executor
-    writes them.  Records are appended in a shuffled order.  Returns (spec, grid jobs).
+    ``status_of(job) -> "ok" | "failed" | "diverged"``; grid jobs whose index is in ``skip`` get
+    no record (missing), nor does a search job of the same key.  Gain-factor specs get search
+    jobs and /optima as the executor writes them.  Records are appended in a shuffled order.
+    Returns (spec, grid jobs).
     """
     spec = parse_spec_text(text, "syn.toml")
     rng = np.random.default_rng(seed)

@@ -142,7 +142,8 @@ def test_best_table_is_the_lowest_wfe_cao_job_and_its_improvement(full_sweep):
         best1 = st1.loc[st1["wfe_nm"].idxmin()]
         assert row["wfe_cao_nm"] == best["wfe_nm"]
         assert (row["gain1"], row["gain2"]) == (best["gain1"], best["gain2"])
-        assert row["beam"] == f"grey {round(best['split'] * 100)}/{round(100 - best['split'] * 100)}"
+        pct = round(best["split"] * 100)
+        assert row["beam"] == f"grey {pct}/{round(100 - best['split'] * 100)}"
         assert row["contrast_40mas_cao"] == best["contrast_40mas"]
         assert row["wfe_improvement"] == pytest.approx(best1["wfe_nm"] / best["wfe_nm"])
         assert row["contrast_improvement"] == pytest.approx(

@@ -108,7 +108,8 @@ def calibration_inputs(cfg: SystemConfig) -> dict:
     tel = cfg.telescope
     d = {"version": CALIBRATION_VERSION, "D": tel.diameter_m, "obs": tel.obstruction_m,
          "pupil_px": tel.pupil_px, "L0": cfg.atmosphere.L0_m,
-         "push_pull": PUSH_PULL_RAD, "rcond": RECONSTRUCTOR_RCOND, "sensed": SENSED_RCOND, "kl_r0": KL_REFERENCE_R0_M}
+         "push_pull": PUSH_PULL_RAD, "rcond": RECONSTRUCTOR_RCOND, "sensed": SENSED_RCOND,
+         "kl_r0": KL_REFERENCE_R0_M}
     for i in (1, 2):
         st = cfg.stage(i)
         d[f"stage{i}"] = {"wfs": st.wfs, "n_subap": st.n_subap, "n_act": st.n_act,

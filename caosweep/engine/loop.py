@@ -30,8 +30,8 @@ Batches (:func:`simulate_batch`): jobs that see the same turbulence step for ste
 atmosphere, telescope, seed, duration, burn-in and rates: :func:`turbulence_group`) and differ
 in magnitude, split, gains, stages or fidelity run in lock step in one process; the
 atmosphere is evaluated once per step for all of them and each calibration is loaded once
-(read-only, shared).  Everything else is per job and computed exactly as for a job alone, so a job's numbers do not depend on its batch (tested
-bit for bit).
+(read-only, shared).  Everything else is per job and computed exactly as for a job alone,
+so a job's numbers do not depend on its batch (tested bit for bit).
 
 ``run.fidelity = "fast"`` (docs/FASTPATH.md) changes three things for that job: the pyramid
 sees the residual sampled on a pupil ``fast.pyramid_binning`` times coarser (its own calibration,

@@ -591,7 +591,8 @@ class FrozenFlowAtmosphere:
             _pad_periodic(s[i], padded[i])
         padded.setflags(write=False)
         vel.setflags(write=False)
-        weights = tuple(layer_weights) if layer_weights is not None else (1.0 / n_layers,) * n_layers
+        weights = (tuple(layer_weights) if layer_weights is not None
+                   else (1.0 / n_layers,) * n_layers)
         alt = tuple(altitude_m) if altitude_m is not None else (0.0,) * n_layers
         return cls(screens_padded_opd_m=padded, screen_px=n, pupil_px=pupil_px,
                    pixel_m=float(pixel_m), velocity_mps=vel, r0_m=float(r0_m),

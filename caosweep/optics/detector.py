@@ -88,14 +88,14 @@ def poisson_normal_numba(lam, exp_neg_lam, ron_e, rng, out, gaussian_above_e=0.0
     gets ``lam + sqrt(lam) N(0, 1)`` instead of a Poisson draw (the normal approximation of
     the Poisson law: same mean and variance, skewness ``lam**-0.5``).
 
-    A mean below :data:`POISSON_INVERSION_MAX` is drawn by inversion of its CDF by
-    sequential search (Devroye 1986, *Non-Uniform Random Variate Generation*, chs. III
-    and X): one uniform ``u`` and the smallest ``k`` with ``F(k) = sum_{j<=k} e^-lam
-    lam^j / j! >= u``, the pmf by the recursion ``p_j = p_{j-1} lam (1 / j)`` from
-    ``p_0 = exp_neg_lam[i]``; a larger mean by :func:`_poisson_ptrs` (numpy's PTRS).  The normals are numba's port of numpy's
-    ziggurat, so those stages consume the bit stream exactly as numpy's ``poisson`` and
-    ``normal`` would.  Returns 0, or 1 (a mean not finite or negative) / 2 (above
-    :data:`POISSON_LAM_MAX`), in which case ``rng`` has not been used.
+    A mean below :data:`POISSON_INVERSION_MAX` is drawn by inversion of its CDF by sequential
+    search (Devroye 1986, *Non-Uniform Random Variate Generation*, chs. III and X): one uniform
+    ``u`` and the smallest ``k`` with ``F(k) = sum_{j<=k} e^-lam lam^j / j! >= u``, the pmf by
+    the recursion ``p_j = p_{j-1} lam (1 / j)`` from ``p_0 = exp_neg_lam[i]``; a larger mean by
+    :func:`_poisson_ptrs` (numpy's PTRS).  The normals are numba's port of numpy's ziggurat, so
+    those stages consume the bit stream exactly as numpy's ``poisson`` and ``normal`` would.
+    Returns 0, or 1 (a mean not finite or negative) / 2 (above :data:`POISSON_LAM_MAX`), in
+    which case ``rng`` has not been used.
 
     1-D float64 arrays of one length; ``exp_neg_lam = exp(-lam)``.
     """

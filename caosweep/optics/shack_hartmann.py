@@ -172,7 +172,7 @@ SPOT_BLOCK = 64
 
 
 @njit(cache=True, fastmath={"contract"})
-def spots_folded_numba(opd_m, direct, base, row_i0, row_t, col_i0, col_t, amplitude_t,
+def spots_folded_numba(opd_m, direct, base, row_i0, row_t, col_i0, col_t, amplitude_t,  # noqa: C901
                        w_re, w_im, k_rad_per_m, n_nodes, subpixels):
     """Fast form of :func:`spots_numba` (same formulas, same output up to rounding),
     using the mirror symmetries of the MFT matrix and vectorising across subapertures.

@@ -1,12 +1,13 @@
 """An ``h5dump -H`` style listing of a results file (the schema as generic tools see it).
 
-:func:`h5dump_listing` walks the file with h5py and writes, in h5dump's notation, every
-group and dataset with its datatype and dataspace, the ``units`` (and ``long_name``) of each
-dataset, the dimension scales (a scale's ``NAME``; the scales attached to each dimension
-of a dataset, with its label) and the names of the other attributes.  It is condensed
-(one line per dataset: datatype, then dataspace as ``( current ) / ( maximum )``; attribute
-datatypes left out), where ``h5dump -H FILE`` prints the same information in full.  ``docs/ARCHITECTURE.md`` shows the listing of the tutorial's
-sweep; ``tests/test_tutorial.py`` checks that it is still what the code writes.
+:func:`h5dump_listing` walks the file with h5py and writes, in h5dump's notation, every group
+and dataset with its datatype and dataspace, the ``units`` (and ``long_name``) of each dataset,
+the dimension scales (a scale's ``NAME``; the scales attached to each dimension of a dataset,
+with its label) and the names of the other attributes.  It is condensed (one line per dataset:
+datatype, then dataspace as ``( current ) / ( maximum )``; attribute datatypes left out), where
+``h5dump -H FILE`` prints the same information in full.  ``docs/ARCHITECTURE.md`` shows the
+listing of the tutorial's sweep; ``tests/test_tutorial.py`` checks that it is still what the
+code writes.
 """
 
 from __future__ import annotations

@@ -95,7 +95,7 @@ def _num_list(where: str, key: str, v, lo=None, hi=None, lo_open=False, integer=
     return [int(x) if integer else float(x) for x in v]
 
 
-def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:
+def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C901
     """Parse and validate the TOML ``text`` of a spec (``where`` names it in errors)."""
     try:
         doc = tomllib.loads(text)
