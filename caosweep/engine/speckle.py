@@ -127,8 +127,8 @@ def two_component_fit(lag_s: np.ndarray, correlation: np.ndarray) -> TwoComponen
     (the paper's "a few ms" and "0.15 s") gives ``F`` = the fraction of the intensity
     variance in the fast part and ``t_slow`` = the slow part's 1/e time.  If the fitted
     times differ by less than 2x (or ``F`` is within 1e-3 of 0 or 1) the curve is one
-    component: a single exponential is fitted instead and reported as ``F = 0`` with ``t_slow`` its time (``t_fast`` NaN).  NaN fields if fewer than 4
-    finite lags."""
+    component: a single exponential is fitted instead and reported as ``F = 0`` with
+    ``t_slow`` its time (``t_fast`` NaN).  NaN fields if fewer than 4 finite lags."""
     from scipy.optimize import curve_fit
 
     lag = np.asarray(lag_s, dtype=np.float64)
