@@ -175,11 +175,17 @@ def two_component_fit(lag_s: np.ndarray, correlation: np.ndarray) -> TwoComponen
         return nan
     if best.slow_time_s < 2.0 * best.fast_time_s or not 1e-3 < best.fast_fraction < 1 - 1e-3:
         # the two exponentials are not distinguishable: one component, reported as slow
+        lo, hi = 0.05 * dt, 100 * span
+        grid = np.geomspace(lo, hi, 400)                # start (and fallback) on a grid
+        ts = float(grid[np.argmin([np.mean((np.exp(-x / t) - y) ** 2) for t in grid])])
         try:
-            (ts,), _ = curve_fit(lambda t, a: np.exp(-t / a), x, y, p0=(best.slow_time_s,),
-                                 bounds=([0.05 * dt], [100 * span]), maxfev=2000)
+            (ts_fit,), _ = curve_fit(lambda t, a: np.exp(-t / a), x, y,
+                                     p0=(float(np.clip(ts, lo * 1.001, hi * 0.999)),),
+                                     bounds=([lo], [hi]), maxfev=2000)
+            if np.mean((np.exp(-x / ts_fit) - y) ** 2) <= np.mean((np.exp(-x / ts) - y) ** 2):
+                ts = float(ts_fit)
         except (RuntimeError, ValueError):
-            return nan
+            pass
         rms = float(np.sqrt(np.mean((np.exp(-x / ts) - y) ** 2)))
         return TwoComponentFit(0.0, math.nan, float(ts), rms)
     return best
