@@ -152,6 +152,23 @@ def test_cao_operating_point_iterates_with_compensation(good_seeing, cal):
     assert one.iterations == 1 and one.mean == pytest.approx(m[0], rel=1e-12)
     with pytest.raises(ValueError):
         estimate_optical_gains(good_seeing, calibration=cal, operating_point="nowhere")
+    assert cao.converged and one.converged and cao.summary()["converged"] is True
+
+
+def test_unconverged_iteration_falls_back_to_the_uncompensated_cao_gains(good_seeing, cal):
+    """An iteration that does not meet its tolerance (here an impossible one) is reported
+    (converged False, one ConfigWarning) and gives the first, uncompensated run's gains
+    instead of the last compensated ones (which run away when noise dominates)."""
+    from caosweep.config import ConfigWarning
+
+    with pytest.warns(ConfigWarning, match="did not converge"):
+        og = estimate_optical_gains(good_seeing, n_screens=4, spacing_s=0.005,
+                                    calibration=cal, tolerance=1e-15, max_iterations=2)
+    one = estimate_optical_gains(good_seeing, n_screens=4, spacing_s=0.005,
+                                 calibration=cal, max_iterations=1)
+    assert not og.converged and og.summary()["converged"] is False
+    assert og.iterations == 2 and og.mean == pytest.approx(one.mean, rel=1e-12)
+    np.testing.assert_array_equal(og.gains, one.gains)
 
 
 def test_stage1_screens_are_the_stage1_residual(cfg, cal, stage1_screens):

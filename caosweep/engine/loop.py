@@ -453,4 +453,4 @@ class _Job:
             optical_gain_compensation=self.og_used is not None,
             stage2_optical_gains=self.og_used,
             calibration_key=self.cal.key, calibration_wall_s=self.t_cal,
-            loop_wall_s=loop_wall, wall_s=wall + self.t_cal)
+            loop_wall_s=loop_wall, wall_s=wall)

@@ -46,11 +46,12 @@ is divided by ``OG_i``, i.e. the reconstructor becomes ``diag(1 / OG) R``
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from caosweep.config import SystemConfig, apply_overrides
+from caosweep.config import ConfigWarning, SystemConfig, apply_overrides
 from caosweep.engine.calibration import PUSH_PULL_RAD, Calibration, calibrate
 
 #: Default number of stage-1 residual screens averaged (open choice; the scatter of the
@@ -67,6 +68,10 @@ COMPENSATION_FLOOR = 0.05
 DEFAULT_TOLERANCE = 0.02
 #: At most this many CAO runs (the first without compensation); measured: 2-3 suffice.
 DEFAULT_MAX_ITERATIONS = 6
+#: The iteration stops as not converged when a compensated run's residual RMS exceeds this
+#: multiple of the uncompensated run's (measured at r0 = 0.10 m, I = 7.41: 149 -> 618 nm
+#: in six runs while the mean gain fell 0.34 -> 0.10; noise off it converges in two).
+RUNAWAY_FACTOR = 1.5
 #: Where the residual screens come from (module docstring).
 OPERATING_POINTS = ("cao", "stage1")
 
@@ -86,8 +91,11 @@ class OpticalGains:
     spacing_s : time between screens [s] (NaN if not from a run).
     operating_point : "cao" (CAO residual screens), "stage1" (stage-1 residual screens) or
         "" (screens given directly).
-    iteration_means : mean gain after each CAO run of the iteration (the last is
-        ``mean``); one entry for the stage-1 operating point.
+    iteration_means : mean gain after each CAO run of the iteration; one entry for the
+        stage-1 operating point.
+    converged : False when the CAO iteration with compensation did not converge (it can
+        run away when noise dominates: compensation divides noisy estimates by ever
+        smaller gains); the gains are then those of the first, uncompensated CAO run.
     """
 
     gains: np.ndarray
@@ -99,6 +107,7 @@ class OpticalGains:
     spacing_s: float = math.nan
     operating_point: str = ""
     iteration_means: tuple[float, ...] = ()
+    converged: bool = True
 
     @property
     def iterations(self) -> int:
@@ -143,6 +152,7 @@ class OpticalGains:
             "operating_point": self.operating_point or None,
             "iterations": self.iterations,
             "iteration_means": [float(v) for v in self.iteration_means],
+            "converged": self.converged,
         }
 
 
@@ -375,16 +385,29 @@ def estimate_optical_gains(cfg: SystemConfig, n_screens: int = DEFAULT_N_SCREENS
     cal = calibration if calibration is not None else calibrate(cfg, cache_dir=cache_dir)
     context = dict(r0_m=cfg.atmosphere.r0_m, mag_I=cfg.star.mag_I, spacing_s=spacing_s,
                    operating_point=operating_point)
-    gains, means = None, []
-    for _ in range(1 if operating_point == "stage1" else max_iterations):
+    gains, means, first = None, [], None
+    n_runs = 1 if operating_point == "stage1" else max_iterations
+    converged = n_runs == 1
+    for _ in range(n_runs):
         screens = collect_residuals(cfg, n_screens, spacing_s, cal, cache_dir,
                                     operating_point, optical_gains=gains)
         og = optical_gains_for_screens(cal, screens, **context)
+        first = og if first is None else first
         means.append(og.mean)
         gains = og.gains
         if len(means) > 1 and abs(means[-1] - means[-2]) < tolerance * means[-2]:
+            converged = True
             break
-    return replace(og, iteration_means=tuple(means))
+        if (np.sqrt(np.mean(og.residual_rms_nm ** 2))
+                > RUNAWAY_FACTOR * np.sqrt(np.mean(first.residual_rms_nm ** 2))):
+            break                     # the compensated loop is running away: stop early
+    if not converged:
+        warnings.warn(f"optical gains at the CAO operating point: the iteration with "
+                      f"compensation did not converge (means "
+                      f"{', '.join(f'{m:.3f}' for m in means)}); the gains of the first, "
+                      f"uncompensated CAO run are used", ConfigWarning, stacklevel=2)
+        og = first
+    return replace(og, iteration_means=tuple(means), converged=converged)
 
 
 def optical_gain_arrays(og: OpticalGains) -> dict[str, np.ndarray]:
