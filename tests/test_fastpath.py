@@ -94,10 +94,14 @@ def test_fast_path_runs_and_samples_psfs_at_its_cadence(small_cfg, cache_dir):
 FAST_CASES = {
     "bright-grey": {"star.mag_I": 5.0, "beam.mode": "grey", "beam.split": 0.5},
     "bright-dichroic": {"star.mag_I": 5.0, "beam.mode": "dichroic"},
+    # faint cases: the CoG centroid, whose gain loss at 4 photons per subaperture keeps
+    # these gains out of the noise-dominated regime in which the unbiased default centroid
+    # puts them (CAO 379 nm vs stage 1 341 nm at I = 9, 0.5 s): the test compares the two
+    # paths, not the centroids
     "faint-grey": {"star.mag_I": 9.0, "beam.mode": "grey", "beam.split": 0.5,
-                   "stage1.gain": 0.3, "stage2.gain": 0.4},
+                   "stage1.gain": 0.3, "stage2.gain": 0.4, "stage1.sh_centroid": "cog"},
     "faint-dichroic": {"star.mag_I": 9.0, "beam.mode": "dichroic", "stage1.gain": 0.3,
-                       "stage2.gain": 0.4},
+                       "stage2.gain": 0.4, "stage1.sh_centroid": "cog"},
 }
 
 
