@@ -31,6 +31,7 @@ class DelayedIntegrator:
     def __init__(self, n_modes: int, gain: float, delay_frames: int = 2):
         if delay_frames < 1:
             raise ValueError("delay_frames: must be >= 1")
+        self.n_modes = int(n_modes)
         self.gain = float(gain)
         self.delay_frames = int(delay_frames)
         self.state = np.zeros(n_modes)
