@@ -415,3 +415,13 @@ def test_a_run_blocked_by_another_programs_hdf5_lock_stops_with_one_line(finishe
     assert str(out) in line and "another program has it open" in line
     code, _, err = run_cli(["run", str(spec), "--out", str(out), "--jobs", "1", "-q"])
     assert code == 0, err                     # closed: the same command carries on
+
+
+def test_h5_and_hdf5_results_in_one_folder_keep_separate_parts_and_locks(tmp_path):
+    """r.h5 keeps r.parts / r.lock (existing sweeps resume); r.hdf5 gets its own."""
+    from caosweep.store.parts import parts_dir
+    assert parts_dir(tmp_path / "r.h5") == tmp_path / "r.parts"
+    assert lock_path(tmp_path / "r.h5") == tmp_path / "r.lock"
+    assert parts_dir(tmp_path / "r.hdf5") == tmp_path / "r.hdf5.parts"
+    assert lock_path(tmp_path / "r.hdf5") == tmp_path / "r.hdf5.lock"
+    assert parts_dir(tmp_path / "r.h5") != parts_dir(tmp_path / "r.hdf5")

@@ -25,15 +25,17 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+from caosweep.store.parts import sidecar_path
+
 
 class LockHeld(Exception):
     """Another run holds the results file (one-line message naming it and the holder)."""
 
 
 def lock_path(results_path: Path) -> Path:
-    """``<sweep>.lock`` beside ``<sweep>.h5`` (and ``<sweep>.parts/``)."""
-    p = Path(results_path)
-    return p.with_name(p.stem + ".lock")
+    """``<sweep>.lock`` beside ``<sweep>.h5`` (and ``<sweep>.parts/``;
+    :func:`caosweep.store.parts.sidecar_path`)."""
+    return sidecar_path(results_path, ".lock")
 
 
 def _alive(pid: int) -> bool:

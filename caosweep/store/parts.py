@@ -14,10 +14,17 @@ import numpy as np
 from caosweep.atomic import atomic_write
 
 
-def parts_dir(results_path: Path) -> Path:
-    """``<sweep>.parts/`` beside ``<sweep>.h5``."""
+def sidecar_path(results_path: Path, ext: str) -> Path:
+    """A file or folder beside a results file: ``<stem><ext>`` for ``<stem>.h5`` (the
+    default suffix, so existing sweeps resume), ``<name><ext>`` for any other suffix, so that
+    ``r.h5`` and ``r.hdf5`` in one folder never share their part files or lock."""
     p = Path(results_path)
-    return p.with_name(p.stem + ".parts")
+    return p.with_name((p.stem if p.suffix == ".h5" else p.name) + ext)
+
+
+def parts_dir(results_path: Path) -> Path:
+    """``<sweep>.parts/`` beside ``<sweep>.h5`` (:func:`sidecar_path`)."""
+    return sidecar_path(results_path, ".parts")
 
 
 def write_part(directory: Path, record: dict) -> Path:
