@@ -36,6 +36,8 @@ app = typer.Typer(
 #: Command modules, in the order they appear in --help.
 _COMMAND_MODULES = (
     "caosweep.cli.run",
+    "caosweep.cli.status",
+    "caosweep.cli.export",
     "caosweep.cli.simulate",
     "caosweep.cli.system",
     "caosweep.cli.photometry",

@@ -274,7 +274,7 @@ def register(app: typer.Typer) -> None:
         if plot is not None and plot.exists() and not plot.is_dir():
             raise typer.BadParameter(f"{plot} exists and is not a directory", param_hint="--plot")
         if plot is not None:
-            from caosweep.cli.run import check_writable_dir
+            from caosweep.cli.files import check_writable_dir
             check_writable_dir(plot, "--plot")                # before any work
         cascade = an.CascadeParams(f1_hz=f1, f2_hz=f2, gain1=gain1, gain2=gain2,
                                    delay_frames=delay, noise_var1=noise_var,

@@ -48,7 +48,7 @@ def register(app: typer.Typer) -> None:
         from caosweep.engine.budget import SECTIONS, TERMS, run_budget
 
         if plot:
-            from caosweep.cli.run import check_writable_dir
+            from caosweep.cli.files import check_writable_dir
 
             check_writable_dir(Path(plot), "--plot")          # before any work
         cfg = job_config(sets, stages=None, r0=r0, mag=mag, split=split, dichroic=dichroic,

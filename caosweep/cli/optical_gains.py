@@ -78,7 +78,7 @@ def register(app: typer.Typer) -> None:
         if not spacing > 0:
             raise ConfigError(f"--spacing: must be > 0, got {spacing:g}")
         if plot:
-            from caosweep.cli.run import check_writable_file
+            from caosweep.cli.files import check_writable_file
             check_writable_file(Path(plot), "--plot")         # before any work
         if operating_point not in OPERATING_POINTS:
             raise ConfigError(f"--operating-point: must be one of "

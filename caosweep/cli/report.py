@@ -20,7 +20,7 @@ def register(app: typer.Typer) -> None:
         """
         from pathlib import Path
 
-        from caosweep.cli.run import check_writable_dir, in_progress
+        from caosweep.cli.files import check_writable_dir, in_progress
         from caosweep.report import build_report, default_out_dir
 
         if Path(path).is_file():            # else build_report says what is wrong with it

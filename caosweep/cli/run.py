@@ -1,4 +1,5 @@
-"""``cao-sweep run``, ``status`` and ``export``: sweeps into one HDF5 file, and back out."""
+"""``cao-sweep run``: a sweep into one crash-safe, resumable HDF5 results file (``status``
+and ``export`` read it back: cli/status.py, cli/export.py)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ from pathlib import Path
 import typer
 
 from caosweep.cli import output
-from caosweep.sweep.spec import SpecError, load_spec
+from caosweep.cli.files import check_writable_file
+from caosweep.sweep.spec import load_spec
 
 #: The embedded default sweep, shipped inside the package (package data); sweeps/default.toml
 #: is a copy kept equal by tests/test_reliability.py.
@@ -146,113 +148,6 @@ def register(app: typer.Typer) -> None:
                    f"{time.perf_counter() - t0:.0f} s")
         if n_fail:
             raise typer.Exit(1)
-
-    @app.command("status")
-    def status_cmd(path: str = typer.Argument(..., help="Results file (.h5).")):
-        """Print the progress and failures of a sweep.
-
-        Example: cao-sweep status results/default.h5
-        """
-        from caosweep.store.hdf5 import read_attrs, read_consistent, read_table
-
-        p = _existing(path)
-        attrs, df = read_consistent(p, lambda q: (read_attrs(q), read_table(q)))
-        counts = df["status"].value_counts().to_dict()
-        typer.echo(f"{p}: sweep {attrs.get('sweep_name')!r}, created {attrs.get('created_utc')}"
-                   f", commit {str(attrs.get('git_commit'))[:10]}"
-                   + (" (dirty)" if attrs.get("git_dirty") else ""))
-        typer.echo(f"jobs: {len(df)}  " + "  ".join(f"{k}: {v}" for k, v in
-                                                   sorted(counts.items())))
-        running = in_progress(p)
-        if running:
-            typer.echo(running)
-        for _, row in df[df["status"].isin(["failed", "diverged"])].iterrows():
-            typer.echo(f"  {row['status']:8s} {row['key']} {row['kind']} mag={row['mag']:g} "
-                       f"r0={row['r0']:g} {row['beam']} split={row['split']:g} "
-                       f"g1={row['gain1']:g} g2={row['gain2']:g}: {row['message']}")
-
-    @app.command("export")
-    def export_cmd(path: str = typer.Argument(..., help="Results file (.h5)."),
-                   csv: str = typer.Option(None, "--csv", help="Write one row per job here."),
-                   fits: str = typer.Option(None, "--fits", metavar="DIR",
-                                            help="Write each job's PSF and coronagraphic "
-                                                 "image as FITS into DIR (needs the 'fits' "
-                                                 "extra: astropy).")):
-        """Export a results file: one CSV row per job (key, axes, scalar results), and/or
-        one FITS file per job with its PSF and coronagraphic image (pixel scale in mas,
-        wavelength and configuration in the headers).
-
-        Example: cao-sweep export results/default.h5 --csv default.csv --fits default-fits/
-        """
-        from caosweep.store.hdf5 import read_consistent, read_table
-
-        p = _existing(path)
-        if not csv and not fits:
-            raise SpecError("export: give --csv OUT.csv and/or --fits DIR")
-        if fits:
-            from caosweep.store import fits_export
-
-            if not fits_export.available():
-                raise SpecError(f"--fits: {fits_export.MISSING_MESSAGE}")
-        if csv:
-            check_writable_file(Path(csv), "--csv")
-        if fits:
-            check_writable_dir(Path(fits), "--fits")
-        running = in_progress(p)
-        if running:
-            output.info(f"note: {running}: exporting the jobs finished so far")
-        if csv:
-            df = read_consistent(p, read_table)
-            df.to_csv(csv, index=False, float_format="%.17g")
-            typer.echo(f"{csv}: {len(df)} rows")
-        if fits:
-            res = read_consistent(p, lambda q: fits_export.export_fits(q, fits))
-            for note in res.notes:
-                output.info(f"note: {note}")
-            typer.echo(f"{fits}: {len(res.files)} FITS files ({res.skipped} jobs without "
-                       f"images skipped), index {res.index}")
-
-
-def _existing(path: str) -> Path:
-    from caosweep.store.hdf5 import has_tables
-
-    p = Path(path)
-    if not p.exists():
-        raise SpecError(f"{p}: no such results file")
-    try:
-        ok = has_tables(p)
-    except OSError:
-        raise SpecError(f"{p}: cannot be opened as HDF5 (damaged? `cao-sweep run` "
-                        f"rebuilds it from its parts)") from None
-    if not ok:
-        raise SpecError(f"{p}: not a cao-sweep results file (no /jobs, /results)")
-    return p
-
-
-def in_progress(path: Path) -> str | None:
-    """``in progress: a run (pid .. on host ..) is writing this file``, or None."""
-    from caosweep.store.lock import describe, holder
-
-    info = holder(path)
-    return None if info is None else f"in progress: a run ({describe(info)}) is writing it"
-
-
-def check_writable_file(path: Path, option: str) -> None:
-    """One-line SpecError if the file ``path`` cannot be created or replaced."""
-    from caosweep.store.space import unwritable_file
-
-    why = unwritable_file(path)
-    if why:
-        raise SpecError(f"{option} {path}: cannot write there ({why})")
-
-
-def check_writable_dir(path: Path, option: str) -> None:
-    """One-line SpecError if files cannot be written into the folder ``path``."""
-    from caosweep.store.space import unwritable_dir
-
-    why = unwritable_dir(path)
-    if why:
-        raise SpecError(f"{option} {path}: cannot write there ({why})")
 
 
 def _dry_run(runner, out_path: Path) -> None:

@@ -96,7 +96,7 @@ def register(app: typer.Typer) -> None:
         if out:
             from pathlib import Path
 
-            from caosweep.cli.run import check_writable_file
+            from caosweep.cli.files import check_writable_file
 
             check_writable_file(Path(out), "--out")     # before the simulation, not after
         prog = _Progress(cfg.run.duration_s) if (not json_out and cfg.run.duration_s > 0.2) \

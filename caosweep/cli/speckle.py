@@ -108,7 +108,7 @@ def register(app: typer.Typer) -> None:
         if not max_lag > 0:
             raise ConfigError(f"--max-lag: must be > 0, got {max_lag:g}")
         if plot:
-            from caosweep.cli.run import check_writable_dir
+            from caosweep.cli.files import check_writable_dir
             check_writable_dir(Path(plot), "--plot")          # before any work
         base = job_config(sets, stages=None, r0=None, mag=mag, split=split,
                           dichroic=dichroic, gain1=gain1, gain2=gain2, duration=None,
