@@ -63,7 +63,7 @@ def register(app: typer.Typer) -> None:
             raise UserError(str(exc)) from None
         doc = b.summary()
         if plot:
-            from caosweep.report.budget import plot_budget
+            from caosweep.report.figures.budget import plot_budget
 
             plot_budget(doc, Path(plot), title=f"r0 = {cfg.atmosphere.r0_m:g} m, I = "
                         f"{cfg.star.mag_I:g}, {cfg.run.duration_s:g} s")

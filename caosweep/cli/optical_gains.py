@@ -20,33 +20,6 @@ from caosweep.cli.simulate import job_config
 from caosweep.config import ConfigError
 
 
-def write_plot(path: Path, og, title: str) -> None:
-    """Optical gain against the KL mode number (with the standard error over screens)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    modes = np.arange(1, og.n_modes + 1)
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(modes, og.gains, "b.-", label=f"mean over modes {og.mean:.3f}")
-    se = og.standard_error
-    if np.all(np.isfinite(se)):
-        ax.fill_between(modes, og.gains - se, og.gains + se, color="b", alpha=0.2,
-                        label=f"standard error ({og.n_screens} screens)")
-    ax.set_xlabel("stage-2 KL mode")
-    ax.set_ylabel("optical gain")
-    ax.set_ylim(0, 1.05)
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def register(app: typer.Typer) -> None:
     @app.command("optical-gains")
     def optical_gains_cmd(
@@ -106,7 +79,9 @@ def register(app: typer.Typer) -> None:
         title = (f"stage-2 pyramid optical gains, r0 = {cfg.atmosphere.r0_m:g} m, "
                  f"I = {cfg.star.mag_I:g}")
         if plot:
-            write_plot(Path(plot), og, title)
+            from caosweep.report.figures.optical_gains import plot_optical_gains
+
+            plot_optical_gains(Path(plot), og, title)
         if json_out:
             typer.echo(json.dumps(doc))
             return

@@ -20,51 +20,6 @@ from caosweep.config import ConfigError
 
 #: Run labels in the output, by number of stages.
 LABELS = {1: "stage1", 2: "cao"}
-#: Figure written by ``--plot DIR`` (the paper's figure label).
-FIGURE = "CORRCOEFF.png"
-
-
-def write_plot(directory: Path, curves: dict, zoom_s: float) -> Path:
-    """The paper's Fig. "CORRCOEFF": per annulus (columns), the pixel-averaged temporal
-    autocorrelation of each run over the full lag range (top) and zoomed on the first
-    ``zoom_s`` seconds (bottom), with the 1/e level."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from caosweep.engine.speckle import DECORRELATION_LEVEL
-
-    names = list(next(iter(curves.values())).correlation)
-    fig, axes = plt.subplots(2, len(names), figsize=(4.2 * len(names), 7), squeeze=False)
-    styles = {"stage1": ("b", "stage 1 alone"), "cao": ("r", "CAO")}
-    for j, name in enumerate(names):
-        for row, lim in enumerate((None, zoom_s)):
-            ax = axes[row, j]
-            for label, c in curves.items():
-                col, text = styles.get(label, ("k", label))
-                tdc = c.decorrelation_time_s[name]
-                tdc_txt = f"{tdc * 1e3:.1f} ms" if math.isfinite(tdc) else "n/a"
-                ax.plot(c.lag_s, c.correlation[name], col, label=f"{text} (1/e: {tdc_txt})")
-            ax.axhline(DECORRELATION_LEVEL, color="grey", ls=":", lw=1)
-            if lim is not None:
-                ax.set_xlim(0, lim)
-            ax.set_ylim(min(-0.1, float(np.nanmin([np.nanmin(c.correlation[name])
-                                                   for c in curves.values()]))), 1.02)
-            a, b = next(iter(curves.values())).annuli_lambda_d[name]
-            ax.set_title(f"{name} = {a:g}-{b:g} lambda/D" + (" (zoom)" if lim else ""))
-            ax.set_xlabel("lag [s]")
-            ax.set_ylabel("temporal autocorrelation")
-            ax.grid(True, alpha=0.3)
-            if row == 0:
-                ax.legend(fontsize=8)
-    fig.tight_layout()
-    directory.mkdir(parents=True, exist_ok=True)
-    path = directory / FIGURE
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 def register(app: typer.Typer) -> None:
@@ -153,7 +108,9 @@ def register(app: typer.Typer) -> None:
         }
         if plot:
             zoom = min(max_lag, 0.02)
-            path = write_plot(Path(plot), curves, zoom)
+            from caosweep.report.figures.speckle import plot_speckle
+
+            path = plot_speckle(Path(plot), curves, zoom)
         if json_out:
             typer.echo(json.dumps(doc))
             return

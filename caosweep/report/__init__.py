@@ -2,7 +2,7 @@
 
 ``build_report(path, out_dir)`` reads the file through ``caosweep.store`` (read-only: a
 sweep still running may be reported), draws every figure the sweep's axes allow
-(:mod:`caosweep.report.figures`), writes ``summary.csv`` / ``summary.md``
+(:data:`caosweep.report.figures.FIGURES`), writes ``summary.csv`` / ``summary.md``
 (:mod:`caosweep.report.tables`), ``heatmaps.csv`` (every scalar heatmap, one row per grid
 cell) and ``index.html`` (:mod:`caosweep.report.html`).  What cannot be drawn is listed as a
 note.  Layout and figure rules: docs/REPORT.md.

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from caosweep.report.data import SweepData
-from caosweep.report.figures import split_label, stage_views
+from caosweep.report.figures.common import split_label, stage_views
 from caosweep.report.select import best_index, gather
 
 #: Columns of the summary table, with their meaning (docs/REPORT.md lists them too).
