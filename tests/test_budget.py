@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from caosweep.config import apply_overrides
-from caosweep.control.analysis import integrator_rtf
+from caosweep.control.transfer import integrator_rtf
 from caosweep.engine.budget import TERMS, run_budget
 from caosweep.engine.calibration import calibrate
 from caosweep.optics.atmosphere import OPD_PER_RAD_M, von_karman_psd
@@ -89,7 +89,7 @@ def test_servo_lag_term_follows_the_integrator_rejection(cache_dir, small_cfg):
     spatial frequency k of the DM band (|kx|, |ky| < 1/(2 pitch)) is a temporal sine at
     f = k . v, rejected by the integrator, so
     sigma^2 = int_band W(k) |R(k . v)|^2 d^2k (W the von Karman PSD, R
-    control.analysis.integrator_rtf; the WFS's frame average and the DM's hold change it
+    control.transfer.integrator_rtf; the WFS's frame average and the DM's hold change it
     by < (pi f T)^2 / 3 = 4 % at the band edge, f = 15 Hz).  Tolerance +-25 %: the DM's
     Gaussian influence functions do not fit the square band exactly, the pupil edge and
     the 100 controlled modes of 13 x 13 actuators (the uncontrolled ones count as

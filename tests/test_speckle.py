@@ -416,7 +416,7 @@ def _servo_lag_law(cfg, vel, lag_s, n_frames, lag_step=1):
     |R(k.v)|^2 Phi(k) of ``cfg``'s stage-1 integrator, band-limited to the SH Nyquist
     square, with the bias of ``n_frames`` frames (``lag_s`` sampled every ``lag_step``
     frames): (paper's estimator, pooled)."""
-    from caosweep.control.analysis import integrator_rtf
+    from caosweep.control.transfer import integrator_rtf
     from caosweep.optics.atmosphere import von_karman_psd
 
     atm, s1 = cfg.atmosphere, cfg.stage1

@@ -17,28 +17,28 @@ from typing import Annotated
 import typer
 
 from caosweep.config import ConfigError
-from caosweep.control import analysis as an
+from caosweep.control import loops, multirate, spectra, transfer, tuning
 
 
-def _summary_dict(s: an.AnalysisSummary) -> dict:
+def _summary_dict(s: multirate.AnalysisSummary) -> dict:
     d = s.to_dict()
     d.update(gain1=s.cascade.gain1, gain2=s.cascade.gain2,
              di_gain=s.double_integrator.gain, di_alpha=s.double_integrator.alpha)
     return d
 
 
-def run_analysis(cascade: an.CascadeParams, di: an.DoubleIntegratorParams, psd,
+def run_analysis(cascade: loops.CascadeParams, di: loops.DoubleIntegratorParams, psd,
                  tune: bool) -> dict:
     """The document printed by the command: variances, gains and, with ``tune``, the
     tuned variances at top level and the untuned ones under ``"untuned"``."""
-    given = an.analyze(cascade, di, psd)
+    given = multirate.analyze(cascade, di, psd)
     if not tune:
         doc = _summary_dict(given)
         doc["tuned"] = False
         return doc
-    tc = an.tune_cascade_gains(cascade, psd)
-    tdi = an.tune_double_integrator(di, psd)
-    doc = _summary_dict(an.analyze(tc.params, tdi.params, psd))
+    tc = tuning.tune_cascade_gains(cascade, psd)
+    tdi = tuning.tune_double_integrator(di, psd)
+    doc = _summary_dict(multirate.analyze(tc.params, tdi.params, psd))
     doc["tuned"] = True
     doc["untuned"] = _summary_dict(given)
     return doc
@@ -61,15 +61,15 @@ _TEXT_KEYS = (
 )
 
 
-def _require_stable(cascade: an.CascadeParams, di: an.DoubleIntegratorParams) -> None:
+def _require_stable(cascade: loops.CascadeParams, di: loops.DoubleIntegratorParams) -> None:
     """Reject unstable loops: their residual variance is infinite."""
-    gmax = an.integrator_max_stable_gain(cascade.delay_frames)
+    gmax = transfer.integrator_max_stable_gain(cascade.delay_frames)
     for name, g in (("gain1", cascade.gain1), ("gain2", cascade.gain2)):
         if not 0 <= g < gmax:
             raise ConfigError(f"{name}: the integrator loop with a {cascade.delay_frames}-frame "
                               f"delay is stable for 0 <= g < {gmax:.4g}, got {g:g}")
-    if not an.double_integrator_is_stable(di):
-        rho = an.spectral_radius(an.double_integrator_characteristic_polynomial(
+    if not loops.double_integrator_is_stable(di):
+        rho = transfer.spectral_radius(transfer.double_integrator_characteristic_polynomial(
             di.gain, di.alpha, di.delay_frames))
         raise ConfigError(f"di-gain: the double integrator with g = {di.gain:g}, alpha = "
                           f"{di.alpha:g} is unstable (largest pole modulus {rho:.4g})")
@@ -122,13 +122,13 @@ def register(app: typer.Typer) -> None:
         if plot is not None:
             from caosweep.cli.files import check_writable_dir
             check_writable_dir(plot, "--plot")                # before any work
-        cascade = an.CascadeParams(f1_hz=f1, f2_hz=f2, gain1=gain1, gain2=gain2,
+        cascade = loops.CascadeParams(f1_hz=f1, f2_hz=f2, gain1=gain1, gain2=gain2,
                                    delay_frames=delay, noise_var1=noise_var,
                                    noise_var2=noise_var)
-        g_di = an.matched_double_integrator_gain(cascade) if di_gain is None else di_gain
-        di = an.DoubleIntegratorParams(rate_hz=f2, gain=g_di, alpha=di_alpha,
+        g_di = loops.matched_double_integrator_gain(cascade) if di_gain is None else di_gain
+        di = loops.DoubleIntegratorParams(rate_hz=f2, gain=g_di, alpha=di_alpha,
                                        delay_frames=delay, noise_var=noise_var)
-        psd = an.SchematicZernikePSD(radial_order=order, variance=variance, band_hz=f2 / 2,
+        psd = spectra.SchematicZernikePSD(radial_order=order, variance=variance, band_hz=f2 / 2,
                                      wind_speed_mps=wind_speed, diameter_m=diameter)
         _require_stable(cascade, di)
         doc = run_analysis(cascade, di, psd, tune)

@@ -1,12 +1,25 @@
 """Control of the two AO stages: integrators with frame delays and the paper's Sec. 2
 scalar modal control analysis.
 
-:mod:`caosweep.control.analysis`
-    Discrete transfer functions (integrator at F1 or F2, double integrator with a
-    lead-lag term), the multi-rate decomposition of the cascade (T1-averaged signal,
-    inter-sampling signal, periodised and zero-order-held stage-1 residual), the
-    schematic Zernike temporal PSD of Conan et al. (1995), residual variances and the
-    global tuning of the gains.
+:mod:`caosweep.control.base`, :mod:`caosweep.control.integrator`
+    The :class:`~caosweep.control.base.Controller` protocol and the delayed integrator
+    the simulator's loops use.
+:mod:`caosweep.control.transfer`
+    Discrete single-rate transfer functions (integrator at F1 or F2, double integrator
+    with a lead-lag term, any linear controller as a
+    :class:`~caosweep.control.transfer.DiscreteController`).
+:mod:`caosweep.control.loops`
+    The loop parameters of the Sec. 2 analysis (the cascade's two stages, the double
+    integrator) and their stability.
+:mod:`caosweep.control.spectra`
+    The schematic Zernike temporal PSD of Conan et al. (1995), frame averages, the
+    inter-sampling variance, frequency grids and PSD integrals.
+:mod:`caosweep.control.multirate`
+    The multi-rate decomposition of the cascade (T1-averaged signal, inter-sampling
+    signal, periodised and zero-order-held stage-1 residual; exact LPTV residual), the
+    double integrator's PSDs and the Sec. 2 variances.
+:mod:`caosweep.control.tuning`
+    The global tuning of the gains.
 :mod:`caosweep.control.timedomain`
     An independent scalar multi-rate simulation on a fine time grid (numba kernel plus
     a numpy reference) used to check the analytic spectra and variances.

@@ -7,7 +7,7 @@ stage-2 frames per stage-1 frame.  Stage-2 frame j covers fine samples
 WFS averages its input over its frame (stage 1 sees phi + u1 only; stage 2 sees
 phi + u1 + u2), adds white noise, the integrator subtracts ``g y``, and the command is
 applied from frame k + d on and held (the sign convention and timing of
-:mod:`caosweep.control`, ``caosweep.control.analysis`` and the simulator).
+:mod:`caosweep.control`, its Sec. 2 analysis and the simulator).
 
 :func:`simulate_cascade` is the numba kernel (explicit time stepping with a command
 pipeline); :func:`simulate_cascade_reference` is a numpy reference that uses the
@@ -24,7 +24,7 @@ from numba import njit
 from scipy import signal
 
 from caosweep.config import ConfigError
-from caosweep.control.analysis import CascadeParams
+from caosweep.control.loops import CascadeParams
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from caosweep.control import analysis as an
+from caosweep.control import loops, multirate, spectra, transfer
 from caosweep.control import timedomain as td
 
 #: Figure names written by :func:`write_figures` (the paper's figure labels).
@@ -36,7 +36,7 @@ def _save(plt, fig, path: Path) -> None:
     plt.close(fig)
 
 
-def _fig_sinus(plt, cascade: an.CascadeParams, path: Path) -> None:
+def _fig_sinus(plt, cascade: loops.CascadeParams, path: Path) -> None:
     samples = 8
     dt = cascade.t2_s / samples
     per_second = round(cascade.f2_hz) * samples
@@ -48,7 +48,7 @@ def _fig_sinus(plt, cascade: an.CascadeParams, path: Path) -> None:
         e = ts.residual2_t2[burn // samples:]
         f, p = td.periodogram(e, cascade.t2_s)
         power = p / (e.size * cascade.t2_s)          # line power |c|^2 per bin
-        lf, lc = an.sine_response_lines(f0, cascade)
+        lf, lc = multirate.sine_response_lines(f0, cascade)
         ax.vlines(lf, 1e-12, np.abs(lc) ** 2, colors="r", label="theory")
         big = power > 1e-12 * power.max()
         ax.plot(f[big], power[big], "o", mfc="none", color="b", label="simulation")
@@ -61,12 +61,12 @@ def _fig_sinus(plt, cascade: an.CascadeParams, path: Path) -> None:
     _save(plt, fig, path)
 
 
-def _fig_rtfs(plt, cascade: an.CascadeParams, di: an.DoubleIntegratorParams,
+def _fig_rtfs(plt, cascade: loops.CascadeParams, di: loops.DoubleIntegratorParams,
               path: Path) -> None:
     f = np.geomspace(0.1, cascade.f2_hz / 2, 4000)
-    r1 = an.integrator_rtf(f, cascade.f1_hz, cascade.gain1, cascade.delay_frames)
-    r2 = an.integrator_rtf(f, cascade.f2_hz, cascade.gain2, cascade.delay_frames)
-    rd = an.double_integrator_rtf(f, di.rate_hz, di.gain, di.alpha, di.delay_frames)
+    r1 = transfer.integrator_rtf(f, cascade.f1_hz, cascade.gain1, cascade.delay_frames)
+    r2 = transfer.integrator_rtf(f, cascade.f2_hz, cascade.gain2, cascade.delay_frames)
+    rd = transfer.double_integrator_rtf(f, di.rate_hz, di.gain, di.alpha, di.delay_frames)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     ax.loglog(f, np.abs(r1 * r2) ** 2, "b", label=r"$|R_1 R_2|^2$ ($\bar\phi^{tur}$)")
     ax.loglog(f, np.abs(r2) ** 2, "r:", label=r"$|R_2|^2$ (inter-sampling)")
@@ -79,9 +79,9 @@ def _fig_rtfs(plt, cascade: an.CascadeParams, di: an.DoubleIntegratorParams,
 
 
 def _fig_psds(plt, cascade, di, psd, path: Path) -> None:
-    f_all = an.default_grid(cascade.f1_hz, cascade.f2_hz, psd)
-    c = an.cascade_psds(f_all, cascade, psd)
-    d = an.double_integrator_psds(f_all, di, psd)
+    f_all = spectra.default_grid(cascade.f1_hz, cascade.f2_hz, psd)
+    c = multirate.cascade_psds(f_all, cascade, psd)
+    d = multirate.double_integrator_psds(f_all, di, psd)
     f, s_in, s_res, s_di, s_res1, s_is, s_is2 = _positive(
         f_all, c.input, c.residual_noise_free, d.residual_noise_free, c.stage1_residual,
         c.intersampling, c.intersampling_after_stage2)
@@ -101,12 +101,12 @@ def _fig_psds(plt, cascade, di, psd, path: Path) -> None:
 
 def _fig_nrtfs(plt, cascade, di, path: Path) -> None:
     f = np.geomspace(0.1, cascade.f2_hz / 2, 4000)
-    r1 = an.integrator_rtf(f, cascade.f1_hz, cascade.gain1, cascade.delay_frames)
-    r2 = an.integrator_rtf(f, cascade.f2_hz, cascade.gain2, cascade.delay_frames)
-    n1 = an.integrator_ntf(f, cascade.f1_hz, cascade.gain1, cascade.delay_frames)
-    n2 = an.integrator_ntf(f, cascade.f2_hz, cascade.gain2, cascade.delay_frames)
-    rd = an.double_integrator_rtf(f, di.rate_hz, di.gain, di.alpha, di.delay_frames)
-    nd = an.double_integrator_ntf(f, di.rate_hz, di.gain, di.alpha, di.delay_frames)
+    r1 = transfer.integrator_rtf(f, cascade.f1_hz, cascade.gain1, cascade.delay_frames)
+    r2 = transfer.integrator_rtf(f, cascade.f2_hz, cascade.gain2, cascade.delay_frames)
+    n1 = transfer.integrator_ntf(f, cascade.f1_hz, cascade.gain1, cascade.delay_frames)
+    n2 = transfer.integrator_ntf(f, cascade.f2_hz, cascade.gain2, cascade.delay_frames)
+    rd = transfer.double_integrator_rtf(f, di.rate_hz, di.gain, di.alpha, di.delay_frames)
+    nd = transfer.double_integrator_ntf(f, di.rate_hz, di.gain, di.alpha, di.delay_frames)
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5))
     a.loglog(f, np.abs(rd) ** 2, "k--", label="double integrator")
     a.loglog(f, np.abs(r1) ** 2, "b", label="stage 1")
@@ -123,9 +123,9 @@ def _fig_nrtfs(plt, cascade, di, path: Path) -> None:
 
 
 def _fig_psds_noise(plt, cascade, di, psd, path: Path) -> None:
-    f_all = an.default_grid(cascade.f1_hz, cascade.f2_hz, psd)
-    c = an.cascade_psds(f_all, cascade, psd)
-    d = an.double_integrator_psds(f_all, di, psd)
+    f_all = spectra.default_grid(cascade.f1_hz, cascade.f2_hz, psd)
+    c = multirate.cascade_psds(f_all, cascade, psd)
+    d = multirate.double_integrator_psds(f_all, di, psd)
     f, s_in, s_psi, s_res, s_res0, s_di, s_di0 = _positive(
         f_all, c.input, c.stage2_input, c.residual, c.residual_noise_free, d.residual,
         d.residual_noise_free)
