@@ -6,6 +6,7 @@ import io
 import json
 import os
 import sys
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -72,19 +73,49 @@ def cache_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("calib-cache")
 
 
-def run_cli(args: list[str]) -> tuple[int, str, str]:
-    """Run ``cao-sweep ARGS`` through the console entry point, in this process:
-    (exit code, stdout, stderr)."""
+class CliResult(NamedTuple):
+    """What :func:`run_cli` returns (also unpacks as ``code, out, err``)."""
+
+    code: int
+    out: str
+    err: str
+
+
+def run_cli(args: list, *, env: dict | None = None, cwd=None) -> CliResult:
+    """Run ``cao-sweep ARGS`` through the console entry point (``caosweep.cli.main``, with
+    its one-line error handling), in this process, and return (exit code, stdout, stderr).
+
+    The one way the tests drive the CLI.  ``env``: variables set for the call (a value of
+    None unsets one); ``cwd``: working directory for the call; both are restored after.
+    A test uses a subprocess instead only where it needs a real process (a lock held by
+    another process, a signal, an installed wheel, a terminal, a fresh interpreter); it
+    says why in a comment.
+    """
     from caosweep.cli import main
 
     out, err = io.StringIO(), io.StringIO()
-    argv, sys.argv = sys.argv, ["cao-sweep", *args]
+    argv, sys.argv = sys.argv, ["cao-sweep", *map(str, args)]
+    old_env = {k: os.environ.get(k) for k in (env or {})}
+    old_cwd = os.getcwd()
     code = 0
     try:
+        for k, v in (env or {}).items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = str(v)
+        if cwd is not None:
+            os.chdir(cwd)
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
             main()
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     finally:
         sys.argv = argv
-    return code, out.getvalue(), err.getvalue()
+        os.chdir(old_cwd)
+        for k, v in old_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return CliResult(code, out.getvalue(), err.getvalue())

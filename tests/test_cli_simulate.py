@@ -1,11 +1,8 @@
 """`cao-sweep simulate`: JSON keys, --out results file, one-line errors."""
 
 import json
-import os
-import subprocess
-import sys
 
-from conftest import SMALL_SYSTEM
+from conftest import SMALL_SYSTEM, run_cli
 
 from caosweep.store.hdf5 import read_table
 
@@ -13,9 +10,7 @@ SETS = [a for k, v in SMALL_SYSTEM.items() for a in ("--set", f"{k}={v}")]
 
 
 def run(args, tmp_path):
-    env = dict(os.environ, CAOSWEEP_CACHE=str(tmp_path / "cache"))
-    return subprocess.run([sys.executable, "-m", "caosweep", "simulate", *args, *SETS],
-                          capture_output=True, text=True, env=env)
+    return run_cli(["simulate", *args, *SETS], env={"CAOSWEEP_CACHE": tmp_path / "cache"})
 
 
 def test_simulate_json_has_the_documented_keys(tmp_path):
@@ -23,8 +18,8 @@ def test_simulate_json_has_the_documented_keys(tmp_path):
     r = run(["--stages", "2", "--r0", "0.157", "--mag", "6", "--split", "0.8",
              "--duration", "0.03", "--burn-in", "0.01", "--seed", "3", "--json",
              "--out", str(out)], tmp_path)
-    assert r.returncode == 0, r.stderr
-    d = json.loads(r.stdout)
+    assert r.code == 0, r.err
+    d = json.loads(r.out)
     for key in ("status", "wfe_nm", "wfe_stage1_nm", "wfe_turbulence_nm",
                 "stage1_photons_per_subap_frame", "stage2_photons_per_subap_frame",
                 "separation_lambda_d", "contrast", "stage1_frames", "loop_wall_s", "wall_s"):
@@ -38,13 +33,13 @@ def test_simulate_json_has_the_documented_keys(tmp_path):
 
 def test_simulate_human_output_and_dichroic(tmp_path):
     r = run(["--dichroic", "--duration", "0.02", "--burn-in", "0.005"], tmp_path)
-    assert r.returncode == 0, r.stderr
-    assert "WFE [nm RMS]" in r.stdout and "dichroic" in r.stdout
+    assert r.code == 0, r.err
+    assert "WFE [nm RMS]" in r.out and "dichroic" in r.out
 
 
 def test_simulate_bad_options_are_one_line(tmp_path):
     r = run(["--split", "0.8", "--dichroic"], tmp_path)
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert r.code == 2 and len(r.err.strip().splitlines()) == 1
     r = run(["--gain1", "-1"], tmp_path)
-    assert r.returncode == 2 and "stage1.gain: must be >= 0" in r.stderr
-    assert "Traceback" not in r.stderr
+    assert r.code == 2 and "stage1.gain: must be >= 0" in r.err
+    assert "Traceback" not in r.err

@@ -1,8 +1,7 @@
 import json
-import subprocess
-import sys
 
 import pytest
+from conftest import run_cli
 
 from caosweep.config import ConfigError, SystemConfig, apply_overrides, r0_at
 
@@ -48,8 +47,8 @@ def test_overrides_coerce_strings():
 
 
 def test_cli_system_json():
-    out = subprocess.run([sys.executable, "-m", "caosweep", "system", "--json"],
-                         capture_output=True, text=True, check=True).stdout
+    code, out, err = run_cli(["system", "--json"])
+    assert code == 0, err
     d = json.loads(out)
     assert d["pupil_px"] == 216
     der = d["derived"]
@@ -59,10 +58,9 @@ def test_cli_system_json():
 
 
 def test_cli_bad_set_is_one_line_exit_2():
-    p = subprocess.run([sys.executable, "-m", "caosweep", "system", "--set", "stage2.ron_e=-1"],
-                       capture_output=True, text=True)
-    assert p.returncode == 2
-    assert p.stderr.strip() == "cao-sweep: error: stage2.ron_e: must be >= 0, got -1"
+    code, _, err = run_cli(["system", "--set", "stage2.ron_e=-1"])
+    assert code == 2
+    assert err.strip() == "cao-sweep: error: stage2.ron_e: must be >= 0, got -1"
 
 
 def test_pyramid_fft_grid_option():

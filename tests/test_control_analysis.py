@@ -3,14 +3,12 @@ multi-rate decomposition against exact identities, and the analytic spectra agai
 independent time-domain multi-rate simulation."""
 
 import json
-import subprocess
-import sys
 from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import run_cli
 from scipy import integrate, signal
-from typer.testing import CliRunner
 
 from caosweep.config import ConfigError
 from caosweep.control import loops, multirate, spectra, transfer, tuning
@@ -337,10 +335,9 @@ def test_tuned_gains_are_a_local_minimum():
 # command line
 # ---------------------------------------------------------------------------------------
 def _cli(args):
-    from caosweep.cli import app
-    res = CliRunner().invoke(app, ["analyze", *args])
-    assert res.exit_code == 0, res.output
-    return res.output
+    code, out, err = run_cli(["analyze", *args])
+    assert code == 0, err
+    return out
 
 
 def test_cli_json_defaults_are_the_papers_case():
@@ -379,10 +376,9 @@ def test_cli_plot_writes_the_five_figures(tmp_path):
     (["--di-alpha", "0"], "di-gain: the double integrator"),
 ])
 def test_cli_user_errors_are_one_line(args, msg):
-    res = subprocess.run([sys.executable, "-m", "caosweep", "analyze", *args],
-                         capture_output=True, text=True, check=False)
-    assert res.returncode == 2
-    assert msg in res.stderr and res.stderr.count("\n") == 1
+    code, _, err = run_cli(["analyze", *args])
+    assert code == 2
+    assert msg in err and err.count("\n") == 1
 
 
 # ---- a general controller in the multi-rate analysis ------------------------------------

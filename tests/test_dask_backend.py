@@ -12,7 +12,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import SMALL_SYSTEM, cache_env
+from conftest import SMALL_SYSTEM, cache_env, run_cli
 
 pytest.importorskip("distributed")
 
@@ -161,7 +161,7 @@ def scheduler(tmp_path):
     env = dict(os.environ, CAOSWEEP_CACHE=str(wcache), **THREADS)
     procs = []
     logs = []
-    try:
+    try:            # real processes: a scheduler and workers as on other hosts (own cache)
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port",
              str(port), "--no-dashboard"], env=env, stdout=subprocess.DEVNULL,
@@ -192,9 +192,8 @@ def scheduler(tmp_path):
         _stop(procs)
 
 
-def _cli(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "caosweep", *map(str, args)],
-                          capture_output=True, text=True, env=env, timeout=300)
+def _cli(*args):
+    return run_cli(list(args))
 
 
 def test_cli_scheduler_two_workers_matches_loky(loky_file, env_cache, spec_path, work,
@@ -202,8 +201,8 @@ def test_cli_scheduler_two_workers_matches_loky(loky_file, env_cache, spec_path,
     addr, wcache, logs = scheduler
     out = work / "remote.h5"
     r = _cli("run", spec_path, "--backend", "dask", "--scheduler", addr, "--out", out, "-q")
-    assert r.returncode == 0, r.stderr
-    assert "Traceback" not in r.stderr
+    assert r.code == 0, r.err
+    assert "Traceback" not in r.err
     assert_identical(loky_file, out)
     # the calibrations reached the workers' own cache as the parent's files (shipped,
     # not rebuilt), once per geometry; the screens were regenerated there
@@ -224,8 +223,8 @@ def test_cli_scheduler_two_workers_matches_loky(loky_file, env_cache, spec_path,
 def test_scheduler_without_dask_backend_is_one_line_error(spec_path, work):
     r = _cli("run", spec_path, "--scheduler", "tcp://127.0.0.1:8786", "--out",
              work / "x.h5")
-    assert r.returncode == 2
-    assert r.stderr.strip().splitlines() == [
+    assert r.code == 2
+    assert r.err.strip().splitlines() == [
         "cao-sweep: error: --scheduler: only valid with --backend dask (got --backend loky)"]
     assert not (work / "x.h5").exists()
 
@@ -235,10 +234,10 @@ def test_unreachable_scheduler_is_one_line_error_naming_it(spec_path, work):
     t0 = time.perf_counter()
     r = _cli("run", spec_path, "--backend", "dask", "--scheduler", addr, "--out",
              work / "y.h5")
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and addr in lines[0] and "cannot connect" in lines[0], r.stderr
-    assert "Traceback" not in r.stderr
+    assert r.code == 2
+    lines = r.err.strip().splitlines()
+    assert len(lines) == 1 and addr in lines[0] and "cannot connect" in lines[0], r.err
+    assert "Traceback" not in r.err
     assert time.perf_counter() - t0 < 60
     assert not (work / "y.h5").exists()
 

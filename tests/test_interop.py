@@ -289,6 +289,7 @@ def test_open_sweep_without_xarray_names_the_extra(synthetic, monkeypatch):
 def test_importing_the_package_and_cli_loads_no_optional_extra():
     code = ("import sys, caosweep, caosweep.cli; "
             "print(sorted(m for m in ('xarray', 'astropy') if m in sys.modules))")
+    # a fresh interpreter: this process has imported the extras already
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0, r.stderr
@@ -448,6 +449,7 @@ def test_cli_export_fits(synthetic, tmp_path, monkeypatch):
 # --version, --help, --quiet/--verbose, NO_COLOR
 # ---------------------------------------------------------------------------------------
 def test_version_from_the_console_entry_point():
+    # a real process: the `python -m caosweep` entry itself (caosweep/__main__.py)
     r = subprocess.run([sys.executable, "-m", "caosweep", "--version"], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 0 and r.stdout == f"cao-sweep {__version__}\n"
@@ -568,6 +570,8 @@ def test_simulate_progress_is_off_in_plain_mode(monkeypatch):
 
 
 def _run_in_pty(args: list[str], env: dict) -> bytes:
+    """Run ``args`` in a real process on a pseudo-terminal (the help's styling is decided
+    at import from the terminal and NO_COLOR): its output."""
     import pty
 
     master, slave = pty.openpty()

@@ -7,8 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import SMALL_SYSTEM
-from typer.testing import CliRunner
+from conftest import SMALL_SYSTEM, run_cli
 
 from caosweep.config import SystemConfig, apply_overrides
 from caosweep.engine.calibration import calibrate
@@ -242,17 +241,14 @@ def test_summary_and_arrays():
                                per.std(axis=0, ddof=1) / math.sqrt(2))
 
 
-def test_cli_json_and_plot(tmp_path, cache_dir, monkeypatch):
-    from caosweep.cli import app
-
-    monkeypatch.setenv("CAOSWEEP_CACHE", str(cache_dir))
+def test_cli_json_and_plot(tmp_path, cache_dir):
+    env = {"CAOSWEEP_CACHE": cache_dir}
     sets = [a for k, v in SMALL_SYSTEM.items() for a in ("--set", f"{k}={v}")]
     png = tmp_path / "og.png"
-    res = CliRunner().invoke(app, ["optical-gains", "--r0", "0.157", "--screens", "2",
-                                   "--spacing", "0.005", "--burn-in", "0.05", "--json",
-                                   "--plot", str(png), *sets])
-    assert res.exit_code == 0, res.output
-    doc = json.loads(res.output)
+    res = run_cli(["optical-gains", "--r0", "0.157", "--screens", "2", "--spacing", "0.005",
+                   "--burn-in", "0.05", "--json", "--plot", str(png), *sets], env=env)
+    assert res.code == 0, res.err
+    doc = json.loads(res.out)
     assert len(doc["optical_gains"]) == SMALL_SYSTEM["stage2.n_modes"]
     assert doc["mean"] == pytest.approx(np.mean(doc["optical_gains"]))
     assert doc["r0_m"] == 0.157 and doc["n_screens"] == 2
@@ -260,22 +256,19 @@ def test_cli_json_and_plot(tmp_path, cache_dir, monkeypatch):
     assert len(doc["iteration_means"]) == doc["iterations"]
     assert 0 < doc["stage1_mean"] < 1 and doc["stage1_residual_rms_nm"] > 0
     assert png.stat().st_size > 0
-    text = CliRunner().invoke(app, ["optical-gains", "--r0", "0.157", "--screens", "1",
-                                    "--burn-in", "0.05", "--operating-point", "stage1",
-                                    "--json", *sets])
-    assert text.exit_code == 0, text.output
-    doc1 = json.loads(text.output)
+    res = run_cli(["optical-gains", "--r0", "0.157", "--screens", "1", "--burn-in", "0.05",
+                   "--operating-point", "stage1", "--json", *sets], env=env)
+    assert res.code == 0, res.err
+    doc1 = json.loads(res.out)
     assert doc1["operating_point"] == "stage1" and doc1["iterations"] == 1
     assert doc1["stage1_mean"] == doc1["mean"]
-    text = CliRunner().invoke(app, ["optical-gains", "--r0", "0.157", "--screens", "1",
-                                    "--burn-in", "0.05", *sets])
-    assert text.exit_code == 0 and "mean optical gain over 20 modes" in text.output
-    assert "around the stage-1 residual instead" in text.output
+    res = run_cli(["optical-gains", "--r0", "0.157", "--screens", "1", "--burn-in", "0.05",
+                   *sets], env=env)
+    assert res.code == 0 and "mean optical gain over 20 modes" in res.out
+    assert "around the stage-1 residual instead" in res.out
 
 
 def test_cli_rejects_an_unknown_operating_point():
-    from conftest import run_cli
-
     code, out, err = run_cli(["optical-gains", "--operating-point", "dm2"])
     assert code == 2 and "--operating-point" in err and "Traceback" not in err
 

@@ -3,11 +3,10 @@ geometry, the paper's photon counts (sanity check) and the ``photometry`` comman
 
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from conftest import run_cli
 
 from caosweep.config import BANDS_M, SystemConfig, apply_overrides
 from caosweep.optics.photometry import (
@@ -178,29 +177,28 @@ def test_photon_budget_is_json_ready_and_consistent():
 
 # ---- command line ----------------------------------------------------------------------
 
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "caosweep", "photometry", *args],
-                          capture_output=True, text=True, check=False)
+def photometry_cli(*args):
+    return run_cli(["photometry", *args])
 
 
 def test_cli_json_keys_and_values():
-    p = run_cli("--mag", "3", "--split", "0.8", "--json")
-    assert p.returncode == 0, p.stderr
-    d = json.loads(p.stdout)
+    p = photometry_cli("--mag", "3", "--split", "0.8", "--json")
+    assert p.code == 0, p.err
+    d = json.loads(p.out)
     assert d["beam_mode"] == "grey" and d["split"] == 0.8 and d["mag_I"] == 3.0
     c = cfg_with(star__mag_I=3.0, beam__split=0.8)
     assert d["stage1_photons_per_subap_frame"] == pytest.approx(photons_per_subap_frame(c, 1))
     assert d["stage2_photons_per_subap_frame"] == pytest.approx(photons_per_subap_frame(c, 2))
-    p = run_cli("--mag", "3", "--dichroic", "--json", "--set", "star.color_I_minus_J=1.0")
-    d = json.loads(p.stdout)
+    p = photometry_cli("--mag", "3", "--dichroic", "--json", "--set", "star.color_I_minus_J=1.0")
+    d = json.loads(p.out)
     assert d["beam_mode"] == "dichroic" and d["stage1"]["band"] == "J"
     assert d["mag_J"] == pytest.approx(2.0)
 
 
 def test_cli_table():
-    p = run_cli("--mag", "3")
-    assert p.returncode == 0, p.stderr
-    assert "photons/subap/frame" in p.stdout and "stage 2" in p.stdout
+    p = photometry_cli("--mag", "3")
+    assert p.code == 0, p.err
+    assert "photons/subap/frame" in p.out and "stage 2" in p.out
 
 
 @pytest.mark.parametrize("args,msg", [
@@ -210,9 +208,9 @@ def test_cli_table():
     (("--set", "beam.nope=1"), "beam.nope: unknown key"),
 ])
 def test_cli_bad_input_is_one_line_exit_2(args, msg):
-    p = run_cli(*args)
-    assert p.returncode == 2
-    lines = p.stderr.strip().splitlines()
+    p = photometry_cli(*args)
+    assert p.code == 2
+    lines = p.err.strip().splitlines()
     assert len(lines) == 1 and msg in lines[0]
 
 

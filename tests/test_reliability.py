@@ -65,6 +65,7 @@ def _build_wheel(tmp_path: Path) -> Path:
 
 
 def test_wheel_installs_outside_the_repository_and_runs(tmp_path):
+    """Real processes throughout: the installed wheel's own interpreter and console script."""
     pytest.importorskip("wheel", reason="the test extra installs wheel (build backend)")
     wheel = _build_wheel(tmp_path)
 
@@ -157,7 +158,7 @@ def test_stale_lock_of_a_dead_run_is_taken_over_with_a_note(tmp_path, env_cache)
     spec = tmp_path / "s.toml"
     spec.write_text(small_spec_text(axes="mag = [4.0]\nstages = [2]"))
     out = tmp_path / "r.h5"
-    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])   # a real pid, no longer running
     dead.wait()                               # its pid is no longer running
     lock_path(out).write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname(),
                                           "started_utc": "2026-01-01T00:00:00Z"}))
@@ -177,7 +178,7 @@ def test_concurrent_run_is_refused_and_readers_work_while_a_run_writes(tmp_path,
     out = tmp_path / "r.h5"
     cmd = [sys.executable, "-m", "caosweep", "run", str(spec), "--out", str(out), "--jobs",
            "1", "-q"]
-    a = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    a = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)   # the lock: another process
     try:
         deadline = time.time() + 300
         while time.time() < deadline and not (out.exists() and lock_path(out).exists()
@@ -318,6 +319,7 @@ def test_full_disk_stops_with_one_line_file_opens_and_resume_gives_the_same_numb
             kw, expect = {}, "free disk space"
         cmd = [sys.executable, "-m", "caosweep", "run", str(spec), "--out", str(out),
                "--jobs", "1", "-q"]
+        # a real process: the file-size limit (ulimit -f) must not hit the test process
         r = subprocess.run(cmd, capture_output=True, text=True, **kw)
         assert r.returncode == 1, r.stderr
         line = _one_line(r.stderr)
@@ -331,8 +333,8 @@ def test_full_disk_stops_with_one_line_file_opens_and_resume_gives_the_same_numb
         assert code == 0 and "missing" in text, err
         if limit == "small tmpfs":
             make_room()
-        r = subprocess.run(cmd, capture_output=True, text=True)      # the limit lifted
-        assert r.returncode == 0, r.stderr
+        code, _, err = run_cli(cmd[3:])                              # the limit lifted
+        assert code == 0, err
         b = read_table(out).sort_values("key").reset_index(drop=True)
         kb, cb = read_array(out, "contrast")
     a = read_table(ref).sort_values("key").reset_index(drop=True)

@@ -5,8 +5,6 @@ except one real tiny sweep (slow)."""
 
 import json
 import re
-import subprocess
-import sys
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -14,6 +12,7 @@ import h5py
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import SMALL_SYSTEM, run_cli
 from matplotlib.image import imread
 from test_heatmaps import make_sweep, spec_text, synthetic_record
 
@@ -297,35 +296,26 @@ def test_bad_input_is_a_one_line_spec_error(tmp_path):
 
 def test_cli_report_default_dir_and_exit_codes(full_sweep, tmp_path):
     assert default_out_dir("results/default.h5") == Path("results/default-report")
-    run = [sys.executable, "-m", "caosweep", "report"]
-    p = subprocess.run(run + [str(full_sweep)], cwd=tmp_path, capture_output=True, text=True,
-                       timeout=300)
-    assert p.returncode == 0, p.stderr
+    p = run_cli(["report", full_sweep], cwd=tmp_path)
+    assert p.code == 0, p.err
     out = tmp_path / "results" / "full-report"
-    assert re.search(r"index\.html: 10 figures", p.stdout) and (out / "index.html").is_file()
-    bad = subprocess.run(run + [str(tmp_path / "missing.h5")], capture_output=True, text=True,
-                         timeout=120)
-    assert bad.returncode == 2
-    assert bad.stderr.strip().count("\n") == 0 and "no such results file" in bad.stderr
+    assert re.search(r"index\.html: 10 figures", p.out) and (out / "index.html").is_file()
+    bad = run_cli(["report", tmp_path / "missing.h5"])
+    assert bad.code == 2
+    assert bad.err.strip().count("\n") == 0 and "no such results file" in bad.err
 
 
 @pytest.mark.slow
 def test_real_tiny_sweep_writes_heatmaps_and_reports(tmp_path):
     """A real two-job sweep through the executor (which keeps /heatmaps current)."""
-    from conftest import SMALL_SYSTEM
-
     system = "\n".join(f"{k} = {json.dumps(v)}" for k, v in SMALL_SYSTEM.items())
     spec = tmp_path / "t.toml"
     spec.write_text('[sweep]\nname = "t"\nseed = 1\nduration_s = 0.03\nburn_in_s = 0.01\n'
                     f'[system]\n{system}\n[axes]\nmag = [4.0, 9.0]\nstages = [2]\n')
     out = tmp_path / "t.h5"
-    env = {"OPENBLAS_NUM_THREADS": "1", "CAOSWEEP_CACHE": str(tmp_path / "cache")}
-    import os
-
-    r = subprocess.run([sys.executable, "-m", "caosweep", "run", str(spec), "--out", str(out),
-                        "--jobs", "1", "--quiet"], env={**os.environ, **env},
-                       capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stderr
+    r = run_cli(["run", spec, "--out", out, "--jobs", "1", "--quiet"],
+                env={"CAOSWEEP_CACHE": tmp_path / "cache"})
+    assert r.code == 0, r.err
     with h5py.File(out, "r") as f:
         assert f["heatmaps/wfe_nm"].shape == (2, 1)
         assert (f["heatmaps/status"][()] == 0).all()

@@ -7,9 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from conftest import SMALL_SYSTEM
+from conftest import SMALL_SYSTEM, run_cli
 from scipy.signal import lfilter
-from typer.testing import CliRunner
 
 from caosweep.config import SystemConfig, apply_overrides
 from caosweep.engine.speckle import (
@@ -235,15 +234,13 @@ def test_make_speckle_observer_uses_the_configured_cadence(small):
         SpeckleObserver(np.zeros((5, 5)), 1e-3, 0.01, annuli={"far": (30.0, 40.0)})
 
 
-def test_cli_json_and_plot(tmp_path, cache_dir, monkeypatch):
-    from caosweep.cli import app
-
-    monkeypatch.setenv("CAOSWEEP_CACHE", str(cache_dir))
+def test_cli_json_and_plot(tmp_path, cache_dir):
+    env = {"CAOSWEEP_CACHE": cache_dir}
     sets = [a for k, v in SMALL_SYSTEM.items() for a in ("--set", f"{k}={v}")]
-    res = CliRunner().invoke(app, ["speckle", "--duration", "0.02", "--max-lag", "0.004",
-                                   "--json", "--plot", str(tmp_path), *sets])
-    assert res.exit_code == 0, res.output
-    doc = json.loads(res.output)
+    res = run_cli(["speckle", "--duration", "0.02", "--max-lag", "0.004", "--json", "--plot",
+                   str(tmp_path), *sets], env=env)
+    assert res.code == 0, res.err
+    doc = json.loads(res.out)
     assert set(doc["decorrelation_time_s"]) == {"stage1", "cao"}
     for run in ("stage1", "cao"):
         assert set(doc["decorrelation_time_s"][run]) == {"A1", "A2", "A3"}
@@ -254,8 +251,8 @@ def test_cli_json_and_plot(tmp_path, cache_dir, monkeypatch):
             fit = doc["two_component"][run][name]
             assert 0.0 <= fit["fast_fraction"] <= 1.0 and fit["slow_time_s"] > 0
     assert (tmp_path / "CORRCOEFF.png").stat().st_size > 0
-    bad = CliRunner().invoke(app, ["speckle", "--stages", "3", *sets])
-    assert bad.exit_code != 0
+    bad = run_cli(["speckle", "--stages", "3", *sets], env=env)
+    assert bad.code == 2 and "--stages" in bad.err and "Traceback" not in bad.err
 
 
 @pytest.mark.slow

@@ -9,7 +9,7 @@ import time
 import h5py
 import numpy as np
 import pytest
-from conftest import small_spec_text
+from conftest import run_cli, small_spec_text
 
 from caosweep.store.hdf5 import read_table
 from caosweep.sweep.executor import SweepRunner
@@ -59,11 +59,10 @@ def test_cli_bad_spec_exit_2_one_line_and_results_untouched(tmp_path):
     out = tmp_path / "r.h5"
     out.write_bytes(b"precious")
     p = write(tmp_path, "[sweep]\nname = 'x'\n[axes]\nmag = []\n")
-    r = subprocess.run([sys.executable, "-m", "caosweep", "run", str(p), "--out", str(out)],
-                       capture_output=True, text=True)
-    assert r.returncode == 2
-    assert len(r.stderr.strip().splitlines()) == 1 and "axes.mag" in r.stderr
-    assert "Traceback" not in r.stderr
+    r = run_cli(["run", p, "--out", out])
+    assert r.code == 2
+    assert len(r.err.strip().splitlines()) == 1 and "axes.mag" in r.err
+    assert "Traceback" not in r.err
     assert out.read_bytes() == b"precious"
 
 
@@ -172,9 +171,9 @@ def test_sigkill_mid_sweep_then_resume_loses_nothing(tmp_path, env_cache):
     spec_path = write(tmp_path, small_spec_text(axes="mag = [3.0, 5.0, 7.0, 9.0]\n"
                                                      "stages = [1, 2]", duration=0.05))
     out = tmp_path / "r.h5"
-    cmd = [sys.executable, "-m", "caosweep", "run", str(spec_path), "--out", str(out),
-           "--jobs", "1", "-q"]
-    proc = subprocess.Popen(cmd, start_new_session=True)
+    args = ["run", str(spec_path), "--out", str(out), "--jobs", "1", "-q"]
+    # a real process: the test kills it (SIGKILL) in the middle of the sweep
+    proc = subprocess.Popen([sys.executable, "-m", "caosweep", *args], start_new_session=True)
     parts = tmp_path / "r.parts"
     deadline = time.time() + 300
     while time.time() < deadline and len(list(parts.glob("*.npz"))) < 2:
@@ -183,8 +182,8 @@ def test_sigkill_mid_sweep_then_resume_loses_nothing(tmp_path, env_cache):
     proc.wait()
     n_parts = len(list(parts.glob("*.npz")))
     assert 2 <= n_parts < 8
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    r = run_cli(args)                             # the resume, in this process
+    assert r.code == 0, r.err
     t = read_table(out)
     assert len(t) == 8 and (t["status"] == "ok").all()
     with h5py.File(out) as f:

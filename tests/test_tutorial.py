@@ -172,7 +172,7 @@ def tutorial_run(tmp_path_factory):
                         check_step(args, out, err, cwd, seen)
                     elif shutil.which(args[0]) is None:
                         skipped.append(line)
-                    else:
+                    else:                   # another tool the tutorial uses (h5dump, ...)
                         r = subprocess.run(args, capture_output=True, text=True, cwd=cwd,
                                            timeout=60)
                         assert r.returncode == 0, f"{line}: {r.stderr}"
