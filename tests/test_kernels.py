@@ -1,12 +1,16 @@
 """The fast kernels of the loop (docs/PERFORMANCE.md), each against its numpy reference:
 sin/cos, the WFE statistics, the float32-matrix mat-vec, the folded Shack-Hartmann spot
-kernel, the Poisson + read-noise kernel, the stencil DM surface, the pupil-only atmosphere
-and the coronagraphic pupil field.  Equal up to rounding, or (noise) in law and, where the
-algorithm is numpy's own, draw for draw."""
+kernel and its centre of gravity, the Poisson + read-noise kernel, the stencil DM surface,
+the pupil-only atmosphere and the coronagraphic pupil field.  Equal up to rounding, or
+(noise) in law and, where the algorithm is numpy's own, draw for draw.  These kernels are
+tested here only (the component files test the physics; the pyramid's binning and slopes
+kernels and the full-map atmosphere kernel are checked in test_pyramid.py and
+test_atmosphere.py)."""
 
 import numpy as np
 import pytest
 from scipy import stats
+from test_science import smooth_screen
 
 from caosweep.config import AtmosphereConfig
 from caosweep.optics.atmosphere import make_atmosphere, pupil_runs
@@ -26,7 +30,7 @@ from caosweep.optics.kernels import (
 )
 from caosweep.optics.pupil import make_pupil
 from caosweep.optics.science import _coro_pupil_field_numba, _coro_pupil_field_numpy
-from caosweep.optics.shack_hartmann import make_shack_hartmann, mft_quarter
+from caosweep.optics.shack_hartmann import cog_numba, cog_numpy, make_shack_hartmann, mft_quarter
 
 LAM_M = 790e-9
 
@@ -108,6 +112,18 @@ def test_folded_spot_kernel_equals_the_numpy_reference(npx, nsub, kw, rng):
         ref = sh.spots_reference(opd)
         np.testing.assert_allclose(sh.spots(opd), ref, rtol=0, atol=1e-14 * ref.max())
         np.testing.assert_allclose(sh.spots_direct(opd), ref, rtol=0, atol=1e-14 * ref.max())
+
+
+def test_cog_kernel_equals_the_numpy_reference(rng):
+    """The centre-of-gravity kernel against its numpy reference, for negative, zero and
+    positive thresholds on a noisy frame of the paper's SH (36 x 36, 216 px pupil)."""
+    pup = make_pupil(8.0, 1.16, 216)
+    opd = rng.normal(size=(216, 216)) * 100e-9
+    s = make_shack_hartmann(pup, 36, LAM_M, pupil_upsampling=2)
+    frame = s.frame(opd, 500.0, rng, ron_e=1.0)
+    for thr in (-1.0, 0.0, 2.5):
+        np.testing.assert_allclose(cog_numba(frame, s._coord_px, thr),
+                                   cog_numpy(frame, s._coord_px, thr), rtol=0, atol=1e-12)
 
 
 def test_folded_spot_kernel_beyond_the_fast_sincos_range(rng):
@@ -246,16 +262,25 @@ def test_pupil_atmosphere_equals_the_masked_numpy_reference(rng):
 
 # ---- science camera --------------------------------------------------------------------
 
-@pytest.mark.parametrize("scale", [100e-9, 1e-3])          # 1e-3 m: the libm branch
-def test_coronagraphic_pupil_field_equals_the_numpy_reference(scale, rng):
-    pup = make_pupil(8.0, 1.16, 72)
+@pytest.mark.parametrize("npx,screen,scale,atol", [
+    (72, "white", 100e-9, 1e-6),
+    (72, "white", 1e-3, 1e-6),                              # 1e-3 m: the libm branch
+    (216, "smooth", 300e-9, 1e-7),                          # the paper's pupil, -11/3 screen
+])
+def test_coronagraphic_pupil_field_equals_the_numpy_reference(npx, screen, scale, atol, rng):
+    pup = make_pupil(8.0, 1.16, npx)
     amp = pup.amplitude
-    opd = rng.normal(size=(72, 72)) * scale
+    opd = (rng.normal(size=(npx, npx)) * scale if screen == "white"
+           else smooth_screen(rng, npx, scale, pup.mask))
     idx = np.flatnonzero(amp.ravel() != 0).astype(np.int64)
-    out = np.zeros(72 * 72, dtype=np.complex64)
+    out = np.zeros(npx * npx, dtype=np.complex64)
     c = _coro_pupil_field_numba(opd.ravel(), idx, np.ascontiguousarray(amp.ravel()[idx]),
                                 2 * np.pi / 760e-9, out)
     _, e_c, c_ref = _coro_pupil_field_numpy(opd, amp, 760e-9)
-    assert abs(c - c_ref) < 1e-12
-    np.testing.assert_allclose(out.reshape(72, 72), e_c.astype(np.complex64), rtol=0,
-                               atol=1e-6)
+    assert abs(c - c_ref) <= 1e-12
+    if screen == "white":
+        np.testing.assert_allclose(out.reshape(npx, npx), e_c.astype(np.complex64), rtol=0,
+                                   atol=atol)
+    else:
+        assert np.abs(out.reshape(npx, npx) - e_c).max() < atol      # complex64 storage
+    assert np.all(out.reshape(npx, npx)[~pup.mask] == 0)

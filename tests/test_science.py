@@ -9,8 +9,6 @@ from scipy.special import j1
 from caosweep.optics.pupil import make_pupil, pixel_coordinates
 from caosweep.optics.science import (
     ANNULI_LAMBDA_D,
-    _coro_pupil_field_numba,
-    _coro_pupil_field_numpy,
     annulus_mask,
     contrast_curve,
     make_science_camera,
@@ -140,18 +138,6 @@ def test_parseval_energy_conservation_before_cropping(cam, pupil, rng):
     crop = (slice(c0 - h, c0 + h + 1),) * 2
     assert np.allclose(fpsf, psf[crop], atol=1e-7)
     assert np.allclose(fcoro, coro[crop], rtol=1e-3, atol=1e-9 * coro.max())
-
-
-def test_numba_kernel_matches_numpy_reference(pupil, rng):
-    opd = smooth_screen(rng, N_PX, 300e-9, pupil.mask)
-    amp = pupil.amplitude
-    _, e_c, c_ref = _coro_pupil_field_numpy(opd, amp, LAM_M)
-    idx = np.flatnonzero(amp.ravel() != 0)
-    out = np.zeros(N_PX * N_PX, dtype=np.complex64)
-    c = _coro_pupil_field_numba(opd.ravel(), idx, amp.ravel()[idx], 2 * np.pi / LAM_M, out)
-    assert c == pytest.approx(c_ref, abs=1e-12)
-    assert np.abs(out.reshape(N_PX, N_PX) - e_c).max() < 1e-7        # complex64 storage
-    assert np.all(out.reshape(N_PX, N_PX)[~pupil.mask] == 0)
 
 
 @pytest.mark.parametrize("rms_m", [20e-9, 80e-9])

@@ -20,8 +20,6 @@ from caosweep.optics.detector import add_detector_noise
 from caosweep.optics.pupil import make_pupil, pixel_coordinates
 from caosweep.optics.shack_hartmann import (
     bin_intensity_numpy,
-    cog_numba,
-    cog_numpy,
     make_shack_hartmann,
     upsample_opd,
 )
@@ -136,18 +134,6 @@ def test_energy_of_each_subaperture_is_its_illumination():
     ratio = total / s.illumination[s.valid]
     assert np.all(ratio <= 1.0 + 1e-9)
     np.testing.assert_allclose(ratio, inside_1d ** 2, rtol=0.01)
-
-
-def test_numba_kernel_equals_numpy_reference(pupil, rng):
-    opd = rng.normal(size=(pupil.n, pupil.n)) * 100e-9
-    for u in (1, 2):
-        s = make_shack_hartmann(pupil, NSUB, LAM_M, pupil_upsampling=u)
-        np.testing.assert_allclose(s.spots(opd), s.spots_reference(opd), rtol=0,
-                                   atol=1e-13)
-    frame = s.frame(opd, 500.0, rng, ron_e=1.0)
-    for thr in (-1.0, 0.0, 2.5):
-        np.testing.assert_allclose(cog_numba(frame, s._coord_px, thr),
-                                   cog_numpy(frame, s._coord_px, thr), rtol=0, atol=1e-12)
 
 
 def test_bin_intensity_reference_sums_blocks():
