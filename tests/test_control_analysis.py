@@ -436,6 +436,8 @@ def test_cascade_with_controllers_given_as_transfer_functions():
         replace(base, controller2=transfer.DiscreteController.double_integrator(0.05, 0.0)))
     with pytest.raises(ConfigError, match="integrator gains"):
         tuning.tune_cascade_gains(p, PSD)
+    with pytest.raises(ConfigError, match="controller1 / controller2 must be None"):
+        td.simulate_cascade(np.zeros(64), 4, p)
     with pytest.raises(ConfigError, match="a_0 must not be 0"):
         transfer.DiscreteController((1.0,), (0.0, 1.0))
     with pytest.raises(ConfigError, match="controller2"):

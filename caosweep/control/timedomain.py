@@ -81,6 +81,9 @@ class CascadeTimeSeries:
 
 
 def _check_inputs(phi, samples_per_frame2, params, noise1, noise2):
+    if params.controller1 is not None or params.controller2 is not None:
+        raise ConfigError("params: the time-domain check simulates the integrators; "
+                          "controller1 / controller2 must be None")
     phi = np.ascontiguousarray(phi, dtype=np.float64)
     if phi.ndim != 1:
         raise ConfigError(f"phi: must be one-dimensional, got shape {phi.shape}")
@@ -165,7 +168,7 @@ def simulate_cascade(phi, samples_per_frame2: int, params: CascadeParams,
 
 def _closed_loop_command(y_bar, w, gain, delay):
     """``c = -g z^-d / (1 - z^-1 + g z^-d) (y_bar + w)``: DM command per frame of an
-    integrator loop driven by the frame averages of its input (analysis.integrator_ntf;
+    integrator loop driven by the frame averages of its input (transfer.integrator_ntf;
     the minus sign: residual = input + command)."""
     num = np.zeros(delay + 1)
     num[delay] = gain
