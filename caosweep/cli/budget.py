@@ -48,7 +48,7 @@ def register(app: typer.Typer) -> None:
         from caosweep.engine.budget import SECTIONS, TERMS, run_budget
 
         if plot:
-            from caosweep.cli.run import check_writable_dir
+            from caosweep.cli.files import check_writable_dir
 
             check_writable_dir(Path(plot), "--plot")          # before any work
         cfg = job_config(sets, stages=None, r0=r0, mag=mag, split=split, dichroic=dichroic,
@@ -63,7 +63,7 @@ def register(app: typer.Typer) -> None:
             raise UserError(str(exc)) from None
         doc = b.summary()
         if plot:
-            from caosweep.report.budget import plot_budget
+            from caosweep.report.figures.budget import plot_budget
 
             plot_budget(doc, Path(plot), title=f"r0 = {cfg.atmosphere.r0_m:g} m, I = "
                         f"{cfg.star.mag_I:g}, {cfg.run.duration_s:g} s")

@@ -7,7 +7,7 @@ stage-2 frames per stage-1 frame.  Stage-2 frame j covers fine samples
 WFS averages its input over its frame (stage 1 sees phi + u1 only; stage 2 sees
 phi + u1 + u2), adds white noise, the integrator subtracts ``g y``, and the command is
 applied from frame k + d on and held (the sign convention and timing of
-:mod:`caosweep.control`, ``caosweep.control.analysis`` and the simulator).
+:mod:`caosweep.control`, its Sec. 2 analysis and the simulator).
 
 :func:`simulate_cascade` is the numba kernel (explicit time stepping with a command
 pipeline); :func:`simulate_cascade_reference` is a numpy reference that uses the
@@ -24,7 +24,7 @@ from numba import njit
 from scipy import signal
 
 from caosweep.config import ConfigError
-from caosweep.control.analysis import CascadeParams
+from caosweep.control.loops import CascadeParams
 
 
 @dataclass(frozen=True)
@@ -81,6 +81,9 @@ class CascadeTimeSeries:
 
 
 def _check_inputs(phi, samples_per_frame2, params, noise1, noise2):
+    if params.controller1 is not None or params.controller2 is not None:
+        raise ConfigError("params: the time-domain check simulates the integrators; "
+                          "controller1 / controller2 must be None")
     phi = np.ascontiguousarray(phi, dtype=np.float64)
     if phi.ndim != 1:
         raise ConfigError(f"phi: must be one-dimensional, got shape {phi.shape}")
@@ -165,7 +168,7 @@ def simulate_cascade(phi, samples_per_frame2: int, params: CascadeParams,
 
 def _closed_loop_command(y_bar, w, gain, delay):
     """``c = -g z^-d / (1 - z^-1 + g z^-d) (y_bar + w)``: DM command per frame of an
-    integrator loop driven by the frame averages of its input (analysis.integrator_ntf;
+    integrator loop driven by the frame averages of its input (transfer.integrator_ntf;
     the minus sign: residual = input + command)."""
     num = np.zeros(delay + 1)
     num[delay] = gain
