@@ -1,4 +1,4 @@
-"""Does a shorter gain search pick the same gain?  (The fast path's ``fast.search_duration_s``,
+"""Does a shorter gain search pick the same gain?  (The fast path's ``[sweep] search_duration_s``,
 docs/FASTPATH.md.)  Printed, never asserted; minutes to tens of minutes.
 
 For flux points of the paper's split-ratio sweep (grey 50/50, r0 = 0.157 m), the stage-1 gain
@@ -40,14 +40,13 @@ def wfe_curve(mag: float, gains: list[float], stages: int, gain1: float, duratio
 
 
 def main() -> None:
-    from caosweep.config import SystemConfig
     from caosweep.sweep.expand import job_seed
-    from caosweep.sweep.spec import load_spec
+    from caosweep.sweep.spec import DEFAULT_SEARCH_DURATION_S, load_spec
 
     quick = "--quick" in sys.argv
     spec = load_spec(SPEC)
     seed = job_seed(spec.seed)
-    short = SystemConfig().fast.search_duration_s
+    short = DEFAULT_SEARCH_DURATION_S["fast"]
     full = spec.duration_s
     burn = spec.burn_in_s
     if quick:

@@ -3,8 +3,8 @@ fast path on the paper's split-ratio sweep (sweeps/paper-split-ratio.toml, 10 s 
 the scaling with the number of workers.  Printed, never asserted.
 
 Method: the sweep's job mix is read from its spec (stage-1-alone search jobs, CAO search and
-grid jobs; a fast sweep runs its searches for ``fast.search_duration_s``).  For each path and
-job kind, ``W`` worker processes (W = 1, 2) each run one batch of ``B`` jobs that share a
+grid jobs; a fast sweep runs its searches for ``[sweep] search_duration_s``, 2 s).  For each
+path and job kind, ``W`` worker processes (W = 1, 2) each run one batch of ``B`` jobs that share a
 turbulence (as the executor batches them; they differ in magnitude) for a short simulated time,
 concurrently; the loop cost is linear in the simulated time, so the per-job wall time of a 10 s
 job is the measured cost per simulated second times 10 s plus the per-job set-up (calibration
@@ -82,14 +82,14 @@ def _run_workers(n_workers: int, args: tuple) -> list[dict]:
 
 
 def main() -> None:
-    from caosweep.config import SystemConfig
+    from caosweep.sweep.spec import DEFAULT_SEARCH_DURATION_S
 
     quick = "--quick" in sys.argv
     dur = 0.05 if quick else 0.2
     batch = 2 if quick else 4
     mix = job_mix()
     n_total = sum(mix.values())
-    search_s = {"physical": JOB_S, "fast": min(JOB_S, SystemConfig().fast.search_duration_s)}
+    search_s = {"physical": JOB_S, "fast": min(JOB_S, DEFAULT_SEARCH_DURATION_S["fast"])}
     print(f"sweep throughput on {SPEC}: " + ", ".join(
         f"{n} {phase} jobs {'stage 1 alone' if st == 1 else 'CAO'}"
         for (phase, st), n in mix.items()) + f"; {JOB_S:g} s jobs (fast: searches "

@@ -164,13 +164,83 @@ class BeamConfig:
         return self.split if stage == 1 else 1.0 - self.split
 
 
-#: Shack-Hartmann centroid estimators (stage*.sh_centroid).
+#: Shack-Hartmann centroid estimators (stage*.sh.centroid).
 SH_CENTROIDS = ("expected-flux", "cog")
 
 
 @dataclass(frozen=True)
+class ShackHartmannConfig:
+    """The Shack-Hartmann's own settings (section ``stageN.sh``; open choices, docs/physics/
+    shack_hartmann.md).  Only a stage whose ``wfs`` is "shack-hartmann" has this section."""
+
+    # SH spot sampling (detector pixels per lambda/d at the WFS wavelength); 2 = Nyquist,
+    # 6 px per subaperture then give a 3 lambda/d field of view (OOMAO-like).
+    nyquist: float = 2.0
+    # Centre-of-gravity threshold [e-] subtracted from every pixel, negatives clipped (0 =
+    # clip the negative read-noise values only, which keeps a faint spot's centroid inside
+    # the field of view); a negative value disables thresholding.
+    threshold_e: float = 0.0
+    # Centroid.  "expected-flux": sum(pixel x) / expected photo-electrons in the window (raw
+    # pixels, no threshold): its slope gain does not depend on the flux (measured within 2 %
+    # from I = 3 to 10, docs/physics/shack_hartmann.md).  "cog": the centre of gravity with
+    # threshold_e, whose gain falls at low flux (0.20 of its bright value at I = 10 with
+    # threshold 0: the clipped read noise is a positive pedestal).
+    centroid: str = "expected-flux"
+    # Full width of a square field stop in the WFS focal plane before the lenslet array
+    # (SPHERE SAXO's spatial filter against aliasing; Poyneer & Macintosh 2004), in lambda/d
+    # at the WFS wavelength, d = subaperture pitch; 0 = none (the paper).  Its flux loss is
+    # modelled (optics.spatial_filter.FieldStop).
+    spatial_filter_lambda_d: float = 0.0
+
+    def validate(self, section: str) -> None:
+        if self.centroid not in SH_CENTROIDS:
+            raise ConfigError(f"{section}.centroid: must be one of "
+                              f"{', '.join(SH_CENTROIDS)}, got {self.centroid!r}")
+        _check(section, "nyquist", self.nyquist, ge=0.5, le=8)
+        _check(section, "threshold_e", self.threshold_e, ge=-1, le=1e6)
+        _check(section, "spatial_filter_lambda_d", self.spatial_filter_lambda_d, ge=0, le=100)
+        if 0 < self.spatial_filter_lambda_d < 0.5:
+            # a stop of width w passes |f| < w / (2 d): below 0.5 it removes more than half
+            # of the SH's own band 1 / (2 d), and on the FFT grid it can pass the mean only
+            # (no slope at all: it was a traceback in the calibration)
+            raise ConfigError(f"{section}.spatial_filter_lambda_d: must be 0 (none) or in "
+                              f"[0.5, 100], got {self.spatial_filter_lambda_d:g}")
+
+
+@dataclass(frozen=True)
+class PyramidConfig:
+    """The unmodulated pyramid's own settings (section ``stageN.pyramid``; open choices,
+    docs/physics/pyramid.md).  Only a stage whose ``wfs`` is "pyramid" has this section."""
+
+    # Pyramid field: pupil images separated by this many pupil pixels.
+    gap_px: int = 24
+    # Focal plane; 0 = continuous (M -> infinity, default), else the FFT grid M of the
+    # Fourier-filtering model (even, >= 2 (n + gap); docs/VALIDATION.md uses 2 (n + gap),
+    # the peer code's grid, to isolate the effect of the sampling).
+    fft_px: int = 0
+
+    def validate(self, section: str) -> None:
+        _check(section, "gap_px", self.gap_px, ge=0, le=1024, integer=True)
+        _check(section, "fft_px", self.fft_px, ge=0, le=16384, integer=True)
+
+
+#: Wavefront-sensor types (stage*.wfs) -> the name of their section in the stage.
+SENSOR_SECTIONS = {"shack-hartmann": "sh", "pyramid": "pyramid"}
+#: Section name -> its dataclass.
+SENSOR_CONFIGS = {"sh": ShackHartmannConfig, "pyramid": PyramidConfig}
+#: Stage keys of the flat layout before the sensor sections -> (section, field) now; read
+#: with a one-line ConfigWarning (files of results written before are read silently).
+MOVED_STAGE_KEYS = {"sh_nyquist": ("sh", "nyquist"), "sh_threshold_e": ("sh", "threshold_e"),
+                    "sh_centroid": ("sh", "centroid"),
+                    "spatial_filter_lambda_d": ("sh", "spatial_filter_lambda_d"),
+                    "pyramid_gap_px": ("pyramid", "gap_px"),
+                    "pyramid_fft_px": ("pyramid", "fft_px")}
+
+
+@dataclass(frozen=True)
 class StageConfig:
-    """One AO stage: WFS geometry and detector, DM, modal basis and integrator."""
+    """One AO stage: WFS geometry and detector, DM, modal basis and integrator, and the
+    section of its sensor type (``sh`` or ``pyramid``; the other one is None)."""
 
     wfs: str = "shack-hartmann"        # "shack-hartmann" or "pyramid"
     n_subap: int = 36
@@ -187,40 +257,32 @@ class StageConfig:
     dm_coupling: float = 0.2
     # Open choice: a subaperture is valid if its illuminated fraction is >= this.
     min_illumination: float = 0.5
-    # Open choice: SH spot sampling (detector pixels per lambda/d at the WFS wavelength);
-    # 2 = Nyquist, 6 px per subaperture then give a 3 lambda/d field of view (OOMAO-like).
-    sh_nyquist: float = 2.0
-    # Open choice: SH centre-of-gravity threshold [e-] subtracted from every pixel, negatives
-    # clipped (0 = clip the negative read-noise values only, which keeps a faint spot's
-    # centroid inside the field of view); a negative value disables thresholding.
-    sh_threshold_e: float = 0.0
-    # Open choice: SH centroid.  "expected-flux": sum(pixel x) / expected photo-electrons in
-    # the window (raw pixels, no threshold): its slope gain does not depend on the flux
-    # (measured within 2 % from I = 3 to 10, docs/physics/shack_hartmann.md).  "cog": the
-    # centre of gravity with sh_threshold_e, whose gain falls at low flux (0.20 of its bright
-    # value at I = 10 with threshold 0: the clipped read noise is a positive pedestal).
-    sh_centroid: str = "expected-flux"
-    # Open choice: pyramid field, pupil images separated by this many pupil pixels.
-    pyramid_gap_px: int = 24
-    # Open choice: pyramid focal plane; 0 = continuous (M -> infinity, default), else the
-    # FFT grid M of the Fourier-filtering model (even, >= 2 (n + gap); docs/VALIDATION.md
-    # uses 2 (n + gap), the peer code's grid, to isolate the effect of the sampling).
-    pyramid_fft_px: int = 0
-    # Optional compensation of pyramid optical gains in the reconstructor (off: paper).
+    # Optional compensation of the optical gains in the reconstructor (off: paper).
     optical_gain_compensation: bool = False
-    # SH only: full width of a square field stop in the WFS focal plane before the lenslet
-    # array (SPHERE SAXO's spatial filter against aliasing; Poyneer & Macintosh 2004), in
-    # lambda/d at the WFS wavelength, d = subaperture pitch; 0 = none (the paper).  Its flux
-    # loss is modelled (optics.spatial_filter.FieldStop).
-    spatial_filter_lambda_d: float = 0.0
+    # The sensor's own section: None = the defaults of the sensor of ``wfs`` (filled in
+    # here); a section of the other sensor type is refused by validate().
+    sh: ShackHartmannConfig | None = None
+    pyramid: PyramidConfig | None = None
+
+    def __post_init__(self):
+        name = SENSOR_SECTIONS.get(self.wfs)
+        if name is not None and getattr(self, name) is None:
+            object.__setattr__(self, name, SENSOR_CONFIGS[name]())
+
+    @property
+    def sensor(self) -> ShackHartmannConfig | PyramidConfig:
+        """The section of this stage's sensor type."""
+        return getattr(self, SENSOR_SECTIONS[self.wfs])
 
     def validate(self, section: str) -> None:
-        if self.wfs not in ("shack-hartmann", "pyramid"):
+        if self.wfs not in SENSOR_SECTIONS:
             raise ConfigError(f"{section}.wfs: must be 'shack-hartmann' or 'pyramid', "
                               f"got {self.wfs!r}")
-        if self.sh_centroid not in SH_CENTROIDS:
-            raise ConfigError(f"{section}.sh_centroid: must be one of "
-                              f"{', '.join(SH_CENTROIDS)}, got {self.sh_centroid!r}")
+        for wfs, name in SENSOR_SECTIONS.items():
+            if wfs != self.wfs and getattr(self, name) is not None:
+                raise ConfigError(f"{section}.{name}: only for {section}.wfs = {wfs!r}, "
+                                  f"got {section}.wfs = {self.wfs!r}")
+        self.sensor.validate(f"{section}.{SENSOR_SECTIONS[self.wfs]}")
         _check(section, "n_subap", self.n_subap, ge=2, le=200, integer=True)
         _check(section, "n_act", self.n_act, ge=2, le=201, integer=True)
         _check(section, "n_modes", self.n_modes, ge=1, le=40000, integer=True)
@@ -233,14 +295,6 @@ class StageConfig:
         _check(section, "gain", self.gain, ge=0, le=2)
         _check(section, "dm_coupling", self.dm_coupling, gt=0, lt=1)
         _check(section, "min_illumination", self.min_illumination, gt=0, le=1)
-        _check(section, "sh_nyquist", self.sh_nyquist, ge=0.5, le=8)
-        _check(section, "sh_threshold_e", self.sh_threshold_e, ge=-1, le=1e6)
-        _check(section, "pyramid_gap_px", self.pyramid_gap_px, ge=0, le=1024, integer=True)
-        _check(section, "spatial_filter_lambda_d", self.spatial_filter_lambda_d, ge=0, le=100)
-        if self.spatial_filter_lambda_d and self.wfs != "shack-hartmann":
-            raise ConfigError(f"{section}.spatial_filter_lambda_d: only for a Shack-Hartmann "
-                              f"(0 for {self.wfs!r}), got {self.spatial_filter_lambda_d:g}")
-        _check(section, "pyramid_fft_px", self.pyramid_fft_px, ge=0, le=16384, integer=True)
         if self.n_modes > self.n_act ** 2:
             raise ConfigError(f"{section}.n_modes: must be <= n_act^2 = {self.n_act ** 2}, "
                               f"got {self.n_modes}")
@@ -322,13 +376,11 @@ class FastConfig:
     # Detector pixels whose expected count is at least this [e-] get Gaussian photon noise
     # N(lambda, lambda) instead of Poisson(lambda) (0 disables the approximation).
     gaussian_photon_noise_above_e: float = 30.0
-    # Sweeps only: the gain-search jobs (phases search1 / search2) run this long [s] (at most
-    # the sweep's duration_s); the grid jobs keep the full duration.
-    search_duration_s: float = 2.0
+    # (The fast sweeps' shorter gain searches are a sweep setting: [sweep] search_duration_s
+    # in the spec, caosweep.sweep.spec.)
 
     def __post_init__(self):
         s = "fast"
-        _check(s, "search_duration_s", self.search_duration_s, gt=0, le=3600)
         _check(s, "pyramid_binning", self.pyramid_binning, ge=1, le=8, integer=True)
         _check(s, "psf_every_steps", self.psf_every_steps, ge=1, le=100000, integer=True)
         _check(s, "gaussian_photon_noise_above_e", self.gaussian_photon_noise_above_e,
@@ -354,6 +406,8 @@ class RunConfig:
     divergence_factor: float = 1.0
     # "physical": the diffractive reference path; "fast": the approximations of [fast]
     # (docs/FASTPATH.md), only acceptable within the tolerances tests/test_fastpath.py checks.
+    # A sweep chooses it in its spec ([sweep] fidelity, or run --fidelity); expansion sets it
+    # here for every job.  One job: --set run.fidelity=fast.
     fidelity: str = "physical"
 
     def __post_init__(self):
@@ -391,14 +445,19 @@ class SystemConfig:
             if self.telescope.pupil_px % st.n_subap:
                 raise ConfigError(f"telescope.pupil_px: must be a multiple of {name}.n_subap "
                                   f"= {st.n_subap}, got {self.telescope.pupil_px}")
-            if st.wfs == "pyramid" and st.pyramid_fft_px:
-                c4 = 4 * ((self.telescope.pupil_px + st.pyramid_gap_px + 1) // 2)
-                if st.pyramid_fft_px % 2 or st.pyramid_fft_px < c4:
-                    raise ConfigError(f"{name}.pyramid_fft_px: must be 0 (continuous) or "
-                                      f"even and >= {c4}, got {st.pyramid_fft_px}")
+            if st.wfs == "pyramid" and st.pyramid.fft_px:
+                c4 = 4 * ((self.telescope.pupil_px + st.pyramid.gap_px + 1) // 2)
+                if st.pyramid.fft_px % 2 or st.pyramid.fft_px < c4:
+                    raise ConfigError(f"{name}.pyramid.fft_px: must be 0 (continuous) or "
+                                      f"even and >= {c4}, got {st.pyramid.fft_px}")
             if st.detector_px % st.n_subap and st.wfs == "shack-hartmann":
                 raise ConfigError(f"{name}.detector_px: must be a multiple of {name}.n_subap "
                                   f"= {st.n_subap}, got {st.detector_px}")
+            if st.detector_px < 2 * st.n_subap and st.wfs == "shack-hartmann":
+                # one pixel per subaperture measures no slope (it was a traceback)
+                raise ConfigError(f"{name}.detector_px: must be >= 2 x {name}.n_subap = "
+                                  f"{2 * st.n_subap} (2 pixels per subaperture), "
+                                  f"got {st.detector_px}")
         if self.run.fidelity == "fast":
             b = self.fast.pyramid_binning
             px2 = self.telescope.pupil_px // self.stage2.n_subap
@@ -484,7 +543,13 @@ class SystemConfig:
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Nested plain values; a stage holds the section of its own sensor only."""
+        out = dataclasses.asdict(self)
+        for name in ("stage1", "stage2"):
+            for sensor in SENSOR_CONFIGS:
+                if out[name][sensor] is None:
+                    del out[name][sensor]
+        return out
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
@@ -538,37 +603,110 @@ def _coerce(key: str, current: Any, value: Any) -> Any:
 
 
 def allowed_keys(cfg: SystemConfig | None = None) -> list[str]:
-    """Every dotted key that :func:`apply_overrides` accepts."""
+    """Every dotted key that :func:`apply_overrides` accepts (``stageN.sh.*`` and
+    ``stageN.pyramid.*`` for both stages: which one applies depends on ``stageN.wfs``)."""
     cfg = cfg or SystemConfig()
-    return [f"{sec.name}.{f.name}" for sec in fields(cfg)
-            for f in fields(getattr(cfg, sec.name))]
+    out = []
+    for sec in fields(cfg):
+        for f in fields(getattr(cfg, sec.name)):
+            if sec.name.startswith("stage") and f.name in SENSOR_CONFIGS:
+                out += [f"{sec.name}.{f.name}.{g.name}"
+                        for g in fields(SENSOR_CONFIGS[f.name])]
+            else:
+                out.append(f"{sec.name}.{f.name}")
+    return out
+
+
+#: Keys that left the system configuration: key -> where they are now (one-line error).
+REMOVED_KEYS = {"fast.search_duration_s": "the sweep spec: [sweep] search_duration_s"}
+
+
+def moved_key(key: str) -> str | None:
+    """The current name of a stage key of the flat layout (``stage1.sh_nyquist`` ->
+    ``stage1.sh.nyquist``), or None if ``key`` is not one."""
+    parts = key.split(".")
+    if len(parts) == 2 and parts[0] in ("stage1", "stage2") and parts[1] in MOVED_STAGE_KEYS:
+        sensor, name = MOVED_STAGE_KEYS[parts[1]]
+        return f"{parts[0]}.{sensor}.{name}"
+    return None
+
+
+def _split_key(cfg: SystemConfig, key: str) -> tuple[str, str | None, str]:
+    """(section, sensor section or None, field) of a dotted key; ConfigError if unknown."""
+    if key in REMOVED_KEYS:
+        raise ConfigError(f"{key}: not a system setting any more; it is in "
+                          f"{REMOVED_KEYS[key]}")
+    parts = key.split(".")
+    secs = [f.name for f in fields(cfg)]
+    if len(parts) not in (2, 3) or parts[0] not in secs:
+        raise ConfigError(f"{key}: unknown key; keys are SECTION.FIELD with SECTION in "
+                          f"{{{', '.join(secs)}}}")
+    sec = parts[0]
+    names = [f.name for f in fields(getattr(cfg, sec))]
+    if sec.startswith("stage") and parts[1] in SENSOR_CONFIGS:
+        sub = [f.name for f in fields(SENSOR_CONFIGS[parts[1]])]
+        if len(parts) != 3 or parts[2] not in sub:
+            raise ConfigError(f"{key}: unknown key; {sec}.{parts[1]} has {', '.join(sub)}")
+        return sec, parts[1], parts[2]
+    if len(parts) != 2 or parts[1] not in names:
+        raise ConfigError(f"{key}: unknown key; {sec} has {', '.join(names)}")
+    return sec, None, parts[1]
+
+
+def _with_sensor_values(section: str, stage: StageConfig, plain: dict,
+                        sensors: dict[str, dict]) -> StageConfig:
+    """``stage`` with its plain fields and sensor-section fields replaced; a changed
+    ``wfs`` starts from the defaults of the new sensor's section."""
+    wfs = plain.get("wfs", stage.wfs)
+    if wfs not in SENSOR_SECTIONS:
+        raise ConfigError(f"{section}.wfs: must be 'shack-hartmann' or 'pyramid', "
+                          f"got {wfs!r}")
+    if wfs != stage.wfs:
+        plain = dict(plain, sh=None, pyramid=None)
+    own = SENSOR_SECTIONS[wfs]
+    for name, vals in sensors.items():
+        if name != own:
+            other = next(w for w, n in SENSOR_SECTIONS.items() if n == name)
+            raise ConfigError(f"{section}.{name}.{next(iter(vals))}: only for "
+                              f"{section}.wfs = {other!r}, got {section}.wfs = {wfs!r}")
+        current = stage.sensor if wfs == stage.wfs else SENSOR_CONFIGS[own]()
+        plain[own] = replace(current, **vals)
+    return replace(stage, **plain)
 
 
 def apply_overrides(cfg: SystemConfig, overrides: dict[str, Any]) -> SystemConfig:
     """Return a copy of ``cfg`` with dotted-key overrides applied and validated.
 
-    Unknown keys raise ConfigError listing the section's allowed keys.
+    Keys are ``SECTION.FIELD`` or, for a stage's sensor section, ``stageN.sh.FIELD`` /
+    ``stageN.pyramid.FIELD``.  Unknown keys raise ConfigError listing the section's allowed
+    keys; a stage key of the flat layout (``stage1.sh_nyquist``) is read as its current name
+    with a one-line :class:`ConfigWarning`.
     """
-    sections: dict[str, dict[str, Any]] = {}
+    plain: dict[str, dict[str, Any]] = {}
+    sensors: dict[str, dict[str, dict[str, Any]]] = {}
     for key, value in overrides.items():
-        parts = key.split(".")
-        if len(parts) != 2 or parts[0] not in {f.name for f in fields(cfg)}:
-            secs = ", ".join(f.name for f in fields(cfg))
-            raise ConfigError(f"{key}: unknown key; keys are SECTION.FIELD with SECTION in "
-                              f"{{{secs}}}")
-        sec, name = parts
-        sub = getattr(cfg, sec)
-        names = [f.name for f in fields(sub)]
-        if name not in names:
-            raise ConfigError(f"{key}: unknown key; {sec} has {', '.join(names)}")
-        sections.setdefault(sec, {})[name] = _coerce(key, getattr(sub, name), value)
+        new = moved_key(key)
+        if new is not None:
+            warnings.warn(f"{key}: renamed {new} (the old name is read for now)",
+                          ConfigWarning, stacklevel=2)
+            key = new
+        sec, sensor, name = _split_key(cfg, key)
+        if sensor is None:
+            plain.setdefault(sec, {})[name] = _coerce(key, getattr(getattr(cfg, sec), name),
+                                                      value)
+        else:
+            default = getattr(SENSOR_CONFIGS[sensor](), name)
+            sensors.setdefault(sec, {}).setdefault(sensor, {})[name] = _coerce(key, default,
+                                                                             value)
     changes = {}
-    for sec, vals in sections.items():
+    for sec in dict.fromkeys([*plain, *sensors]):
         sub = getattr(cfg, sec)
-        new = replace(sub, **vals)
-        changes[sec] = new
-    out = replace(cfg, **changes)
-    return out
+        if sec.startswith("stage"):
+            changes[sec] = _with_sensor_values(sec, sub, plain.get(sec, {}),
+                                               sensors.get(sec, {}))
+        else:
+            changes[sec] = replace(sub, **plain[sec])
+    return replace(cfg, **changes)
 
 
 def parse_set_options(items: list[str]) -> dict[str, str]:
@@ -582,8 +720,26 @@ def parse_set_options(items: list[str]) -> dict[str, str]:
     return out
 
 
+def _stage_from_dict(vals: dict) -> StageConfig:
+    """A StageConfig from its dict, new layout or the flat one of files written before the
+    sensor sections (whose keys of the other sensor type were unused: dropped)."""
+    vals = dict(vals)
+    wfs = vals.get("wfs", "shack-hartmann")
+    for old, (sensor, name) in MOVED_STAGE_KEYS.items():
+        if old in vals:
+            v = vals.pop(old)
+            if sensor == SENSOR_SECTIONS.get(wfs) and not isinstance(vals.get(sensor), dict):
+                vals.setdefault(f"_{sensor}", {})[name] = v
+    for sensor, cls in SENSOR_CONFIGS.items():
+        sub = vals.pop(sensor, None) or vals.pop(f"_{sensor}", None)
+        vals.pop(f"_{sensor}", None)
+        vals[sensor] = cls(**sub) if sub is not None else None
+    return StageConfig(**vals)
+
+
 def config_from_dict(doc: dict[str, Any]) -> SystemConfig:
-    """Rebuild a SystemConfig from :meth:`SystemConfig.to_dict` output (validated)."""
+    """Rebuild a SystemConfig from :meth:`SystemConfig.to_dict` output (validated); also
+    reads the layout of earlier versions (flat stage keys, ``fast.search_duration_s``)."""
     sections = {}
     default = SystemConfig()
     for f in fields(SystemConfig):
@@ -592,5 +748,10 @@ def config_from_dict(doc: dict[str, Any]) -> SystemConfig:
         for sub in fields(cls):
             if sub.name in vals and isinstance(vals[sub.name], list):
                 vals[sub.name] = tuple(vals[sub.name])
+        if cls is StageConfig:
+            sections[f.name] = _stage_from_dict(vals)
+            continue
+        if f.name == "fast":
+            vals.pop("search_duration_s", None)     # a sweep setting since the sensor sections
         sections[f.name] = cls(**vals)
     return SystemConfig(**sections)

@@ -143,7 +143,7 @@ def test_noise_term_follows_propagated_photon_noise(cache_dir, small_cfg):
 
 
 def test_spatial_filter_cuts_the_aliasing_term(cache_dir, small_cfg):
-    """A 1 lambda/d square field stop before the lenslets (stage1.spatial_filter_lambda_d):
+    """A 1 lambda/d square field stop before the lenslets (stage1.sh.spatial_filter_lambda_d):
     for small phases the stopped field is 1 + i LP(phi) with LP the box |fx|, |fy| <
     1/(2 d), d = pitch: exactly the perfect anti-aliasing filter of the budget (Poyneer &
     Macintosh 2004), so theory predicts the aliasing term to vanish to first order in the
@@ -153,10 +153,10 @@ def test_spatial_filter_cuts_the_aliasing_term(cache_dir, small_cfg):
     62.5 -> 41.9 nm, 2.2x, in 0.12 s; noise off, r0 = 0.3 m) with the CoG centroid; the
     expected-flux centroid keeps only 1.5x (docs/physics/budget.md says why)."""
     base = apply_overrides(small_cfg, {"run.noise": False, "atmosphere.r0_m": 0.3,
-                                       "stage1.sh_centroid": "cog",
+                                       "stage1.sh.centroid": "cog",
                                        "run.duration_s": 0.12, "run.burn_in_s": 0.04})
     plain = run_budget(base, cache_dir=cache_dir, stages=(1,)).sections["stage1"]
-    stop = run_budget(apply_overrides(base, {"stage1.spatial_filter_lambda_d": 1.0}),
+    stop = run_budget(apply_overrides(base, {"stage1.sh.spatial_filter_lambda_d": 1.0}),
                       cache_dir=cache_dir, stages=(1,)).sections["stage1"]
     assert stop["aliasing"].wfe_nm ** 2 < plain["aliasing"].wfe_nm ** 2 / 2
     assert stop["fitting"].wfe_nm == plain["fitting"].wfe_nm       # same turbulence

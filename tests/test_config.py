@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-from caosweep.config import ConfigError, SystemConfig, apply_overrides, r0_at
+from caosweep.config import ConfigError, SystemConfig, apply_overrides, config_from_dict, r0_at
 
 
 def test_defaults_are_the_papers_table1():
@@ -66,20 +66,93 @@ def test_cli_bad_set_is_one_line_exit_2():
 
 
 def test_pyramid_fft_grid_option():
-    """stage2.pyramid_fft_px: 0 (continuous focal plane) by default, leaving the calibration
+    """stage2.pyramid.fft_px: 0 (continuous focal plane) by default, leaving the calibration
     key unchanged; otherwise an even FFT grid holding the four pupil images (>= 4 c)."""
     from caosweep.engine.calibration import _build_wfs, calibration_inputs, calibration_key
     from caosweep.optics.pupil import make_pupil
 
     base = SystemConfig()
-    assert base.stage2.pyramid_fft_px == 0
+    assert base.stage2.pyramid.fft_px == 0
     assert "fft_px" not in json.dumps(calibration_inputs(base))
-    with pytest.raises(ConfigError, match="stage2.pyramid_fft_px.*>= 480"):
-        apply_overrides(base, {"stage2.pyramid_fft_px": 478})
+    with pytest.raises(ConfigError, match="stage2.pyramid.fft_px.*>= 480"):
+        apply_overrides(base, {"stage2.pyramid.fft_px": 478})
     small = apply_overrides(base, {"telescope.pupil_px": 72, "stage1.n_subap": 12,
                                    "stage1.detector_px": 72, "stage2.n_subap": 6,
-                                   "stage2.pyramid_fft_px": 192})
+                                   "stage2.pyramid.fft_px": 192})
     assert calibration_key(small) != calibration_key(
-        apply_overrides(small, {"stage2.pyramid_fft_px": 0}))
+        apply_overrides(small, {"stage2.pyramid.fft_px": 0}))
     wfs, _ = _build_wfs(small, make_pupil(8.0, 1.16, 72), 2)
     assert wfs.fft_px == 192 and wfs.focal_samples_per_lambda_d == pytest.approx(192 / 72)
+
+
+def test_each_sensor_type_has_its_own_section_with_the_papers_defaults():
+    c = SystemConfig()
+    assert c.stage1.wfs == "shack-hartmann" and c.stage1.pyramid is None
+    assert (c.stage1.sh.nyquist, c.stage1.sh.threshold_e, c.stage1.sh.centroid,
+            c.stage1.sh.spatial_filter_lambda_d) == (2.0, 0.0, "expected-flux", 0.0)
+    assert c.stage2.wfs == "pyramid" and c.stage2.sh is None
+    assert (c.stage2.pyramid.gap_px, c.stage2.pyramid.fft_px) == (24, 0)
+    d = c.to_dict()
+    assert "pyramid" not in d["stage1"] and "sh" not in d["stage2"]
+    assert config_from_dict(json.loads(c.to_json())) == c
+    # changing the sensor type starts from the new sensor's defaults
+    p = apply_overrides(c, {"stage1.wfs": "pyramid", "stage1.pyramid.gap_px": 8})
+    assert p.stage1.sh is None and p.stage1.pyramid.gap_px == 8
+    assert apply_overrides(c, {"stage1.wfs": "pyramid"}).stage1.pyramid.gap_px == 24
+
+
+@pytest.mark.parametrize("key,value,msg", [
+    ("stage2.sh.nyquist", 3, "stage2.sh.nyquist: only for stage2.wfs = 'shack-hartmann', "
+                             "got stage2.wfs = 'pyramid'"),
+    ("stage1.pyramid.gap_px", 8, "stage1.pyramid.gap_px: only for stage1.wfs = 'pyramid', "
+                                 "got stage1.wfs = 'shack-hartmann'"),
+    ("stage1.sh.nyquist", 9, "stage1.sh.nyquist: must be <= 8, got 9"),
+    ("stage1.sh.centroid", "mean", "stage1.sh.centroid: must be one of expected-flux, cog"),
+    ("stage1.sh.x", 1, "stage1.sh.x: unknown key; stage1.sh has nyquist, threshold_e, "
+                       "centroid, spatial_filter_lambda_d"),
+    ("fast.search_duration_s", 1, "fast.search_duration_s: not a system setting any more; "
+                                  "it is in the sweep spec: [sweep] search_duration_s"),
+])
+def test_sensor_section_errors_are_one_line(key, value, msg):
+    with pytest.raises(ConfigError) as e:
+        apply_overrides(SystemConfig(), {key: value})
+    assert str(e.value) == msg or str(e.value).startswith(msg)
+
+
+def test_old_flat_stage_keys_are_read_with_one_warning_line():
+    """stage1.sh_nyquist ... (the layout before the sensor sections): --set reads them with a
+    one-line warning; a results file's recorded configuration is read silently."""
+    import warnings
+
+    from caosweep.config import MOVED_STAGE_KEYS, ConfigWarning
+
+    with pytest.warns(ConfigWarning, match=r"^stage1.sh_centroid: renamed stage1.sh.centroid "
+                                           r"\(the old name is read for now\)$"):
+        old = apply_overrides(SystemConfig(), {"stage1.sh_centroid": "cog"})
+    assert old == apply_overrides(SystemConfig(), {"stage1.sh.centroid": "cog"})
+    # the flat layout as recorded in earlier results files (both sensors' keys on a stage)
+    flat = SystemConfig().to_dict()
+    for i, (sensor, vals) in ((1, ("sh", {"sh_nyquist": 3.0, "sh_threshold_e": 0.0,
+                                          "sh_centroid": "cog",
+                                          "spatial_filter_lambda_d": 0.0,
+                                          "pyramid_gap_px": 24, "pyramid_fft_px": 0})),
+                              (2, ("pyramid", {"sh_nyquist": 2.0, "sh_threshold_e": 0.0,
+                                               "sh_centroid": "expected-flux",
+                                               "spatial_filter_lambda_d": 0.0,
+                                               "pyramid_gap_px": 10, "pyramid_fft_px": 0}))):
+        del flat[f"stage{i}"][sensor]
+        flat[f"stage{i}"].update(vals)
+    assert set(vals) == set(MOVED_STAGE_KEYS)
+    flat["fast"]["search_duration_s"] = 2.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cfg = config_from_dict(flat)
+    assert cfg == apply_overrides(SystemConfig(), {"stage1.sh.nyquist": 3.0,
+                                                   "stage1.sh.centroid": "cog",
+                                                   "stage2.pyramid.gap_px": 10})
+    p = subprocess.run([sys.executable, "-m", "caosweep", "system", "--json", "--set",
+                        "stage2.pyramid_gap_px=10"], capture_output=True, text=True)
+    assert p.returncode == 0
+    assert p.stderr.strip() == ("cao-sweep: warning: stage2.pyramid_gap_px: renamed "
+                                "stage2.pyramid.gap_px (the old name is read for now)")
+    assert json.loads(p.stdout)["config"]["stage2"]["pyramid"]["gap_px"] == 10

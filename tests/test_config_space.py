@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from conftest import SMALL_SYSTEM, run_cli
 
-from caosweep.config import SystemConfig, allowed_keys, apply_overrides
+from caosweep.config import SENSOR_CONFIGS, SystemConfig, allowed_keys, apply_overrides
 
 #: The base of every sample: the reduced system, a 0.01 s job.
 BASE = dict(SMALL_SYSTEM, **{"run.duration_s": 0.01, "run.burn_in_s": 0.0})
@@ -32,21 +32,28 @@ SMALL_VALUES = {
     "atmosphere.screen_px": [63, 64, 72, 128, 256],
     "science.field_lambda_d": [1.0, 1.01, 2.0, 5.0, 20.0],
     "science.sampling_px_per_lambda_d": [0.5, 1, 1.5, 2, 3],
-    "stage1.pyramid_gap_px": [0, 1, 8, 24], "stage2.pyramid_gap_px": [0, 1, 8, 24, 100],
+    "stage1.pyramid.gap_px": [0, 1, 8, 24], "stage2.pyramid.gap_px": [0, 1, 8, 24, 100],
     "run.duration_s": [0.01, 0.001, 1e-5, 0.0], "run.burn_in_s": [0, 0.005, 0.0099, 0.01],
     "fast.pyramid_binning": [1, 2, 3, 4],
     "stage1.rate_hz": [1, 100, 500, 1000, 1500, 4000],
     "stage2.rate_hz": [1, 1000, 2000, 3000, 4000, 8000],
     "stage1.delay_frames": [0, 1, 2, 10], "stage2.delay_frames": [0, 1, 2, 10],
     "fast.psf_every_steps": [1, 8, 1000], "science.psf_every_steps": [1, 4, 1000],
-    "fast.search_duration_s": [0.005, 2.0],
 }
 CHOICES = {"stage1.wfs": ["shack-hartmann", "pyramid", "sh"],
            "stage2.wfs": ["shack-hartmann", "pyramid"],
            "beam.mode": ["grey", "dichroic", "red"], "run.fidelity": ["physical", "fast", "x"],
-           "stage1.sh_centroid": ["expected-flux", "cog", "mean"],
-           "stage2.sh_centroid": ["expected-flux", "cog"]}
+           "stage1.sh.centroid": ["expected-flux", "cog", "mean"],
+           "stage2.sh.centroid": ["expected-flux", "cog"]}
 _DEFAULT = SystemConfig()
+
+
+def default_value(key: str):
+    """The default of ``key`` (a sensor-section key: that section's default)."""
+    parts = key.split(".")
+    if len(parts) == 3:                          # stageN.sh.FIELD / stageN.pyramid.FIELD
+        return getattr(SENSOR_CONFIGS[parts[1]](), parts[2])
+    return getattr(getattr(_DEFAULT, parts[0]), parts[1])
 
 
 def draw(key: str, rng: np.random.Generator):
@@ -56,8 +63,7 @@ def draw(key: str, rng: np.random.Generator):
         return SMALL_VALUES[key][rng.integers(len(SMALL_VALUES[key]))]
     if key in CHOICES:
         return CHOICES[key][rng.integers(len(CHOICES[key]))]
-    sec, name = key.split(".")
-    cur = getattr(getattr(_DEFAULT, sec), name)
+    cur = default_value(key)
     if isinstance(cur, bool):
         return bool(rng.integers(2))
     if isinstance(cur, str):                     # a string key missing from CHOICES
@@ -114,7 +120,9 @@ def check_one(overrides: dict) -> str:
     assert code == 2 and len(lines) == 1, (changed, code, err)
     msg = lines[0].removeprefix("cao-sweep: error: ")
     key = msg.split(":")[0]
-    assert key in allowed_keys(), (changed, msg)
+    # a key, or a stage's sensor section of the other sensor type ("stage1.pyramid")
+    assert key in allowed_keys() or key in {f"stage{i}.{n}" for i in (1, 2)
+                                            for n in SENSOR_CONFIGS}, (changed, msg)
     return "refused"
 
 
@@ -130,8 +138,12 @@ def test_sampler_covers_every_key():
     # keys are drawn 1-5 at a time: 40 samples cover most of them; over a few seeds, all
     seen |= {k for s in range(1, 6) for o in samples(s, 40) for k in o}
     assert seen >= set(KEYS)
-    assert {f"{s.name}.{f.name}" for s in fields(SystemConfig)
-            for f in fields(getattr(_DEFAULT, s.name))} == set(allowed_keys())
+    flat = {f"{s.name}.{f.name}" for s in fields(SystemConfig)
+            for f in fields(getattr(_DEFAULT, s.name))}
+    sensors = {f"stage{i}.{name}.{f.name}" for i in (1, 2)
+               for name, cls in SENSOR_CONFIGS.items() for f in fields(cls)}
+    assert (flat - {f"stage{i}.{n}" for i in (1, 2) for n in SENSOR_CONFIGS}) | sensors \
+        == set(allowed_keys())
 
 
 @pytest.mark.parametrize("coupling", [0.1, 0.2, 0.3, 0.35, 0.4, 0.5])

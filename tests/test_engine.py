@@ -69,7 +69,7 @@ def test_gain_above_stability_limit_is_reported_diverged(small_cfg, cache_dir):
     # window, and at gain 1.6 this loop then settles in a limit cycle (543 nm RMS) below
     # the turbulence (1091 nm), which the divergence criterion does not flag
     cfg = apply_overrides(small_cfg, {"run.stages": 1, "stage1.gain": 1.6,
-                                      "stage1.sh_centroid": "cog", "run.duration_s": 0.2})
+                                      "stage1.sh.centroid": "cog", "run.duration_s": 0.2})
     r = simulate(cfg, cache_dir=cache_dir)
     assert r.status == "diverged"
     assert 0 < r.diverged_at_s < 0.2

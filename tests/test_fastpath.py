@@ -28,7 +28,7 @@ def test_batch_gives_each_job_its_solo_numbers_bit_for_bit(small_cfg, cache_dir)
     and a fast member in one batch each give exactly what they give alone."""
     cfgs = [apply_overrides(small_cfg, o) for o in
             ({}, {"run.stages": 1}, {"star.mag_I": 11.0, "beam.mode": "dichroic"},
-             {"stage1.gain": 1.9, "stage1.sh_centroid": "cog"},   # CoG: diverges
+             {"stage1.gain": 1.9, "stage1.sh.centroid": "cog"},   # CoG: diverges
                  {"run.fidelity": "fast"})]
     assert len({turbulence_group(c) for c in cfgs}) == 1
     solo = [simulate(c, cache_dir=cache_dir) for c in cfgs]
@@ -99,9 +99,9 @@ FAST_CASES = {
     # puts them (CAO 379 nm vs stage 1 341 nm at I = 9, 0.5 s): the test compares the two
     # paths, not the centroids
     "faint-grey": {"star.mag_I": 9.0, "beam.mode": "grey", "beam.split": 0.5,
-                   "stage1.gain": 0.3, "stage2.gain": 0.4, "stage1.sh_centroid": "cog"},
+                   "stage1.gain": 0.3, "stage2.gain": 0.4, "stage1.sh.centroid": "cog"},
     "faint-dichroic": {"star.mag_I": 9.0, "beam.mode": "dichroic", "stage1.gain": 0.3,
-                       "stage2.gain": 0.4, "stage1.sh_centroid": "cog"},
+                       "stage2.gain": 0.4, "stage1.sh.centroid": "cog"},
 }
 
 

@@ -9,7 +9,7 @@ import time
 import h5py
 import numpy as np
 import pytest
-from conftest import small_spec_text
+from conftest import run_cli, small_spec_text
 
 from caosweep.store.hdf5 import read_table
 from caosweep.sweep.executor import SweepRunner
@@ -360,13 +360,119 @@ def test_fast_fidelity_sweep_runs_end_to_end(tmp_path, env_cache):
 
 def test_fast_sweeps_run_shorter_gain_searches_only():
     text = small_spec_text(axes="mag = [4.0]\ngain1_factor = [1.0]\ngain2_factor = [1.0]",
-                           duration=0.5, extra_sweep='fidelity = "fast"')
-    text = text.replace("[system]\n", "[system]\nfast.search_duration_s = 0.1\n")
+                           duration=0.5,
+                           extra_sweep='fidelity = "fast"\nsearch_duration_s = 0.1')
     spec = parse_spec_text(text, "s.toml")
     s1 = search1_jobs(spec, 0)
     assert s1 and all(j.config.run.duration_s == 0.1 for j in s1)
     assert all(j.config.run.burn_in_s == 0.005 for j in s1)
     grid = grid_jobs(spec, {flux_point(s1[0].params): 0.3}, {flux_point(s1[0].params): 0.4})
     assert [j.config.run.duration_s for j in grid] == [0.5]
-    physical = parse_spec_text(text.replace('fidelity = "fast"', ""), "s.toml")
+    physical = parse_spec_text(text.replace('fidelity = "fast"\nsearch_duration_s = 0.1', ""),
+                               "s.toml")
     assert all(j.config.run.duration_s == 0.5 for j in search1_jobs(physical, 0))
+    # an explicit sweep.search_duration_s holds for any fidelity
+    short = parse_spec_text(text.replace('fidelity = "fast"', ""), "s.toml")
+    assert all(j.config.run.duration_s == 0.1 for j in search1_jobs(short, 0))
+
+
+def test_search_duration_is_a_sweep_setting_and_old_system_keys_warn_in_one_line():
+    """sweep.search_duration_s / sweep.fidelity are the sweep's; the same keys in [system]
+    (an earlier layout) are read with one ConfigWarning line naming file, key, new place."""
+    import warnings
+
+    from caosweep.config import ConfigWarning
+
+    axes = "mag = [4.0]\ngain1_factor = [1.0]\ngain2_factor = [1.0]"
+    new = parse_spec_text(small_spec_text(axes=axes, duration=0.5, extra_sweep=(
+        'fidelity = "fast"\nsearch_duration_s = 0.1')), "s.toml")
+    old_text = small_spec_text(axes=axes, duration=0.5).replace(
+        "[system]\n", '[system]\nfast.search_duration_s = 0.1\nrun.fidelity = "fast"\n')
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        old = parse_spec_text(old_text, "old.toml")
+    msgs = [str(x.message) for x in w if issubclass(x.category, ConfigWarning)]
+    assert msgs == [
+        "old.toml: system.run.fidelity: deprecated, set sweep.fidelity instead (read as "
+        "sweep.fidelity = 'fast')",
+        "old.toml: system.fast.search_duration_s: deprecated, set sweep.search_duration_s "
+        "instead (read as sweep.search_duration_s = 0.1)"]
+    assert (old.fidelity, old.search_duration) == (new.fidelity, new.search_duration) \
+        == ("fast", 0.1)
+    assert [j.key for j in search1_jobs(old, 0)] == [j.key for j in search1_jobs(new, 0)]
+    # the physical path: searches as long as the grid jobs unless the spec says otherwise
+    phys = parse_spec_text(small_spec_text(axes=axes, duration=0.5), "s.toml")
+    assert phys.search_duration is None
+    assert all(j.config.run.duration_s == 0.5 for j in search1_jobs(phys, 0))
+    for bad in ("search_duration_s = 0", 'search_duration_s = "long"'):
+        with pytest.raises(SpecError, match=r"^s.toml: sweep.search_duration_s: must be a "
+                                            r"number in \(0, 3600\]"):
+            parse_spec_text(small_spec_text(extra_sweep=bad), "s.toml")
+    with pytest.raises(SpecError, match="system.fast.search_duration_s: set it with "
+                                        "sweep.search_duration_s only"):
+        parse_spec_text(small_spec_text(extra_sweep="search_duration_s = 0.2").replace(
+            "[system]\n", "[system]\nfast.search_duration_s = 0.1\n"), "s.toml")
+
+
+def test_old_flat_stage_keys_in_a_spec_warn_and_give_the_same_jobs():
+    import warnings
+
+    from caosweep.config import ConfigWarning
+
+    new = parse_spec_text(small_spec_text().replace(
+        "[system]\n", '[system]\nstage1.sh.centroid = "cog"\n'), "s.toml")
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        old = parse_spec_text(small_spec_text().replace(
+            "[system]\n", '[system]\nstage1.sh_centroid = "cog"\n'), "old.toml")
+    msgs = [str(x.message) for x in w if issubclass(x.category, ConfigWarning)]
+    assert msgs == ["old.toml: system.stage1.sh_centroid: renamed system.stage1.sh.centroid "
+                    "(the old name is read for now)"]
+    assert [j.key for j in grid_jobs(old)] == [j.key for j in grid_jobs(new)]
+    with pytest.raises(SpecError, match=r"^s.toml: system.stage2.sh.nyquist: only for "
+                                        r"stage2.wfs = 'shack-hartmann', got stage2.wfs = "
+                                        r"'pyramid'$"), pytest.warns(ConfigWarning):
+        parse_spec_text(small_spec_text().replace("[system]\n", "[system]\nstage2.sh_nyquist"
+                                                  " = 3\n"), "s.toml")
+
+
+def test_fidelity_option_overrides_the_spec_and_is_recorded(tmp_path):
+    from caosweep.sweep.spec import with_fidelity
+
+    (tmp_path / "s.toml").write_text(small_spec_text(axes="mag = [4.0]\nstages = [2]"))
+    spec = load_spec(tmp_path / "s.toml")
+    fast = with_fidelity(spec, "fast")
+    assert (fast.fidelity, fast.base.run.fidelity) == ("fast", "fast")
+    assert all(j.config.run.fidelity == "fast" for j in grid_jobs(fast))
+    assert SweepRunner(fast, tmp_path / "f.h5")._attrs()["fidelity"] == "fast"
+    with pytest.raises(SpecError, match=r"^--fidelity: must be one of physical, fast, got "
+                                        r"'quick'$"):
+        with_fidelity(spec, "quick")
+    code, out, err = run_cli(["run", str(tmp_path / "s.toml"), "--fidelity", "quick",
+                              "--dry-run"])
+    assert code == 2 and err.strip() == ("cao-sweep: error: --fidelity: must be one of "
+                                         "physical, fast, got 'quick'")
+
+
+def test_one_parameter_table_drives_expansion_columns_and_units():
+    from caosweep.params import AXES, PARAMS, UNITS, config_overrides, params_of_config
+    from caosweep.store.hdf5 import PARAMETER_UNITS
+    from caosweep.store.xarray_view import PARAMETERS
+    from caosweep.sweep.executor import JOB_COLUMNS
+    from caosweep.sweep.spec import AXES_ORDER
+
+    assert AXES_ORDER == AXES == ("mag", "r0", "split", "beam", "gain1", "gain2",
+                                  "gain1_factor", "gain2_factor", "stages")
+    # the column names of existing results files stay
+    assert JOB_COLUMNS == ("key", "index", "kind", "seed", "mag", "r0", "beam", "split",
+                           "gain1", "gain2", "stages", "gain1_factor", "gain2_factor")
+    assert set(PARAMETERS) == set(JOB_COLUMNS[3:]) and PARAMETER_UNITS == UNITS
+    assert UNITS["r0"] == "m" and PARAMS["r0"].config_key == "atmosphere.r0_m"
+    assert PARAMS["r0"].option == "--r0"
+    spec = parse_spec_text(small_spec_text(axes="r0 = [0.1, 0.2]\nstages = [1, 2]"), "s.toml")
+    for j in grid_jobs(spec):
+        # every job's configuration holds the job's parameters under their config keys
+        got = params_of_config(j.config)
+        assert got == {n: j.params[n] for n in got}, (got, j.params)
+        assert set(config_overrides(j.params)) == {p.config_key for p in PARAMS.values()
+                                                   if p.config_key}

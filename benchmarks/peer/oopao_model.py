@@ -179,18 +179,18 @@ def build_stage(cfg, stage: int, pupil, cache_dir: Path,
         if st.wfs == "shack-hartmann":
             wfs = ShackHartmann(nSubap=st.n_subap, telescope=tel,
                                 lightRatio=st.min_illumination,
-                                shannon_sampling=st.sh_nyquist == 2.0)
+                                shannon_sampling=st.sh.nyquist == 2.0)
             kind = "sh"
         else:
             wfs = Pyramid(nSubap=st.n_subap, telescope=tel, modulation=0.0,
                           lightRatio=st.min_illumination,
-                          n_pix_separation=st.pyramid_gap_px / (n / st.n_subap),
+                          n_pix_separation=st.pyramid.gap_px / (n / st.n_subap),
                           n_pix_edge=pyramid_edge_px, psfCentering=True)
             kind = "pyr"
     surf = SparseDM(dm, (n, n))
     doc = {"stage": stage, "n": n, "n_act": st.n_act, "coupling": st.dm_coupling,
            "n_modes": st.n_modes, "wfs": st.wfs, "n_subap": st.n_subap, "band": band,
-           "gap": st.pyramid_gap_px, "push_pull": push_pull_rad,
+           "gap": getattr(st.pyramid, "gap_px", None), "push_pull": push_pull_rad,
            "min_illum": st.min_illumination, "L0": cfg.atmosphere.L0_m,
            "kl_binning": KL_BINNING, "v": 3}
     if pyramid_edge_px is not None and st.wfs == "pyramid":

@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     screens = collect_stage1_residuals(cfg, args.screens, 0.01, cal)
     pupil, s2 = cal.pupil, cal.stage2
     M = s2.basis.commands
-    n, gap = pupil.n, cfg.stage2.pyramid_gap_px
+    n, gap = pupil.n, cfg.stage2.pyramid.gap_px
     c = (n + gap + 1) // 2
     surfaces = np.column_stack([np.ones(pupil.n_valid)] +
                                [s2.dm.surface_m(M[:, i]) for i in range(M.shape[1])])

@@ -10,6 +10,7 @@ import typer
 from caosweep.cli.system import resolve_config
 from caosweep.config import ConfigError, apply_overrides
 from caosweep.optics.photometry import photon_budget
+from caosweep.params import config_overrides
 
 
 def register(app: typer.Typer) -> None:
@@ -36,14 +37,9 @@ def register(app: typer.Typer) -> None:
             raise ConfigError("--split and --dichroic are exclusive: a grey split sends "
                               "I light to both stages, a dichroic splits I and J")
         cfg = resolve_config(sets)
-        over: dict[str, object] = {}
-        if mag is not None:
-            over["star.mag_I"] = mag
-        if split is not None:
-            over["beam.mode"] = "grey"
-            over["beam.split"] = split
-        if dichroic:
-            over["beam.mode"] = "dichroic"
+        given = {"mag": mag, "split": split,
+                 "beam": "dichroic" if dichroic else "grey" if split is not None else None}
+        over = config_overrides({k: v for k, v in given.items() if v is not None})
         cfg = apply_overrides(cfg, over)
         budget = photon_budget(cfg)
         if json_out:

@@ -10,7 +10,9 @@ from pathlib import Path
 import typer
 
 from caosweep.cli import output
-from caosweep.sweep.spec import SpecError, load_spec
+from caosweep.config import FIDELITIES
+from caosweep.params import CONFIG_PARAMETERS
+from caosweep.sweep.spec import SpecError, load_spec, with_fidelity
 
 #: The embedded default sweep, shipped inside the package (package data); sweeps/default.toml
 #: is a copy kept equal by tests/test_reliability.py.
@@ -108,6 +110,10 @@ def register(app: typer.Typer) -> None:
         force_new: bool = typer.Option(False, "--force-new", help="Start a new results file "
                                        "even if one exists (the old one is kept as .bak)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress output."),
+        fidelity: str = typer.Option(None, "--fidelity", metavar="NAME",
+                                     help=f"Override the spec's sweep.fidelity: one of "
+                                          f"{', '.join(FIDELITIES)} (recorded in the "
+                                          f"results file)."),
     ):
         """Run a parameter sweep into one crash-safe, resumable HDF5 results file.
 
@@ -118,6 +124,8 @@ def register(app: typer.Typer) -> None:
 
         check_backend(backend, scheduler)
         spec = load_spec(spec_path or DEFAULT_SPEC)
+        if fidelity is not None:
+            spec = with_fidelity(spec, fidelity)
         out_path = Path(out) if out else Path("results") / f"{spec.name}.h5"
         if not dry_run:
             check_writable_file(out_path, "--out")
@@ -269,10 +277,9 @@ def _dry_run(runner, out_path: Path) -> None:
             done |= finished_keys(out_path)
         except Exception:
             pass
-    rows = [dict(index=j.index, kind=j.kind, key=j.key, **{k: j.params[k] for k in
-                                                           ("mag", "r0", "beam", "split",
-                                                            "gain1", "gain2", "stages")},
-                 done=j.key in done) for j in jobs]
+    rows = [dict(index=j.index, kind=j.kind, key=j.key,
+                 **{k: j.params[k] for k in CONFIG_PARAMETERS}, done=j.key in done)
+            for j in jobs]
     df = pd.DataFrame(rows)
     spec = runner.spec
     typer.echo(f"sweep {spec.name!r}: {len(df)} jobs known now, {int(df['done'].sum())} already "

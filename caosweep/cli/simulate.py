@@ -12,25 +12,26 @@ import typer
 from caosweep.cli import output
 from caosweep.cli.system import resolve_config
 from caosweep.config import ConfigError, apply_overrides
+from caosweep.params import PARAMS, config_overrides
 
 
 def job_config(sets, *, stages, r0, mag, split, dichroic, gain1, gain2, duration, burn_in,
                seed, noise):
     """The configuration of one job from the command-line options (None = default)."""
     cfg = resolve_config(sets)
-    o = {}
-    for key, val in (("run.stages", stages), ("atmosphere.r0_m", r0), ("star.mag_I", mag),
-                     ("beam.split", split), ("stage1.gain", gain1), ("stage2.gain", gain2),
-                     ("run.duration_s", duration), ("run.burn_in_s", burn_in),
+    given = {"stages": stages, "r0": r0, "mag": mag, "split": split, "gain1": gain1,
+             "gain2": gain2}
+    o = config_overrides({k: v for k, v in given.items() if v is not None})
+    for key, val in (("run.duration_s", duration), ("run.burn_in_s", burn_in),
                      ("run.seed", seed), ("run.noise", noise)):
         if val is not None:
             o[key] = val
     if dichroic and split is not None:
         raise ConfigError("--split and --dichroic: give one or the other")
     if dichroic:
-        o["beam.mode"] = "dichroic"
+        o[PARAMS["beam"].config_key] = "dichroic"
     elif split is not None:
-        o["beam.mode"] = "grey"
+        o[PARAMS["beam"].config_key] = "grey"
     if "run.burn_in_s" not in o and "run.duration_s" in o:
         o["run.burn_in_s"] = min(cfg.run.burn_in_s, 0.5 * o["run.duration_s"])
     return apply_overrides(cfg, o)
@@ -60,13 +61,15 @@ class _Progress:
 
 # The options of one job, shared by every command that runs one configuration (simulate,
 # budget): declared once here, used as annotations.
-Stages = Annotated[int, typer.Option("--stages", help="1 = stage 1 alone, 2 = CAO.")]
-R0 = Annotated[float, typer.Option("--r0", help="Fried parameter at 550 nm [m].")]
-Mag = Annotated[float, typer.Option("--mag", help="Guide-star I magnitude.")]
-Split = Annotated[float, typer.Option("--split", help="Grey split: fraction to stage 1.")]
-Dichroic = Annotated[bool, typer.Option("--dichroic", help="J to stage 1, I to stage 2.")]
-Gain1 = Annotated[float, typer.Option("--gain1", help="Stage-1 integrator gain.")]
-Gain2 = Annotated[float, typer.Option("--gain2", help="Stage-2 integrator gain.")]
+# The job parameters' options and help come from caosweep.params.PARAMS.
+Stages = Annotated[int, typer.Option(PARAMS["stages"].option, help=PARAMS["stages"].help)]
+R0 = Annotated[float, typer.Option(PARAMS["r0"].option, help=PARAMS["r0"].help)]
+Mag = Annotated[float, typer.Option(PARAMS["mag"].option, help=PARAMS["mag"].help)]
+Split = Annotated[float, typer.Option(PARAMS["split"].option, help=PARAMS["split"].help)]
+Dichroic = Annotated[bool, typer.Option(PARAMS["beam"].option, help="J to stage 1, I to "
+                                        "stage 2 (default: grey).")]
+Gain1 = Annotated[float, typer.Option(PARAMS["gain1"].option, help=PARAMS["gain1"].help)]
+Gain2 = Annotated[float, typer.Option(PARAMS["gain2"].option, help=PARAMS["gain2"].help)]
 Duration = Annotated[float, typer.Option("--duration", help="Simulated time [s].")]
 BurnIn = Annotated[float, typer.Option("--burn-in", help="Burn-in excluded [s].")]
 Seed = Annotated[int, typer.Option("--seed", help="Random seed of the job.")]

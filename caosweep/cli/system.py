@@ -34,7 +34,13 @@ def register(app: typer.Typer) -> None:
         for sec, vals in doc["config"].items():
             typer.echo(f"[{sec}]")
             for k, v in vals.items():
-                typer.echo(f"  {k} = {v}")
+                if not isinstance(v, dict):
+                    typer.echo(f"  {k} = {v}")
+            for k, v in vals.items():            # a stage's sensor section
+                if isinstance(v, dict):
+                    typer.echo(f"[{sec}.{k}]")
+                    for kk, vv in v.items():
+                        typer.echo(f"  {kk} = {vv}")
         typer.echo("[derived]")
         for k, v in doc["derived"].items():
             typer.echo(f"  {k} = {v}")

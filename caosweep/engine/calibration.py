@@ -115,13 +115,18 @@ def calibration_inputs(cfg: SystemConfig) -> dict:
         d[f"stage{i}"] = {"wfs": st.wfs, "n_subap": st.n_subap, "n_act": st.n_act,
                           "n_modes": st.n_modes, "detector_px": st.detector_px,
                           "coupling": st.dm_coupling, "min_illum": st.min_illumination,
-                          "nyquist": st.sh_nyquist, "threshold": st.sh_threshold_e,
-                          "centroid": st.sh_centroid, "gap": st.pyramid_gap_px,
                           "wavelength_m": BANDS_M[cfg.beam.band(i)][0]}
-        if st.spatial_filter_lambda_d:          # keys without a filter stay as before
-            d[f"stage{i}"]["spatial_filter_lambda_d"] = st.spatial_filter_lambda_d
-        if st.pyramid_fft_px:                # only when set: default keys are unchanged
-            d[f"stage{i}"]["fft_px"] = st.pyramid_fft_px
+        # only the settings of the stage's own sensor type (its section of the config)
+        if st.wfs == "shack-hartmann":
+            sh = st.sh
+            d[f"stage{i}"].update(nyquist=sh.nyquist, threshold=sh.threshold_e,
+                                  centroid=sh.centroid)
+            if sh.spatial_filter_lambda_d:      # only when set
+                d[f"stage{i}"]["spatial_filter_lambda_d"] = sh.spatial_filter_lambda_d
+        else:
+            d[f"stage{i}"]["gap"] = st.pyramid.gap_px
+            if st.pyramid.fft_px:               # only when set
+                d[f"stage{i}"]["fft_px"] = st.pyramid.fft_px
     return d
 
 
@@ -143,16 +148,17 @@ def _build_wfs(cfg: SystemConfig, pupil: Pupil, i: int):
     st = cfg.stage(i)
     lam = BANDS_M[cfg.beam.band(i)][0]
     if st.wfs == "shack-hartmann":
+        sh = st.sh
         return make_shack_hartmann(pupil, st.n_subap, lam, px_per_subap=st.detector_px
-                                   // st.n_subap, nyquist=st.sh_nyquist,
+                                   // st.n_subap, nyquist=sh.nyquist,
                                    min_illumination=st.min_illumination,
-                                   threshold_e=st.sh_threshold_e
-                                   if st.sh_threshold_e >= 0 else None,
-                                   spatial_filter_lambda_d=st.spatial_filter_lambda_d,
-                                   expected_flux=st.sh_centroid == "expected-flux"), lam
+                                   threshold_e=sh.threshold_e
+                                   if sh.threshold_e >= 0 else None,
+                                   spatial_filter_lambda_d=sh.spatial_filter_lambda_d,
+                                   expected_flux=sh.centroid == "expected-flux"), lam
     # the gap is given at the full sampling: scaled on a binned pupil (the fast path)
-    gap = st.pyramid_gap_px * pupil.n // cfg.telescope.pupil_px
-    fft = st.pyramid_fft_px * pupil.n // cfg.telescope.pupil_px or None
+    gap = st.pyramid.gap_px * pupil.n // cfg.telescope.pupil_px
+    fft = st.pyramid.fft_px * pupil.n // cfg.telescope.pupil_px or None
     return make_pyramid(pupil, st.n_subap, lam, gap_px=gap,
                         min_illumination=st.min_illumination, fft_px=fft), lam
 

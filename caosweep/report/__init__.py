@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from caosweep.params import CONFIG_PARAMETERS
 from caosweep.report.data import SweepData, load_sweep
 from caosweep.report.figures import FigureOut, plan
 from caosweep.report.html import render_index
@@ -75,8 +76,8 @@ def heatmap_frame(data: SweepData) -> pd.DataFrame:
 def _failures(data: SweepData) -> pd.DataFrame:
     t = data.table
     bad = t[t["status"].isin(["failed", "diverged"])]
-    cols = [c for c in ("key", "kind", "status", "mag", "r0", "beam", "split", "gain1",
-                        "gain2", "stages", "diverged_at_s", "message") if c in bad]
+    cols = [c for c in ("key", "kind", "status", *CONFIG_PARAMETERS, "diverged_at_s",
+                        "message") if c in bad]
     return bad[cols].reset_index(drop=True)
 
 

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from caosweep.params import CONFIG_PARAMETERS
 from caosweep.store.hdf5 import open_read, read_attrs, read_table
 from caosweep.store.images import ImageGeometry, config_from_attrs, image_geometry
 
@@ -41,8 +42,8 @@ MISSING_MESSAGE = ("FITS export needs astropy, the optional extra 'fits': "
                    "pip install 'caosweep[fits]'")
 
 #: Columns of index.csv besides the file name.
-INDEX_COLUMNS = ("index", "key", "kind", "status", "mag", "r0", "beam", "split", "gain1",
-                 "gain2", "stages", "seed", "wfe_nm", "contrast_40mas", "strehl")
+INDEX_COLUMNS = ("index", "key", "kind", "status", *CONFIG_PARAMETERS, "seed", "wfe_nm",
+                 "contrast_40mas", "strehl")
 
 
 def available() -> bool:

@@ -46,6 +46,8 @@ import h5py
 import numpy as np
 import pandas as pd
 
+from caosweep.params import UNITS
+
 SCHEMA_VERSION = 1
 #: How long :func:`read_consistent` waits for a moment between two writes [s].
 READ_WAIT_S = 60.0
@@ -61,13 +63,10 @@ RESULT_SCALARS = {
     "contrast_A3": "", "strehl": "", "diverged_at_s": "s", "stage1_frames": "",
     "n_psf": "", "calibration_wall_s": "s", "loop_wall_s": "s", "wall_s": "s",
 }
-#: Units of the job parameters (the /grid/<axis> values and the /jobs columns); "" is
-#: dimensionless (gains, fractions, indices, counts) or not a quantity (keys, labels).
-PARAMETER_UNITS = {
-    "mag": "mag", "r0": "m", "split": "", "beam": "", "gain1": "", "gain2": "",
-    "gain1_factor": "", "gain2_factor": "", "stages": "", "seed": "", "index": "",
-    "key": "", "kind": "",
-}
+#: Units of the job parameters (the /grid/<axis> values and the /jobs columns; from
+#: caosweep.params); "" is dimensionless (gains, fractions, indices, counts) or not a
+#: quantity (keys, labels).
+PARAMETER_UNITS = dict(UNITS)
 #: Units of the per-job array datasets under /results.
 ARRAY_UNITS = {"contrast": "", "contrast_mean": "", "psf": "", "coronagraphic_psf": "",
                "wfe_series_nm": "nm", "budget_wfe_nm": "nm", "budget_wfe_difference_nm": "nm",

@@ -41,6 +41,7 @@ import h5py
 import numpy as np
 import pandas as pd
 
+from caosweep.params import FLUX_POINT
 from caosweep.store.hdf5 import axis_names, grid_cells, open_read, open_write, strings
 
 HEATMAPS_VERSION = 1
@@ -173,9 +174,9 @@ def build_heatmaps(axes: dict, jobs: dict, results: dict, curves: dict | None = 
         units[name] = unit
     if optima is not None and len(optima.get("mag", ())):
         lookup = {_flux_key(*p): i for i, p in enumerate(zip(
-            optima["mag"], optima["r0"], optima["beam"], optima["split"]))}
-        where = np.array([lookup.get(_flux_key(jobs["mag"][j], jobs["r0"][j], jobs["beam"][j],
-                                               jobs["split"][j]), -1) for j in rows], np.int64)
+            *(optima[c] for c in FLUX_POINT)))}
+        where = np.array([lookup.get(_flux_key(*(jobs[c][j] for c in FLUX_POINT)), -1)
+                          for j in rows], np.int64)
         hit = where >= 0
         for name, (col, _) in OPTIMA.items():
             out = np.full(size, np.nan)
@@ -220,7 +221,7 @@ def _compute(f: h5py.File) -> HeatmapSet:
     names = axis_names(f)
     axes = {n: strings(f["grid"][n]) for n in names}
     j = f["jobs"]
-    jobs = {c: strings(j[c]) for c in ("key", "kind", "mag", "r0", "beam", "split") if c in j}
+    jobs = {c: strings(j[c]) for c in ("key", "kind", *FLUX_POINT) if c in j}
     for n in names:
         if f"i_{n}" in j:
             jobs[f"i_{n}"] = j[f"i_{n}"][()]

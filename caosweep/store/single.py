@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from caosweep.params import params_of_config
 from caosweep.store.hdf5 import append_records, create_file, record_from_result
 from caosweep.store.provenance import provenance, text_hash
 
@@ -16,9 +17,7 @@ def write_single_result(path, cfg, result) -> None:
     attrs["axes"] = "[]"
     attrs["config_json"] = text
     jobs = {"key": [key], "index": [0], "seed": [cfg.run.seed],
-            "mag": [cfg.star.mag_I], "r0": [cfg.atmosphere.r0_m], "beam": [cfg.beam.mode],
-            "split": [cfg.beam.split], "gain1": [cfg.stage1.gain], "gain2": [cfg.stage2.gain],
-            "stages": [cfg.run.stages]}
+            **{name: [v] for name, v in params_of_config(cfg).items()}}
     path = Path(path)
     tmp = path.with_name(path.name + ".new")
     create_file(tmp, attrs, {}, jobs)

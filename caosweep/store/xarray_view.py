@@ -35,6 +35,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from caosweep.params import JOB_PARAMETERS
 from caosweep.store.hdf5 import (
     PARAMETER_UNITS,
     RESULT_SCALARS,
@@ -50,8 +51,7 @@ MISSING_MESSAGE = ("open_sweep needs xarray, the optional extra 'xarray': "
                    "pip install 'caosweep[xarray]'")
 
 #: Job parameters that become coordinates when they are not axes.
-PARAMETERS = ("mag", "r0", "beam", "split", "gain1", "gain2", "gain1_factor", "gain2_factor",
-              "stages", "seed")
+PARAMETERS = (*JOB_PARAMETERS, "seed")
 
 #: Per-job curves along the separation dimension.
 CURVES = ("contrast", "contrast_mean")

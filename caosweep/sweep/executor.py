@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from caosweep.keys import cache_root
+from caosweep.params import AXES, FLUX_POINT, JOB_PARAMETERS
 from caosweep.store import hdf5
 from caosweep.store.heatmaps import write_heatmaps
 from caosweep.store.lock import ResultsLock
@@ -69,8 +70,7 @@ class SweepStopped(Exception):
     read-only folder); what finished is kept and the same command resumes (one line)."""
 
 
-JOB_COLUMNS = ("key", "index", "kind", "seed", "mag", "r0", "beam", "split", "gain1", "gain2",
-               "stages", "gain1_factor", "gain2_factor")
+JOB_COLUMNS = ("key", "index", "kind", "seed", *JOB_PARAMETERS)
 
 
 def spec_fingerprint(spec: SweepSpec) -> str:
@@ -234,8 +234,7 @@ def jobs_table(jobs: list[Job]) -> dict[str, list]:
         row = dict(j.params, key=j.key, index=j.index, kind=j.kind, seed=j.seed)
         for c in JOB_COLUMNS:
             cols[c].append(row[c])
-    for ax in ("mag", "r0", "split", "beam", "gain1", "gain2", "gain1_factor", "gain2_factor",
-               "stages"):
+    for ax in AXES:
         cols[f"i_{ax}"] = [j.axis_index.get(ax, -1) for j in jobs]
     return cols
 
@@ -534,7 +533,6 @@ class SweepRunner:
         pts = sorted(set(opt1) | set(opt2), key=str)
         with self._writing():
             hdf5.write_optima(self.out, {
-                "mag": [p[0] for p in pts], "r0": [p[1] for p in pts],
-                "beam": [p[2] for p in pts], "split": [p[3] for p in pts],
+                **{name: [p[i] for p in pts] for i, name in enumerate(FLUX_POINT)},
                 "gain1_opt": [opt1.get(p, np.nan) for p in pts],
                 "gain2_opt": [opt2.get(p, np.nan) for p in pts]})

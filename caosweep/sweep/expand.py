@@ -1,6 +1,6 @@
 """Spec -> jobs: deterministic expansion, content keys and seeds.
 
-- The grid is the Cartesian product of the axes in ``spec.AXES_ORDER`` order (the last axis
+- The grid is the Cartesian product of the axes in ``caosweep.params.AXES`` order (the last axis
   varies fastest); job ``index`` is the position in that product.
 - Each job's configuration is the spec's base configuration with the job's parameters applied
   (validated like any configuration).  Its **key** is a hash of that resolved configuration
@@ -34,7 +34,8 @@ import numpy as np
 from caosweep import __version__
 from caosweep.config import ConfigError, SystemConfig, apply_overrides
 from caosweep.keys import content_key
-from caosweep.sweep.spec import AXES_ORDER, SpecError, SweepSpec
+from caosweep.params import AXES, FLUX_POINT, config_overrides
+from caosweep.sweep.spec import SpecError, SweepSpec
 
 
 @dataclass(frozen=True)
@@ -81,15 +82,12 @@ def make_job(spec: SweepSpec, index: int, kind: str, params: dict, axis_index: d
     if params["stages"] == 1:
         params = dict(params, gain2=spec.base.stage2.gain)
     duration, burn_in = spec.duration_s, spec.burn_in_s
-    if spec.fidelity == "fast" and kind in ("search1", "search2"):
-        # the fast path's shorter gain searches (docs/FASTPATH.md)
-        duration = min(duration, spec.base.fast.search_duration_s)
+    if kind in ("search1", "search2") and spec.search_duration is not None:
+        # shorter gain searches (sweep.search_duration_s; the fast path's default)
+        duration = spec.search_duration
         burn_in = min(burn_in, duration / 2)
-    o = {"star.mag_I": params["mag"], "atmosphere.r0_m": params["r0"],
-         "beam.mode": params["beam"], "beam.split": params["split"],
-         "stage1.gain": params["gain1"], "stage2.gain": params["gain2"],
-         "run.stages": params["stages"], "run.duration_s": duration,
-         "run.burn_in_s": burn_in, "run.seed": seed}
+    o = dict(config_overrides(params), **{"run.duration_s": duration,
+                                          "run.burn_in_s": burn_in, "run.seed": seed})
     try:
         cfg = apply_overrides(spec.base, o)
     except ConfigError as exc:
@@ -100,7 +98,7 @@ def make_job(spec: SweepSpec, index: int, kind: str, params: dict, axis_index: d
 
 def grid_points(spec: SweepSpec) -> list[tuple[dict, dict]]:
     """(values, indices) of every grid point, last axis fastest."""
-    names = [a for a in AXES_ORDER if a in spec.axes]
+    names = [a for a in AXES if a in spec.axes]
     out = []
     ranges = [range(len(spec.axes[a])) for a in names]
     for idx in itertools.product(*ranges):
@@ -122,7 +120,7 @@ def _base_params(spec: SweepSpec, values: dict) -> dict:
 
 def flux_point(params: dict) -> tuple:
     """The parameters an individual gain optimum depends on."""
-    return (params["mag"], params["r0"], params["beam"], params["split"])
+    return tuple(params[p] for p in FLUX_POINT)
 
 
 def search_points(spec: SweepSpec) -> list[tuple[tuple, dict]]:

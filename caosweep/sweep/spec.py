@@ -8,11 +8,20 @@ keys are documented in docs/SWEEPS.md; summary:
               < duration_s), description (str), gain_search1 / gain_search2 (lists of gains
               for the individual optimum, used with gain factors), outputs (list of extra
               per-job outputs: "speckle", "optical_gains"; and "budget", the error budget
-              once per flux point, docs/SWEEPS.md), fidelity ("physical" or
-              "fast", docs/FASTPATH.md)
+              once per flux point, docs/SWEEPS.md), fidelity (one of
+              caosweep.config.FIDELITIES, docs/FASTPATH.md; ``run --fidelity`` overrides
+              it), search_duration_s (> 0: the gain-search jobs run this long, at most
+              duration_s; default: DEFAULT_SEARCH_DURATION_S of the fidelity, else
+              duration_s)
     [system]  configuration overrides: dotted keys or nested tables (stage2.rate_hz = 1000)
-    [axes]    mag, r0, split (grey fraction to stage 1), beam ("dichroic" or grey fractions),
-              gain1, gain2, gain1_factor, gain2_factor, stages (1 or 2)
+    [axes]    the axes of caosweep.params.AXES: mag, r0, split (grey fraction to stage 1),
+              beam ("dichroic" or grey fractions), gain1, gain2, gain1_factor, gain2_factor,
+              stages (1 or 2)
+
+Keys of earlier versions in [system] are read with a one-line ConfigWarning naming the file,
+the key and its new place: ``run.fidelity`` and ``fast.search_duration_s`` (now in [sweep]),
+the flat stage keys ``stageN.sh_nyquist`` ... (now ``stageN.sh.nyquist`` ...,
+caosweep.config.MOVED_STAGE_KEYS).
 """
 
 from __future__ import annotations
@@ -20,17 +29,30 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from caosweep.config import FIDELITIES, ConfigError, SystemConfig, apply_overrides
+from caosweep.config import (
+    FIDELITIES,
+    ConfigError,
+    ConfigWarning,
+    SystemConfig,
+    apply_overrides,
+    moved_key,
+)
+from caosweep.params import AXES, PARAMS
 
-#: Axis name -> (description of allowed values, validator)
-AXES_ORDER = ("mag", "r0", "split", "beam", "gain1", "gain2", "gain1_factor", "gain2_factor",
-              "stages")
+#: The axes, in spec order (caosweep.params.AXES).
+AXES_ORDER = AXES
 SWEEP_KEYS = {"name", "seed", "duration_s", "burn_in_s", "description", "gain_search1",
-              "gain_search2", "outputs", "fidelity"}
+              "gain_search2", "outputs", "fidelity", "search_duration_s"}
+#: Gain-search duration [s] of a fidelity without sweep.search_duration_s (others: the full
+#: duration_s): the fast path's shorter searches (docs/FASTPATH.md).
+DEFAULT_SEARCH_DURATION_S = {"fast": 2.0}
+#: Keys of [system] that moved to [sweep] (read from [system] with a ConfigWarning).
+MOVED_TO_SWEEP = {"run.fidelity": "fidelity", "fast.search_duration_s": "search_duration_s"}
 OUTPUTS = {"speckle", "optical_gains", "budget"}
 DEFAULT_GAIN_SEARCH1 = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 DEFAULT_GAIN_SEARCH2 = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
@@ -58,10 +80,60 @@ class SweepSpec:
     outputs: tuple[str, ...] = ()
     fidelity: str = "physical"
     base: SystemConfig = field(default_factory=SystemConfig)
+    search_duration_s: float | None = None     # as given in [sweep]; None = the default
 
     @property
     def uses_factors(self) -> bool:
         return "gain1_factor" in self.axes or "gain2_factor" in self.axes
+
+    @property
+    def search_duration(self) -> float | None:
+        """Duration of the gain-search jobs [s] (at most duration_s; their burn-in is then
+        at most half of it): sweep.search_duration_s, else the fidelity's default
+        (DEFAULT_SEARCH_DURATION_S); None: the searches are like the grid jobs."""
+        d = self.search_duration_s
+        if d is None:
+            d = DEFAULT_SEARCH_DURATION_S.get(self.fidelity)
+        return None if d is None else min(self.duration_s, d)
+
+
+def with_fidelity(spec: SweepSpec, fidelity: str, option: str = "--fidelity") -> SweepSpec:
+    """``spec`` with another fidelity (the command line's ``run --fidelity``), validated
+    like sweep.fidelity; errors name ``option`` and the spec file."""
+    if fidelity not in FIDELITIES:
+        raise SpecError(f"{option}: must be one of {', '.join(FIDELITIES)}, got {fidelity!r}")
+    try:
+        base = apply_overrides(spec.base, {"run.fidelity": fidelity})
+    except ConfigError as exc:
+        raise SpecError(f"{spec.path}: {option} {fidelity}: {exc}") from None
+    return replace(spec, fidelity=fidelity, base=base)
+
+
+def _legacy_system_keys(where: str, system: dict, sw: dict) -> tuple[dict, dict]:
+    """(system, sweep) tables with the keys of earlier versions moved to their current
+    place, each with a one-line ConfigWarning naming the file, the key and the new place."""
+    system, sw = dict(system), dict(sw)
+    for old, new in MOVED_TO_SWEEP.items():
+        if old not in system:
+            continue
+        v = system.pop(old)
+        if new in sw:
+            if sw[new] != v:
+                raise SpecError(f"{where}: system.{old}: set it with sweep.{new} only, got "
+                                f"{v!r} beside sweep.{new} = {sw[new]!r}")
+            continue
+        warnings.warn(f"{where}: system.{old}: deprecated, set sweep.{new} instead (read "
+                      f"as sweep.{new} = {v!r})", ConfigWarning, stacklevel=3)
+        sw[new] = v
+    for old in list(system):
+        new = moved_key(old)
+        if new is not None:
+            if new in system:
+                raise SpecError(f"{where}: system.{old}: give system.{new} only")
+            warnings.warn(f"{where}: system.{old}: renamed system.{new} (the old name is "
+                          f"read for now)", ConfigWarning, stacklevel=3)
+            system[new] = system.pop(old)
+    return system, sw
 
 
 def _flatten(prefix: str, table: dict, out: dict) -> None:
@@ -93,6 +165,25 @@ def _num_list(where: str, key: str, v, lo=None, hi=None, lo_open=False, integer=
     if len(set(v)) != len(v):
         raise SpecError(f"{where}: {key}: values must be distinct, got {v!r}")
     return [int(x) if integer else float(x) for x in v]
+
+
+def _beam_axis(where: str, key: str, v) -> list[str]:
+    """The values of axes.beam: "dichroic" or "grey:<fraction>"."""
+    if not isinstance(v, list) or not v:
+        raise SpecError(f"{where}: {key}: must be a non-empty list of \"dichroic\" "
+                        f"and/or grey fractions in [0, 1], got {v!r}")
+    vals = []
+    for x in v:
+        if x == "dichroic":
+            vals.append("dichroic")
+        elif _is_num(x) and 0 <= x <= 1:
+            vals.append(f"grey:{float(x):g}")
+        else:
+            raise SpecError(f"{where}: {key}: values must be \"dichroic\" or a grey "
+                            f"fraction in [0, 1], got {x!r}")
+    if len(set(vals)) != len(vals):
+        raise SpecError(f"{where}: {key}: values must be distinct, got {v!r}")
+    return vals
 
 
 def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C901
@@ -138,19 +229,21 @@ def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C90
     if not isinstance(outputs, list) or any(o not in OUTPUTS for o in outputs):
         raise SpecError(f"{where}: sweep.outputs: must be a list of {sorted(OUTPUTS)}, "
                         f"got {outputs!r}")
-    fidelity = sw.get("fidelity", "physical")
-    if fidelity not in FIDELITIES:
-        raise SpecError(f"{where}: sweep.fidelity: must be one of "
-                        f"{', '.join(repr(f) for f in FIDELITIES)}, got {fidelity!r}")
 
     system_tbl = doc.get("system", {})
     if not isinstance(system_tbl, dict):
         raise SpecError(f"{where}: system: must be a table of configuration overrides")
     system: dict[str, Any] = {}
     _flatten("", system_tbl, system)
-    if system.get("run.fidelity", fidelity) != fidelity:
-        raise SpecError(f"{where}: system.run.fidelity: set the fidelity with sweep.fidelity "
-                        f"only, got {system['run.fidelity']!r} beside {fidelity!r}")
+    system, sw = _legacy_system_keys(where, system, sw)
+    fidelity = sw.get("fidelity", "physical")
+    if fidelity not in FIDELITIES:
+        raise SpecError(f"{where}: sweep.fidelity: must be one of "
+                        f"{', '.join(repr(f) for f in FIDELITIES)}, got {fidelity!r}")
+    search_s = sw.get("search_duration_s")
+    if search_s is not None and (not _is_num(search_s) or not 0 < search_s <= 3600):
+        raise SpecError(f"{where}: sweep.search_duration_s: must be a number in (0, 3600], "
+                        f"got {search_s!r}")
     try:
         base = apply_overrides(SystemConfig(), dict(system, **{"run.fidelity": fidelity}))
     except ConfigError as exc:
@@ -168,34 +261,12 @@ def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C90
             continue
         v = axes_tbl[k]
         key = f"axes.{k}"
-        if k == "mag":
-            axes[k] = _num_list(where, key, v, -5, 25)
-        elif k == "r0":
-            axes[k] = _num_list(where, key, v, 0, 10, lo_open=True)
-        elif k == "split":
-            axes[k] = _num_list(where, key, v, 0, 1)
-        elif k == "beam":
-            if not isinstance(v, list) or not v:
-                raise SpecError(f"{where}: {key}: must be a non-empty list of \"dichroic\" "
-                                f"and/or grey fractions in [0, 1], got {v!r}")
-            vals = []
-            for x in v:
-                if x == "dichroic":
-                    vals.append("dichroic")
-                elif _is_num(x) and 0 <= x <= 1:
-                    vals.append(f"grey:{float(x):g}")
-                else:
-                    raise SpecError(f"{where}: {key}: values must be \"dichroic\" or a grey "
-                                    f"fraction in [0, 1], got {x!r}")
-            if len(set(vals)) != len(vals):
-                raise SpecError(f"{where}: {key}: values must be distinct, got {v!r}")
-            axes[k] = vals
-        elif k in ("gain1", "gain2"):
-            axes[k] = _num_list(where, key, v, 0, 2)
-        elif k in ("gain1_factor", "gain2_factor"):
-            axes[k] = _num_list(where, key, v, 0, 10, lo_open=True)
-        elif k == "stages":
-            axes[k] = _num_list(where, key, v, 1, 2, integer=True)
+        if k == "beam":
+            axes[k] = _beam_axis(where, key, v)
+        else:
+            p = PARAMS[k]
+            axes[k] = _num_list(where, key, v, p.lo, p.hi, lo_open=p.lo_open,
+                                integer=p.integer)
     if "split" in axes and "beam" in axes:
         raise SpecError(f"{where}: axes.split: give either axes.split or axes.beam, not both")
     for g in ("1", "2"):
@@ -205,7 +276,8 @@ def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C90
     return SweepSpec(path=where, text=text, name=name, seed=seed, duration_s=float(duration),
                      burn_in_s=float(burn), description=desc, system=system, axes=axes,
                      gain_search1=gs1, gain_search2=gs2, outputs=tuple(outputs),
-                     fidelity=fidelity, base=base)
+                     fidelity=fidelity, base=base,
+                     search_duration_s=None if search_s is None else float(search_s))
 
 
 def load_spec(path: str | Path) -> SweepSpec:
