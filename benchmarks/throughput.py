@@ -33,13 +33,12 @@ JOB_S = 10.0                               # the paper's run length
 
 def job_mix(spec_path: str = SPEC) -> dict:
     """{(phase, stages): number of jobs} the spec runs (its gain searches included)."""
-    from caosweep.sweep.expand import n_grid_jobs, search1_jobs
+    from caosweep.sweep.expand import flux_point, n_grid_jobs, search1_jobs
     from caosweep.sweep.spec import load_spec
 
     spec = load_spec(spec_path)
     s1 = search1_jobs(spec, n_grid_jobs(spec))
-    points = len({(j.params["mag"], j.params["r0"], j.params["beam"], j.params["split"])
-                  for j in s1})
+    points = len({flux_point(j.params) for j in s1})
     n_s2 = len(spec.gain_search2) * points if "gain2_factor" in spec.axes else 0
     stages = spec.base.run.stages if "stages" not in spec.axes else 2
     return {("search", 1): len(s1), ("search", 2): n_s2, ("grid", stages): n_grid_jobs(spec)}

@@ -14,7 +14,7 @@ The spec's checks of axis values use :attr:`Param.lo` / ``hi`` / ``lo_open`` / `
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypedDict
 
 
 @dataclass(frozen=True)
@@ -33,8 +33,8 @@ class Param:
 
     @property
     def help(self) -> str:
-        """Help text of the command-line option."""
-        return f"{self.description}" + (f" [{self.unit}]." if self.unit else ".")
+        """Help text of the command-line option (a magnitude's unit goes without saying)."""
+        return self.description + (f" [{self.unit}]." if self.unit not in ("", "mag") else ".")
 
 
 #: The job parameters, in the order of the sweep axes (the last axis varies fastest).
@@ -56,11 +56,26 @@ PARAMS: dict[str, Param] = {p.name: p for p in (
           integer=True),
 )}
 
+class JobParams(TypedDict):
+    """The parameters of one job (``Job.params``): a plain dict with these keys, named and
+    described by :data:`PARAMS`.  ``beam`` is the beam mode ("grey" or "dichroic"); the gain
+    factors are NaN unless they are axes."""
+
+    mag: float
+    r0: float
+    beam: str
+    split: float
+    gain1: float
+    gain2: float
+    stages: int
+    gain1_factor: float
+    gain2_factor: float
+
+
 #: Sweep axes, in spec order.
 AXES = tuple(PARAMS)
-#: The parameters as columns of /jobs, in the file's column order.
-JOB_PARAMETERS = ("mag", "r0", "beam", "split", "gain1", "gain2", "stages", "gain1_factor",
-                  "gain2_factor")
+#: The parameters as columns of /jobs, in the file's column order (JobParams' order).
+JOB_PARAMETERS = tuple(JobParams.__annotations__)
 #: The parameters that are configuration values (all but the gain factors), /jobs order.
 CONFIG_PARAMETERS = tuple(n for n in JOB_PARAMETERS if PARAMS[n].config_key is not None)
 #: The parameters an individual gain optimum depends on (a "flux point").

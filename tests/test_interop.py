@@ -186,6 +186,9 @@ def test_open_sweep_separation_coordinates_and_parameters(synthetic):
     near = ds.sel(separation_lambda_d=1.4, method="nearest")
     assert float(near.separation_lambda_d) == 1.5
     assert float(near.contrast.sel(mag=3.0, beam="dichroic", stages=1)) == float(picked)
+    # issue 20's example, verbatim (an int beyond the last separation: the last one)
+    assert float(ds.sel(separation_lambda_d=5, method="nearest").separation_lambda_d) == 2.5
+    assert "separation_lambda_d" in ds.indexes
     # parameters that are not axes: constants are scalar coordinates, the rest N-D
     assert ds.r0.ndim == 0 and float(ds.r0) == 0.157 and ds.r0.attrs["units"] == "m"
     assert ds.split.ndim == 0 and "gain1_factor" not in ds.coords

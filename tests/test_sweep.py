@@ -429,6 +429,10 @@ def test_old_flat_stage_keys_in_a_spec_warn_and_give_the_same_jobs():
     assert msgs == ["old.toml: system.stage1.sh_centroid: renamed system.stage1.sh.centroid "
                     "(the old name is read for now)"]
     assert [j.key for j in grid_jobs(old)] == [j.key for j in grid_jobs(new)]
+    nested = parse_spec_text(small_spec_text() + '[system.stage1.sh]\ncentroid = "cog"\n',
+                             "s.toml")                  # a sensor section as a TOML table
+    assert [j.key for j in grid_jobs(nested)] == [j.key for j in grid_jobs(new)]
+    assert nested.base.stage1.sh.centroid == "cog"
     with pytest.raises(SpecError, match=r"^s.toml: system.stage2.sh.nyquist: only for "
                                         r"stage2.wfs = 'shack-hartmann', got stage2.wfs = "
                                         r"'pyramid'$"), pytest.warns(ConfigWarning):
@@ -467,6 +471,7 @@ def test_one_parameter_table_drives_expansion_columns_and_units():
     assert JOB_COLUMNS == ("key", "index", "kind", "seed", "mag", "r0", "beam", "split",
                            "gain1", "gain2", "stages", "gain1_factor", "gain2_factor")
     assert set(PARAMETERS) == set(JOB_COLUMNS[3:]) and PARAMETER_UNITS == UNITS
+    assert set(JOB_COLUMNS[4:]) == set(PARAMS)
     assert UNITS["r0"] == "m" and PARAMS["r0"].config_key == "atmosphere.r0_m"
     assert PARAMS["r0"].option == "--r0"
     spec = parse_spec_text(small_spec_text(axes="r0 = [0.1, 0.2]\nstages = [1, 2]"), "s.toml")

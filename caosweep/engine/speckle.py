@@ -42,6 +42,7 @@ import scipy.fft
 
 from caosweep.config import SystemConfig, apply_overrides
 from caosweep.optics.science import ANNULI_LAMBDA_D, annulus_mask
+from caosweep.params import config_overrides
 
 #: Correlation level defining the decorrelation time (open choice: 1/e).
 DECORRELATION_LEVEL = math.exp(-1.0)
@@ -571,10 +572,10 @@ def speckle_run_config(cfg: SystemConfig, stages: int, duration_s: float = PAPER
     every ``every_steps`` stage-2 steps (1 = 4 kHz), and ``stages`` (1 or 2)."""
     if not duration_s > 0:
         raise ValueError(f"duration_s must be > 0, got {duration_s}")
-    o = {"run.stages": stages, "run.duration_s": cfg.run.burn_in_s + duration_s,
-         "science.psf_every_steps": every_steps}
-    if r0_m is not None:
-        o["atmosphere.r0_m"] = r0_m
+    given = {"stages": stages, "r0": r0_m}          # job parameters (caosweep.params)
+    o = config_overrides({k: v for k, v in given.items() if v is not None})
+    o.update({"run.duration_s": cfg.run.burn_in_s + duration_s,
+              "science.psf_every_steps": every_steps})
     if wind_scale is not None:
         o["atmosphere.wind_scale"] = wind_scale
     return apply_overrides(cfg, o)

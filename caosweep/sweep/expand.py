@@ -34,7 +34,7 @@ import numpy as np
 from caosweep import __version__
 from caosweep.config import ConfigError, SystemConfig, apply_overrides
 from caosweep.keys import content_key
-from caosweep.params import AXES, FLUX_POINT, config_overrides
+from caosweep.params import AXES, FLUX_POINT, JobParams, config_overrides
 from caosweep.sweep.spec import SpecError, SweepSpec
 
 
@@ -44,7 +44,7 @@ class Job:
 
     index: int
     kind: str                          # "grid", "search1", "search2" or "budget"
-    params: dict                       # mag, r0, beam, split, gain1, gain2, stages, factors
+    params: JobParams                  # mag, r0, beam, split, gain1, gain2, stages, factors
     axis_index: dict                   # axis name -> index on the axis (grid jobs)
     seed: int
     config: SystemConfig = field(repr=False, compare=False)
