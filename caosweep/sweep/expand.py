@@ -34,7 +34,7 @@ import numpy as np
 from caosweep import __version__
 from caosweep.config import ConfigError, SystemConfig, apply_overrides
 from caosweep.keys import content_key
-from caosweep.params import AXES, FLUX_POINT, JobParams, config_overrides
+from caosweep.params import AXES, FLUX_POINT, JobParams, config_overrides, params_of_config
 from caosweep.sweep.spec import SpecError, SweepSpec
 
 
@@ -107,13 +107,13 @@ def grid_points(spec: SweepSpec) -> list[tuple[dict, dict]]:
     return out
 
 
-def _base_params(spec: SweepSpec, values: dict) -> dict:
-    b = spec.base
-    p = {"mag": values.get("mag", b.star.mag_I), "r0": values.get("r0", b.atmosphere.r0_m),
-         "gain1": values.get("gain1", b.stage1.gain), "gain2": values.get("gain2", b.stage2.gain),
-         "stages": values.get("stages", b.run.stages),
-         "gain1_factor": values.get("gain1_factor", float("nan")),
-         "gain2_factor": values.get("gain2_factor", float("nan"))}
+def _base_params(spec: SweepSpec, values: dict) -> JobParams:
+    """The parameters of the grid point ``values``: its axis values, the base
+    configuration's values for the others (beam and split: :func:`_beam_params`)."""
+    p = params_of_config(spec.base)
+    p.update({k: v for k, v in values.items() if k in p and k not in ("beam", "split")})
+    p.update(gain1_factor=values.get("gain1_factor", float("nan")),
+             gain2_factor=values.get("gain2_factor", float("nan")))
     p.update(_beam_params(spec, values))
     return p
 
