@@ -449,6 +449,9 @@ def test_fidelity_option_overrides_the_spec_and_is_recorded(tmp_path):
     assert (fast.fidelity, fast.base.run.fidelity) == ("fast", "fast")
     assert all(j.config.run.fidelity == "fast" for j in grid_jobs(fast))
     assert SweepRunner(fast, tmp_path / "f.h5")._attrs()["fidelity"] == "fast"
+    from caosweep.sweep.executor import spec_fingerprint
+
+    assert spec_fingerprint(fast) != spec_fingerprint(spec)  # a file is not mixed
     with pytest.raises(SpecError, match=r"^--fidelity: must be one of physical, fast, got "
                                         r"'quick'$"):
         with_fidelity(spec, "quick")

@@ -79,6 +79,8 @@ def spec_fingerprint(spec: SweepSpec) -> str:
            "burn_in_s": spec.burn_in_s, "seed": spec.seed, "outputs": list(spec.outputs),
            "gain_search1": list(spec.gain_search1), "gain_search2": list(spec.gain_search2),
            "fidelity": spec.fidelity}
+    if spec.search_duration_s is not None:       # only when set: other fingerprints stay
+        doc["search_duration_s"] = spec.search_duration_s
     return text_hash(json.dumps(doc, sort_keys=True, default=str))
 
 
@@ -282,7 +284,7 @@ class SweepRunner:
             return                                    # unreadable: rebuilt from parts
         if fp != self.fingerprint:
             raise SpecError(f"{self.out}: holds results of a different spec (axes, system, "
-                            f"duration or seed changed); use --out to write elsewhere or "
+                            f"duration, seed or fidelity changed); use --out to write elsewhere or "
                             f"--force-new to start over (the old file is kept as a backup)")
 
     def _backup_old(self) -> None:
