@@ -724,16 +724,17 @@ def _stage_from_dict(vals: dict) -> StageConfig:
     """A StageConfig from its dict, new layout or the flat one of files written before the
     sensor sections (whose keys of the other sensor type were unused: dropped)."""
     vals = dict(vals)
-    wfs = vals.get("wfs", "shack-hartmann")
+    sections = {name: vals.pop(name, None) for name in SENSOR_CONFIGS}
+    own = SENSOR_SECTIONS.get(vals.get("wfs", "shack-hartmann"))
+    flat = {}
     for old, (sensor, name) in MOVED_STAGE_KEYS.items():
-        if old in vals:
-            v = vals.pop(old)
-            if sensor == SENSOR_SECTIONS.get(wfs) and not isinstance(vals.get(sensor), dict):
-                vals.setdefault(f"_{sensor}", {})[name] = v
-    for sensor, cls in SENSOR_CONFIGS.items():
-        sub = vals.pop(sensor, None) or vals.pop(f"_{sensor}", None)
-        vals.pop(f"_{sensor}", None)
-        vals[sensor] = cls(**sub) if sub is not None else None
+        v = vals.pop(old, None)
+        if v is not None and sensor == own:
+            flat[name] = v
+    if flat and sections.get(own) is None:
+        sections[own] = flat
+    for name, cls in SENSOR_CONFIGS.items():
+        vals[name] = None if sections[name] is None else cls(**sections[name])
     return StageConfig(**vals)
 
 
