@@ -66,7 +66,8 @@ def kernels() -> dict:
     sh = make_shack_hartmann(p, 36, 790e-9)
     out["sh_spots_ms"] = 1e3 * _best(lambda: sh.spots(opd))
     out["sh_spots_numpy_ms"] = 1e3 * _best(lambda: sh.spots_reference(opd), 5)
-    out["sh_measure_noisy_ms"] = 1e3 * _best(lambda: sh.measure(opd, 1000.0, rng, 0.5))
+    opd_px = opd[p.mask]                        # the WFS interface: pupil pixels
+    out["sh_measure_noisy_ms"] = 1e3 * _best(lambda: sh.measure(opd_px, 1000.0, rng, 0.5))
     lam = 265.0 * sh.spots(opd)                 # a mag-5 stage-1 SH frame [e-]
     out["detector_noise_ms"] = 1e3 * _best(lambda: add_detector_noise(lam, 0.5, rng))
     out["detector_noise_numpy_ms"] = 1e3 * _best(
@@ -87,7 +88,8 @@ def kernels() -> dict:
     pyr = make_pyramid(p, 18, 790e-9)
     out["pyramid_images_ms"] = 1e3 * _best(lambda: pyr.images(opd))
     out["pyramid_images_numpy_fft_ms"] = 1e3 * _best(lambda: pyr.images_reference(opd), 3)
-    out["pyramid_measure_noisy_ms"] = 1e3 * _best(lambda: pyr.measure(opd, 500.0, rng, 0.5))
+    out["pyramid_measure_noisy_ms"] = 1e3 * _best(lambda: pyr.measure(opd_px, 500.0, rng,
+                                                                      0.5))
     cam = make_science_camera(p, 760e-9, 2.0, 20.0)
     out["science_images_ms"] = 1e3 * _best(lambda: cam.images(opd))
     out["science_images_numpy_ms"] = 1e3 * _best(lambda: cam.reference_images(opd), 5)

@@ -196,9 +196,9 @@ def test_loss_outside_windows_decreases_with_gap(pup):
 # ---- reference signal and piston ---------------------------------------------------
 
 def test_flat_and_piston_give_zero_signal(pyr, pup):
-    assert np.abs(pyr.measure(np.zeros((216, 216)), 100.0)).max() < 1e-12
+    assert np.abs(pyr.measure(np.zeros(pup.n_valid), 100.0)).max() < 1e-12
     piston = np.full((216, 216), 0.37 * LAM)
-    assert np.abs(pyr.measure(piston, 100.0)).max() < 1e-5
+    assert np.abs(pyr.measure(piston[pup.mask], 100.0)).max() < 1e-5
 
 
 def test_reference_signal_symmetries_and_crosstalk_origin(pup, pyr):
@@ -225,6 +225,7 @@ def test_reference_signal_symmetries_and_crosstalk_origin(pup, pyr):
 def test_linear_response_to_small_modes(pyr, pup):
     for name, mode in _modes(pup).items():
         a = _nm_for_rad(0.01) * mode
+        a = a[pup.mask]
         s1, s2, sm = pyr.measure(a, 1.0), pyr.measure(2 * a, 1.0), pyr.measure(-a, 1.0)
         assert np.linalg.norm(s2 - 2 * s1) < 0.02 * np.linalg.norm(2 * s1), name
         assert np.linalg.norm(sm + s1) < 0.02 * np.linalg.norm(s1), name
@@ -242,7 +243,7 @@ def test_tilt_sign_axis_and_saturation(pyr, pup):
     x, y = _xy(216)
 
     def mean_s(t_lambda_d, ramp):
-        s = pyr.measure(t_lambda_d * LAM * ramp, 1.0)
+        s = pyr.measure((t_lambda_d * LAM * ramp)[pup.mask], 1.0)
         return s[:nv].mean(), s[nv:].mean(), s
 
     sx, sy, s = mean_s(0.01, x)
@@ -273,12 +274,12 @@ def test_tilt_sign_axis_and_saturation(pyr, pup):
 
 def test_signal_is_independent_of_flux_and_measure_works_at_any_flux(pyr, pup, rng):
     opd = _nm_for_rad(0.05) * _modes(pup)["coma"]
-    s = pyr.measure(opd, 1.0)
-    assert np.allclose(pyr.measure(opd, 1e6), s, rtol=1e-12, atol=1e-14)
+    s = pyr.measure(opd[pup.mask], 1.0)
+    assert np.allclose(pyr.measure(opd[pup.mask], 1e6), s, rtol=1e-12, atol=1e-14)
     for n_ph in (0.0, 0.3, 5.0, 1e7):
-        out = pyr.measure(opd, n_ph, rng, ron_e=0.5)
+        out = pyr.measure(opd[pup.mask], n_ph, rng, ron_e=0.5)
         assert out.shape == (pyr.n_meas,) and np.all(np.isfinite(out))
-    assert not pyr.measure(opd, 0.0, rng).any()    # no light: no information, zeros
+    assert not pyr.measure(opd[pup.mask], 0.0, rng).any()    # no light: no information
 
 
 # ---- noise -----------------------------------------------------------------------
@@ -324,10 +325,11 @@ def test_photon_noise_scales_as_one_over_n_and_read_noise_adds(pyr):
     assert np.allclose(extra, 4 * 9.0 / t0 ** 2, rtol=0.02)
 
 
-def test_frame_noise_through_the_public_api(pyr, rng):
+def test_frame_noise_through_the_public_api(pyr, pup, rng):
     # the same statistics through frame()/measure() (a short run: 200 frames)
     k = 200
-    sig = np.array([pyr.measure(np.zeros((216, 216)), 100.0, rng, 0.5) for _ in range(k)])
+    sig = np.array([pyr.measure(np.zeros(pup.n_valid), 100.0, rng, 0.5)
+                    for _ in range(k)])
     theory = _linear_noise_variance(pyr, 100.0, 0.5)
     assert (sig.var(axis=0) / theory).mean() == pytest.approx(1.0, abs=0.05)
 
@@ -349,7 +351,7 @@ def test_geometry_and_validation(pup, pyr):
         make_pyramid(pup, 18, LAM, fft_px=400)
     with pytest.raises(ValueError):
         pyr.images(np.zeros((10, 10)))
-    opd = np.ones((216, 216)) * 1e-8
+    opd = np.ones(pup.n_valid) * 1e-8
     before = opd.copy()
     pyr.measure(opd, 10.0)
     assert np.array_equal(opd, before)

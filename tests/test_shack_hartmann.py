@@ -171,9 +171,9 @@ def test_upsample_opd_is_exact_for_a_tilt(xy, pupil):
 def test_flat_and_piston_give_zero_slopes(sh, pupil):
     flat = np.zeros((pupil.n, pupil.n))
     assert np.abs(sh.reference_slopes).max() < 1e-12     # symmetric spot, centred window
-    assert np.abs(sh.measure(flat, 1000.0)).max() < 1e-12
+    assert np.abs(sh.measure(flat[sh.pupil_mask], 1000.0)).max() < 1e-12
     piston = flat + 0.37 * LAM_M
-    assert np.abs(sh.measure(piston, 1000.0)).max() < 1e-12
+    assert np.abs(sh.measure(piston[sh.pupil_mask], 1000.0)).max() < 1e-12
 
 
 @pytest.mark.parametrize("axis", ["x", "y"])
@@ -185,7 +185,7 @@ def test_tilt_gives_the_truncated_sinc2_cog_gain(sh, xy, axis):
     shift = 0.2
     theta = shift * sh.pixel_scale_rad
     x, y = xy
-    s = sh.measure(theta * (x if axis == "x" else y), 1000.0)
+    s = sh.measure((theta * (x if axis == "x" else y))[sh.pupil_mask], 1000.0)
     nv = sh.n_valid
     along, across = (s[:nv], s[nv:]) if axis == "x" else (s[nv:], s[:nv])
     full = _full(sh)
@@ -203,7 +203,9 @@ def test_tilt_gain_converges_to_theory_with_pupil_upsampling(pupil, xy):
     errs = []
     for u in (1, 2, 3):
         s = make_shack_hartmann(pupil, NSUB, LAM_M, pupil_upsampling=u)
-        sl = s.measure(shift * s.pixel_scale_rad * xy[0], 1.0)[: s.n_valid]
+        # the grid map (frame, not measure): the upsampled lenslets interpolate the
+        # continuous tilt beyond the pupil edge
+        sl = s.slopes(s.frame(shift * s.pixel_scale_rad * xy[0], 1.0), 1.0)[: s.n_valid]
         errs.append(abs(sl[_full(s)][0] / expected - 1))
     assert errs[0] > errs[1] > errs[2]
     assert errs[1] < 0.01 and errs[2] < 0.004
@@ -219,7 +221,9 @@ def test_tilt_gain_at_other_samplings(pupil, xy, nyquist):
     for u, tol in ((1, 0.07), (2, 0.02)):
         s = make_shack_hartmann(pupil, NSUB, LAM_M, nyquist=nyquist, pupil_upsampling=u)
         assert s.pixel_scale_rad == pytest.approx(LAM_M / (nyquist * s.subap_m))
-        sl = s.measure(shift * s.pixel_scale_rad * xy[0], 1.0)[: s.n_valid]
+        # the grid map (frame, not measure): the upsampled lenslets interpolate the
+        # continuous tilt beyond the pupil edge
+        sl = s.slopes(s.frame(shift * s.pixel_scale_rad * xy[0], 1.0), 1.0)[: s.n_valid]
         assert sl[_full(s)][0] == pytest.approx(expected, rel=tol)
 
 
@@ -233,7 +237,9 @@ def test_partially_illuminated_subapertures_match_brute_force(pupil, xy):
     n_ph = NPUP // NSUB
     for u, tol in ((1, 0.07), (2, 0.02)):
         s = make_shack_hartmann(pupil, NSUB, LAM_M, pupil_upsampling=u)
-        sl = s.measure(shift * s.pixel_scale_rad * xy[0], 1.0)[: s.n_valid]
+        # the grid map (frame, not measure): the upsampled lenslets interpolate the
+        # continuous tilt beyond the pupil edge
+        sl = s.slopes(s.frame(shift * s.pixel_scale_rad * xy[0], 1.0), 1.0)[: s.n_valid]
         iy, ix = np.nonzero(s.valid)
         part = np.nonzero(~_full(s))[0]
         assert len(part) > 20
@@ -257,16 +263,17 @@ def test_slopes_are_linear_for_small_aberrations(sh, xy, rng):
 
     a = smooth_opd(rng, 20e-9)
     b = smooth_opd(rng, 20e-9)
-    sa, sb = sh.measure(a, 1.0), sh.measure(b, 1.0)
+    sa, sb = sh.measure(a[sh.pupil_mask], 1.0), sh.measure(b[sh.pupil_mask], 1.0)
     assert 0.01 < np.abs(sa).max() < 0.3                  # a small but real signal [px]
-    s2a = sh.measure(2 * a, 1.0)
+    s2a = sh.measure((2 * a)[sh.pupil_mask], 1.0)
     assert np.linalg.norm(s2a - 2 * sa) < 0.02 * np.linalg.norm(2 * sa)
-    sab = sh.measure(a + b, 1.0)
+    sab = sh.measure((a + b)[sh.pupil_mask], 1.0)
     assert np.linalg.norm(sab - sa - sb) < 0.02 * np.linalg.norm(sa + sb)
 
 
 def test_slopes_do_not_depend_on_flux_and_zero_flux_gives_zero(sh, pupil, xy):
     opd = 0.1 * sh.pixel_scale_rad * xy[0]
+    opd = opd[sh.pupil_mask]
     np.testing.assert_allclose(sh.measure(opd, 10.0), sh.measure(opd, 1e5), rtol=1e-12,
                                atol=1e-14)
     z = sh.measure(opd, 0.0)
@@ -289,7 +296,7 @@ def test_threshold_removes_a_uniform_background(pupil, xy):
 def test_measure_is_slopes_of_frame_and_inputs_untouched(sh, pupil, rng):
     opd = rng.normal(size=(pupil.n, pupil.n)) * 30e-9
     keep = opd.copy()
-    m1 = sh.measure(opd, 800.0, np.random.default_rng(5), ron_e=0.5)
+    m1 = sh.measure(opd[sh.pupil_mask], 800.0, np.random.default_rng(5), ron_e=0.5)
     m2 = sh.slopes(sh.frame(opd, 800.0, np.random.default_rng(5), ron_e=0.5))
     np.testing.assert_array_equal(m1, m2)
     np.testing.assert_array_equal(opd, keep)
@@ -325,7 +332,8 @@ def test_centroid_noise_variance_matches_theory(sh, photons, ron_e):
     rng = np.random.default_rng(2024)
     n_frames = 150
     sig = np.sqrt(_expected_cog_variance(sh, photons, ron_e))
-    z = np.array([sh.measure(np.zeros((NPUP, NPUP)), photons, rng, ron_e) / sig
+    flat = np.zeros(int(sh.pupil_mask.sum()))
+    z = np.array([sh.measure(flat, photons, rng, ron_e) / sig
                   for _ in range(n_frames)])
     n_samples = z.size
     ratio = np.mean(z ** 2)

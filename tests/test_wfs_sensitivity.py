@@ -34,7 +34,7 @@ def test_pyramid_propagates_less_photon_noise_than_sh_on_low_orders():
     ph_sh = total / (area / (8 / 36) ** 2)
     ph_pyr = total / (area / (8 / 18) ** 2)
     rng = np.random.default_rng(1)
-    flat = np.zeros(pupil.mask.shape)
+    flat = np.zeros(pupil.n_valid)                # OPD over the pupil pixels
     v_sh = modal_noise_variance(sh, d_sh, ph_sh, 150, rng, flat)
     v_pyr = modal_noise_variance(pyr, d_pyr, ph_pyr, 150, rng, flat)
     # tip/tilt and the next low orders: the pyramid wins by a large factor; the statistical
@@ -58,7 +58,7 @@ def test_sh_modal_noise_scales_as_one_over_photons(n_frames):
     sh = make_shack_hartmann(pupil, 36, lam)
     d = interaction_matrix(sh, dm, basis.commands, pupil, lam)
     rng = np.random.default_rng(2)
-    flat = np.zeros(pupil.mask.shape)
+    flat = np.zeros(pupil.n_valid)                # OPD over the pupil pixels
     v1 = modal_noise_variance(sh, d, 100.0, n_frames, rng, flat)
     v2 = modal_noise_variance(sh, d, 400.0, n_frames, rng, flat)
     assert np.mean(v1 / v2) == pytest.approx(4.0, rel=0.25)

@@ -29,12 +29,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 
 def modal_gain_and_error(R, wfs, surfaces, screens, pupil):
-    opd = np.zeros(pupil.mask.shape)
     gains, errors = [], []
     for phi in screens:
         t = np.linalg.lstsq(surfaces, phi, rcond=None)[0][1:]        # drop piston
-        opd[pupil.mask] = phi
-        e = R @ wfs.measure(opd, 1.0)
+        e = R @ wfs.measure(phi, 1.0)
         g = e @ t / (t @ t)
         gains.append(g)
         errors.append(np.linalg.norm(e - g * t) / np.linalg.norm(t))

@@ -75,11 +75,9 @@ def main() -> int:
                              [s1.surf.surface(s1.m2c[:, i])[mask]
                               for i in range(s1.m2c.shape[1])])
     st = cal.stage1
-    opd = np.zeros((n, n))
 
     def ours_measure(r):
-        opd[mask] = r[mask]
-        return st.wfs.measure(opd, ph)
+        return st.wfs.measure(r[mask], ph)
 
     def ours_surface(c):
         out = np.zeros((n, n))

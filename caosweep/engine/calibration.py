@@ -42,6 +42,7 @@ from caosweep.optics.modes import ModalBasis, kl_basis, sensed_subspace
 from caosweep.optics.pupil import Pupil, make_pupil
 from caosweep.optics.pyramid import make_pyramid
 from caosweep.optics.shack_hartmann import make_shack_hartmann
+from caosweep.optics.wfs import WavefrontSensor
 
 #: Bump when the calibration method changes, to invalidate old caches.
 CALIBRATION_VERSION = 4
@@ -65,7 +66,7 @@ class StageCalibration:
 
     dm: DeformableMirror
     basis: ModalBasis
-    wfs: object                      # ShackHartmann or Pyramid
+    wfs: WavefrontSensor             # ShackHartmann or Pyramid (optics.wfs)
     interaction: np.ndarray          # (n_meas, n_modes) signal per metre of modal OPD RMS
     reconstructor: np.ndarray        # (n_modes, n_meas)
     wavelength_m: float
@@ -139,7 +140,7 @@ def cache_files(cfg: SystemConfig) -> dict[str, str]:
     return out
 
 
-def _build_wfs(cfg: SystemConfig, pupil: Pupil, i: int):
+def _build_wfs(cfg: SystemConfig, pupil: Pupil, i: int) -> tuple[WavefrontSensor, float]:
     st = cfg.stage(i)
     lam = BANDS_M[cfg.beam.band(i)][0]
     if st.wfs == "shack-hartmann":
@@ -157,11 +158,16 @@ def _build_wfs(cfg: SystemConfig, pupil: Pupil, i: int):
                         min_illumination=st.min_illumination, fft_px=fft), lam
 
 
-def interaction_matrix(wfs, dm: DeformableMirror, commands: np.ndarray, pupil: Pupil,
-                       wavelength_m: float, amplitude_rad: float = PUSH_PULL_RAD) -> np.ndarray:
+def interaction_matrix(wfs: WavefrontSensor, dm: DeformableMirror, commands: np.ndarray,
+                       pupil: Pupil, wavelength_m: float,
+                       amplitude_rad: float = PUSH_PULL_RAD) -> np.ndarray:
     """Noise-free push-pull interaction matrix of the DM ``commands`` (columns: one
     actuator vector each, e.g. the identity for a zonal matrix or KL modes of unit RMS),
-    applied with ``amplitude_rad`` x lambda / 2 pi; signal per metre of command."""
+    applied with ``amplitude_rad`` x lambda / 2 pi; signal per metre of command.  The DM
+    surfaces are pupil-pixel vectors of ``pupil``, the sensor's own (checked)."""
+    if wfs.pupil_mask.shape != pupil.mask.shape:
+        raise ValueError(f"the WFS is on a {wfs.pupil_mask.shape} pupil grid, the DM on "
+                         f"{pupil.mask.shape}")
     amp_m = amplitude_rad * wavelength_m / (2 * np.pi)
     # a thresholded CoG (threshold in e-) is calibrated on a bright source (threshold 1e-6 of
     # the subaperture's flux): at 1 photon a threshold of ~0.2 e- would blank every window
@@ -169,13 +175,10 @@ def interaction_matrix(wfs, dm: DeformableMirror, commands: np.ndarray, pupil: P
         else None
     photons = 1.0 if not t else 1e6 * t
     cols = []
-    opd = np.zeros(pupil.mask.shape)
     for j in range(commands.shape[1]):
         shape = dm.surface_m(commands[:, j])
-        opd[pupil.mask] = amp_m * shape
-        plus = wfs.measure(opd, photons)
-        opd[pupil.mask] = -amp_m * shape
-        minus = wfs.measure(opd, photons)
+        plus = wfs.measure(amp_m * shape, photons)
+        minus = wfs.measure(-amp_m * shape, photons)
         cols.append((plus - minus) / (2 * amp_m))
     return np.column_stack(cols)
 

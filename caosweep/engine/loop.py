@@ -263,7 +263,6 @@ class _Job:
                 shared[ckey] = (calibrate_coarse_stage2(cfg, cache_dir=cache_dir),
                                 coarse.mask, sampling_operator(pupil, coarse))
             self.s2, self.mask_c, self.sample_op = shared[ckey]
-            self.opd_c = np.zeros(self.mask_c.shape)
             if self.dm2_mirror.n_valid != self.s2.dm.n_valid:
                 raise RuntimeError("fast path: the binned-pupil DM2 has a different set of "
                                    "valid actuators")
@@ -316,13 +315,11 @@ class _Job:
         if self.lowpass2 is not None:
             r2 = self.lowpass2.filter_pupil(r2)
         if not self.fast:
-            self.opd_map[self.mask] = r2
-            sig = s2.wfs.measure(self.opd_map, self.ph2, self.rng2, self.ron2, self.gauss_e)
+            sig = s2.wfs.measure(r2, self.ph2, self.rng2, self.ron2, self.gauss_e)
             return s2.reconstruct(sig) if self.R2mv is None else self.R2mv(sig)
         # fast path: the residual sampled on the pupil binned by b (optics.pupil)
-        self.opd_c[self.mask_c] = self.sample_op @ r2
-        return s2.reconstruct(s2.wfs.measure(self.opd_c, self.ph2, self.rng2, self.ron2,
-                                             self.gauss_e))
+        return s2.reconstruct(s2.wfs.measure(self.sample_op @ r2, self.ph2, self.rng2,
+                                             self.ron2, self.gauss_e))
 
     def step(self, k: int, phi: np.ndarray, wfe_turb: np.ndarray) -> bool:
         """Advance by step ``k`` with the turbulence ``phi`` (pupil pixels); False once the
@@ -343,9 +340,9 @@ class _Job:
             self.dm2 = self.dm2_mirror.surface_m(self.s2.commands(u2))
         if k % n_sub == n_sub - 1:                   # end of a stage-1 frame
             r1_mean = self.acc1 / n_sub
-            self.opd_map[self.mask] = r1_mean if self.lowpass1 is None \
-                else self.lowpass1.filter_pupil(r1_mean)
-            m1 = self.s1.reconstruct(self.s1.wfs.measure(self.opd_map, self.ph1,
+            if self.lowpass1 is not None:
+                r1_mean = self.lowpass1.filter_pupil(r1_mean)
+            m1 = self.s1.reconstruct(self.s1.wfs.measure(r1_mean, self.ph1,
                                                          self.rng1, self.ron1, self.gauss_e))
             u1 = self.ctl1.step(m1)
             self.dm1 = self.s1.dm.surface_m(self.s1.commands(u1))

@@ -167,7 +167,8 @@ def modal_optical_gains(wfs, dm, commands: np.ndarray, interaction: np.ndarray, 
 
     Parameters
     ----------
-    wfs : the wavefront sensor (``measure(opd_map, photons)``), e.g. the stage-2 Pyramid.
+    wfs : the wavefront sensor (:class:`caosweep.optics.wfs.WavefrontSensor`), e.g. the
+        stage-2 Pyramid.
     dm : its deformable mirror (``surface_m(commands)`` over the pupil pixels).
     commands : (n_act, n_modes) modal commands (``basis.commands``), one mode per column.
     interaction : (n_meas, n_modes) flat-wavefront interaction matrix of those commands,
@@ -199,15 +200,12 @@ def modal_optical_gains(wfs, dm, commands: np.ndarray, interaction: np.ndarray, 
     if np.any(norm2 <= 0):
         raise ValueError("interaction matrix has an all-zero column (unsensed mode)")
     out = np.empty((screens.shape[0], n_modes))
-    opd = np.zeros(pupil.mask.shape)
     for i in range(n_modes):
         push = amp_m * dm.surface_m(commands[:, i])
         d0 = interaction[:, i]
         for k, phi in enumerate(screens):
-            opd[pupil.mask] = phi + push
-            plus = wfs.measure(opd, 1.0)
-            opd[pupil.mask] = phi - push
-            minus = wfs.measure(opd, 1.0)
+            plus = wfs.measure(phi + push, 1.0)
+            minus = wfs.measure(phi - push, 1.0)
             out[k, i] = d0 @ ((plus - minus) / (2 * amp_m)) / norm2[i]
     return out
 

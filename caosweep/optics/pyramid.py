@@ -53,6 +53,7 @@ from numba import njit
 
 from .detector import add_detector_noise
 from .pupil import Pupil
+from .wfs import place_on_grid
 
 # ---- 1-D pyramid operator -----------------------------------------------------------
 
@@ -328,6 +329,11 @@ class Pyramid:
     _buf_t: np.ndarray         # (n, 4n) float32 scratch row-transformed field
     _buf_q: np.ndarray         # (2n, 4n) float32 scratch R T
     _buf_ph: np.ndarray        # (n, n) float32 scratch phase [rad]
+    #: (n, n) bool pupil pixels of the OPD vectors :meth:`measure` takes
+    #: (:class:`caosweep.optics.wfs.WavefrontSensor`), and the float64 scratch grid they
+    #: are placed on (zeros outside the pupil)
+    pupil_mask: np.ndarray | None = None
+    _grid: np.ndarray | None = None
 
     @property
     def n_valid(self) -> int:
@@ -442,9 +448,13 @@ class Pyramid:
     def measure(self, opd_m: np.ndarray, photons_per_subap: float,
                 rng: np.random.Generator | None = None, ron_e: float = 0.0,
                 gaussian_above_e: float = 0.0) -> np.ndarray:
-        """``signal(frame(opd_m, photons_per_subap, rng, ron_e))``."""
-        return self.signal(self.frame(opd_m, photons_per_subap, rng, ron_e,
-                                          gaussian_above_e))
+        """``signal(frame(opd, photons_per_subap, rng, ron_e))`` of the OPD ``opd_m``
+        over the pupil pixels (``pupil_mask`` order; the
+        :class:`caosweep.optics.wfs.WavefrontSensor` interface), placed on the pupil grid
+        with zeros outside the pupil."""
+        opd = place_on_grid(opd_m, self.pupil_mask, self._grid)
+        return self.signal(self.frame(opd, photons_per_subap, rng, ron_e,
+                                      gaussian_above_e))
 
 
 def _images_fft(opd_m, amplitude, wavelength_m, fft_px, shift_px, px_per_subap):
@@ -524,7 +534,8 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
                   _buf_g=np.empty((2 * n, 2 * n), np.float32),
                   _buf_t=np.empty((n, 4 * n), np.float32),
                   _buf_q=np.empty((2 * n, 4 * n), np.float32),
-                  _buf_ph=np.empty((n, n), np.float32))
+                  _buf_ph=np.empty((n, n), np.float32), pupil_mask=pupil.mask,
+                  _grid=np.zeros((n, n)))
     flat = pyr.images(np.zeros((n, n)))
     ref = pyr.raw_signal(flat)
     for a in (valid, illumination, iy, ix, amp, pyr._amplitude32, r_plus, r_minus, r_stack,

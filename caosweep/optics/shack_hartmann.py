@@ -45,6 +45,7 @@ from .detector import add_detector_noise
 from .kernels import SINCOS_MAX_ARG, sincos
 from .pupil import Pupil
 from .spatial_filter import FieldStop, make_field_stop
+from .wfs import place_on_grid
 
 # ---- interpolation of the OPD map -----------------------------------------------------
 
@@ -502,6 +503,11 @@ class ShackHartmann:
     #: denominator of the expected-flux centroid; includes a field stop's flux loss), or
     #: None: the measured CoG.
     expected_flux: np.ndarray | None = None
+    #: (n, n) bool pupil pixels of the OPD vectors :meth:`measure` takes
+    #: (:class:`caosweep.optics.wfs.WavefrontSensor`), and the scratch grid they are placed
+    #: on (zeros outside the pupil; one instance per thread, like the pyramid's buffers).
+    pupil_mask: np.ndarray | None = None
+    _grid: np.ndarray | None = None
 
     @property
     def n_valid(self) -> int:
@@ -632,9 +638,12 @@ class ShackHartmann:
     def measure(self, opd_m: np.ndarray, photons_per_subap: float,
                 rng: np.random.Generator | None = None, ron_e: float = 0.0,
                 gaussian_above_e: float = 0.0) -> np.ndarray:
-        """``slopes(frame(opd_m, photons_per_subap, rng, ron_e), photons_per_subap)``
-        [px]."""
-        return self.slopes(self.frame(opd_m, photons_per_subap, rng, ron_e,
+        """``slopes(frame(opd, photons_per_subap, rng, ron_e), photons_per_subap)`` [px]
+        of the OPD ``opd_m`` over the pupil pixels (``pupil_mask`` order; the
+        :class:`caosweep.optics.wfs.WavefrontSensor` interface), placed on the pupil grid
+        with zeros outside the pupil."""
+        opd = place_on_grid(opd_m, self.pupil_mask, self._grid)
+        return self.slopes(self.frame(opd, photons_per_subap, rng, ron_e,
                                       gaussian_above_e), photons_per_subap)
 
     def tilt_to_pixels(self, tilt_rad: float) -> float:
@@ -754,7 +763,8 @@ def make_shack_hartmann(pupil: Pupil, n_subap: int, wavelength_m: float,
                        spatial_filter=make_field_stop(n, pupil.pixel_m, subap_m,
                                                       spatial_filter_lambda_d)
                        if spatial_filter_lambda_d > 0 else None,
-                       _pupil_amplitude=pupil.amplitude, **arrays)
+                       _pupil_amplitude=pupil.amplitude, pupil_mask=pupil.mask,
+                       _grid=np.zeros((n, n)), **arrays)
     flat = sh.spots(np.zeros((n, n)))
     if expected_flux:
         energy = flat.sum(axis=(1, 2))
