@@ -20,4 +20,21 @@ depend on the sign; :mod:`~caosweep.control.integrator` and
 :mod:`~caosweep.control.timedomain` both follow it.
 
 The derivations are in ``docs/CONTROL.md``.
+
+**One factory.**  :func:`make_controller` is the one place where a stage's configuration
+becomes its controller (:class:`~caosweep.control.base.Controller`); the loop
+(engine/stage.py) builds both stages through it.
 """
+
+from __future__ import annotations
+
+from caosweep.control.base import Controller
+from caosweep.control.integrator import DelayedIntegrator
+
+
+def make_controller(stage_cfg, n_modes: int) -> Controller:
+    """The controller of one stage for ``n_modes`` modes from its configuration section
+    (``stage_cfg``: a config.StageConfig, ``stage1`` or ``stage2``): today the
+    :class:`~caosweep.control.integrator.DelayedIntegrator` of gain ``stage_cfg.gain`` and
+    delay ``stage_cfg.delay_frames`` frames."""
+    return DelayedIntegrator(n_modes, stage_cfg.gain, stage_cfg.delay_frames)

@@ -56,6 +56,9 @@ RECONSTRUCTOR_RCOND = 1e-3
 #: fall off smoothly to 1/19 of the largest, then jump to 1/31 and 1/70 for the last 16
 #: directions: the threshold sits in that gap.
 SENSED_RCOND = 0.04
+#: Smallest optical gain the compensation divides by (guards against a diverging
+#: 1 / OG for an unsensed mode; never reached at the paper's operating points).
+COMPENSATION_FLOOR = 0.05
 #: r0 used to order the KL modes (variances scale as r0^(-5/3)) [m at 550 nm].
 KL_REFERENCE_R0_M = 0.1
 
@@ -186,6 +189,33 @@ def interaction_matrix(wfs: WavefrontSensor, dm: DeformableMirror, commands: np.
 def reconstructor(interaction: np.ndarray, rcond: float = RECONSTRUCTOR_RCOND) -> np.ndarray:
     """Truncated-SVD least-squares reconstructor (pseudo-inverse)."""
     return np.linalg.pinv(interaction, rcond=rcond)
+
+
+def compensated_reconstructor(reconstructor: np.ndarray, optical_gains: np.ndarray,
+                              floor: float = COMPENSATION_FLOOR) -> np.ndarray:
+    """Modal optical-gain compensation (Deo et al. 2018; engine.optical_gains estimates the
+    gains): ``diag(1 / OG) R``.
+
+    Each modal estimate is divided by its optical gain (clipped below at ``floor``), so
+    that a mode seen with gain ``OG_i`` is reconstructed at its true amplitude.
+
+    Parameters
+    ----------
+    reconstructor : (n_modes, n_meas) modal reconstructor.
+    optical_gains : (n_modes,) optical gains.
+    floor : smallest gain divided by.
+
+    Returns
+    -------
+    (n_modes, n_meas) compensated reconstructor (a new array).
+    """
+    og = np.asarray(optical_gains, dtype=np.float64)
+    if og.shape != (reconstructor.shape[0],):
+        raise ValueError(f"optical_gains must have shape ({reconstructor.shape[0]},), "
+                         f"got {og.shape}")
+    if not np.all(np.isfinite(og)):
+        raise ValueError("optical_gains must be finite")
+    return reconstructor / np.maximum(og, floor)[:, None]
 
 
 def _calibrate_stage(cfg: SystemConfig, i: int, pupil: Pupil, cached: dict | None,

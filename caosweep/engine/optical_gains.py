@@ -40,7 +40,8 @@ normalising flux ``F``; ``docs/physics/optical_gains.md``).
 
 Compensation (optional, off by default as in the paper): the modal estimate of mode ``i``
 is divided by ``OG_i``, i.e. the reconstructor becomes ``diag(1 / OG) R``
-(:func:`compensated_reconstructor`).
+(:func:`compensated_reconstructor`, in :mod:`caosweep.engine.calibration` beside the
+reconstructor, re-exported here).
 """
 
 from __future__ import annotations
@@ -52,7 +53,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from caosweep.config import ConfigWarning, SystemConfig, apply_overrides
-from caosweep.engine.calibration import PUSH_PULL_RAD, Calibration, calibrate
+from caosweep.engine.calibration import (  # noqa: F401  (compensation: re-exported)
+    COMPENSATION_FLOOR,
+    PUSH_PULL_RAD,
+    Calibration,
+    calibrate,
+    compensated_reconstructor,
+)
+from caosweep.engine.lockstep import run_lockstep
 
 #: Default number of stage-1 residual screens averaged (open choice; the scatter of the
 #: mean gain over 10 screens is < 1 % at full size, docs/physics/optical_gains.md).
@@ -61,9 +69,6 @@ DEFAULT_N_SCREENS = 10
 #: crossing time of a stage-1 subaperture by the 15 m/s ground layer is 0.2/15 = 13 ms,
 #: so consecutive screens are mostly decorrelated at the scales that matter).
 DEFAULT_SPACING_S = 0.01
-#: Smallest optical gain the compensation divides by (guards against a diverging
-#: 1 / OG for an unsensed mode; never reached at the paper's operating points).
-COMPENSATION_FLOOR = 0.05
 #: The CAO iteration stops when the mean gain changes by less than this fraction (issue 16).
 DEFAULT_TOLERANCE = 0.02
 #: At most this many CAO runs (the first without compensation); measured: 2-3 suffice.
@@ -210,32 +215,6 @@ def modal_optical_gains(wfs, dm, commands: np.ndarray, interaction: np.ndarray, 
     return out
 
 
-def compensated_reconstructor(reconstructor: np.ndarray, optical_gains: np.ndarray,
-                              floor: float = COMPENSATION_FLOOR) -> np.ndarray:
-    """Modal optical-gain compensation (Deo et al. 2018): ``diag(1 / OG) R``.
-
-    Each modal estimate is divided by its optical gain (clipped below at ``floor``), so
-    that a mode seen with gain ``OG_i`` is reconstructed at its true amplitude.
-
-    Parameters
-    ----------
-    reconstructor : (n_modes, n_meas) modal reconstructor.
-    optical_gains : (n_modes,) optical gains.
-    floor : smallest gain divided by.
-
-    Returns
-    -------
-    (n_modes, n_meas) compensated reconstructor (a new array).
-    """
-    og = np.asarray(optical_gains, dtype=np.float64)
-    if og.shape != (reconstructor.shape[0],):
-        raise ValueError(f"optical_gains must have shape ({reconstructor.shape[0]},), "
-                         f"got {og.shape}")
-    if not np.all(np.isfinite(og)):
-        raise ValueError("optical_gains must be finite")
-    return reconstructor / np.maximum(og, floor)[:, None]
-
-
 class ResidualScreenCollector:
     """Loop observer keeping a copy of the residual of ``stage`` (1: the stage-1 residual
     ``r1``, 2: the CAO residual ``r2`` the pyramid measures) every ``every_steps`` steps
@@ -312,15 +291,14 @@ def collect_residuals(cfg: SystemConfig, n_screens: int = DEFAULT_N_SCREENS,
     the CAO residual ``r2`` of a CAO run compensated by ``optical_gains`` (uncompensated if
     None), or the stage-1 residual of a stage-1 run.  Raises RuntimeError if the loop
     diverges."""
-    from caosweep.engine.loop import simulate
-
     cao = operating_point == "cao"
     run_cfg = residual_config(cfg, n_screens, spacing_s, operating_point,
                               compensate=optical_gains is not None)
     every = max(1, int(round(spacing_s / cfg.step_s)))
     obs = ResidualScreenCollector(every, n_screens, stage=2 if cao else 1)
-    res = simulate(run_cfg, calibration=calibration, cache_dir=cache_dir, observer=obs,
-                   optical_gains=optical_gains if cao else None)
+    # the loop itself (engine.lockstep): this run is compensated only by the gains given
+    res = run_lockstep([run_cfg], calibrations=[calibration], cache_dir=cache_dir,
+                       observers=[obs], optical_gains=[optical_gains if cao else None])[0]
     if res.status != "ok":
         raise RuntimeError(f"{'CAO' if cao else 'stage-1'} run for the residual screens: "
                            f"{res.status} ({res.message})")

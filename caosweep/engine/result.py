@@ -1,4 +1,6 @@
-"""The plain result of one job (no file I/O here: store/ writes it, cli/ prints it)."""
+"""The plain result of one job (no file I/O here: store/ writes it, cli/ prints it), the
+per-step WFE series it is made from, and :func:`job_result`, its assembly at the end of
+the loop."""
 
 from __future__ import annotations
 
@@ -6,6 +8,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from caosweep.optics.photometry import photons_per_subap_frame
 
 
 @dataclass
@@ -84,3 +88,61 @@ class JobResult:
             "calibration_wall_s": self.calibration_wall_s,
             "loop_wall_s": self.loop_wall_s, "wall_s": self.wall_s,
         }
+
+
+@dataclass
+class WfeSeries:
+    """Per-step piston-removed RMS [m] of the stage-1 and stage-2 residuals of one job
+    (stage 2: NaN when not run; the turbulence's is the batch's) and ``done``, the steps
+    run (fewer than the series' length if the job stopped)."""
+
+    stage1: np.ndarray
+    stage2: np.ndarray
+    done: int
+
+    @classmethod
+    def empty(cls, n_steps: int) -> WfeSeries:
+        return cls(np.zeros(n_steps), np.full(n_steps, np.nan), n_steps)
+
+
+def job_result(cfg, series: WfeSeries, wfe_turbulence_m: np.ndarray, burn_steps: int,
+               monitor, science, *, keep_step_series: bool, optical_gains, calibration_key:
+               str, calibration_wall_s: float, loop_wall_s: float, wall_s: float
+               ) -> JobResult:
+    """Assemble the :class:`JobResult` of a job of ``cfg`` (a SystemConfig): WFE means over
+    the steps after the burn-in (at least the last one), the status of the ``monitor``
+    (engine.divergence.DivergenceMonitor), the science metrics of ``science``
+    (engine.long_exposure.ScienceAccumulator.summary), the per-frame WFE series [nm] and,
+    if ``keep_step_series``, the per-step one; ``optical_gains``: those the stage-2
+    reconstructor was compensated by, or None."""
+    run, n_sub = cfg.run, cfg.rate_ratio
+    two = run.stages == 2
+    done = series.done
+    wfe_turb, wfe_1, wfe_2 = wfe_turbulence_m, series.stage1, series.stage2
+    sl = slice(min(burn_steps, max(done - 1, 0)), done)
+
+    def rms_nm(values):
+        v = values[sl]
+        return float(np.sqrt(np.mean(v ** 2)) * 1e9) if v.size else float("nan")
+
+    wfe_t, wfe_s1 = rms_nm(wfe_turb), rms_nm(wfe_1)
+    wfe_s2 = rms_nm(wfe_2) if two else float("nan")
+    frames_done = done // n_sub
+    steps = np.column_stack([wfe_turb[:done], wfe_1[:done], wfe_2[:done]])
+    return JobResult(
+        status=monitor.status, message=monitor.message, diverged_at_s=monitor.diverged_at_s,
+        stages=run.stages, seed=run.seed,
+        wfe_turbulence_nm=wfe_t, wfe_stage1_nm=wfe_s1, wfe_stage2_nm=wfe_s2,
+        wfe_nm=wfe_s2 if two else wfe_s1,
+        stage1_photons_per_subap_frame=photons_per_subap_frame(cfg, 1),
+        stage2_photons_per_subap_frame=photons_per_subap_frame(cfg, 2),
+        gain1=cfg.stage1.gain, gain2=cfg.stage2.gain,
+        **science.summary(cfg.science, monitor.status == "ok"),
+        stage1_frames=frames_done,
+        wfe_series_nm=steps[:frames_done * n_sub].reshape(frames_done, n_sub, 3)
+        .mean(axis=1) * 1e9 if frames_done else np.zeros((0, 3)),
+        wfe_step_series_nm=steps * 1e9 if keep_step_series else None,
+        optical_gain_compensation=optical_gains is not None,
+        stage2_optical_gains=optical_gains,
+        calibration_key=calibration_key, calibration_wall_s=calibration_wall_s,
+        loop_wall_s=loop_wall_s, wall_s=wall_s)
