@@ -17,8 +17,10 @@ process may even crash), while a part file fails cleanly (store.parts: written a
 
 Jobs that share one turbulence (engine.loop.turbulence_group: same r0, seed, duration...)
 are sent to a worker together, up to ``batch_size`` at a time (``--batch``), and run in lock
-step (engine.loop.simulate_batch): the atmosphere is computed once per step for the batch,
-and each job's numbers are exactly those it gives alone, whatever its batch.
+step with their optional outputs (engine.job.run_jobs over engine.loop.simulate_batch): the
+atmosphere is computed once per step for the batch, and each job's numbers are exactly those
+it gives alone, whatever its batch.  The workers only turn engine.job.JobOutputs into
+records (:func:`_record`).
 
 The optional output "budget" (``sweep.outputs``) is a last phase: once the grid is done,
 one error budget (engine.budget, six loops for both sections) per flux point and section,
@@ -88,31 +90,17 @@ def _set_worker_threads() -> None:
         os.environ.setdefault(var, "1")
 
 
-def _record(cfg, key: str, res, observer, cache_dir, outputs: tuple[str, ...]) -> dict:
-    """The stored record of one finished simulation, with the optional outputs."""
-    rec = hdf5.record_from_result(key, res)
-    if observer is not None and res.status == "ok":
-        from caosweep.engine.speckle import speckle_arrays
-
-        arr = speckle_arrays(observer.result())
-        rec["speckle_corr"] = arr["speckle_corr"]
-        rec["decorrelation_time_s"] = arr["decorrelation_time_s"]
-        rec["speckle_lag_s"] = arr["speckle_lag_s"]
-    if "optical_gains" in outputs and cfg.run.stages == 2 and res.status == "ok":
-        from caosweep.engine.optical_gains import estimate_optical_gains
-
-        og = estimate_optical_gains(cfg, cache_dir=cache_dir)
-        rec["optical_gains"] = np.asarray(og.gains, float)
-        rec["optical_gain_mean"] = float(og.mean)
+def _record(key: str, out) -> dict:
+    """The stored record of one finished job (an engine.job.JobOutputs): the loop's result
+    with the optional outputs it carries."""
+    rec = hdf5.record_from_result(key, out.result)
+    if out.speckle is not None:
+        for name in ("speckle_corr", "decorrelation_time_s", "speckle_lag_s"):
+            rec[name] = out.speckle[name]
+    if out.optical_gains is not None:
+        rec["optical_gains"] = np.asarray(out.optical_gains.gains, float)
+        rec["optical_gain_mean"] = float(out.optical_gains.mean)
     return rec
-
-
-def _observer(cfg, outputs: tuple[str, ...]):
-    if "speckle" not in outputs:
-        return None
-    from caosweep.engine.speckle import make_speckle_observer
-
-    return make_speckle_observer(cfg)
 
 
 def _failed(key: str, exc: Exception) -> dict:
@@ -122,22 +110,18 @@ def _failed(key: str, exc: Exception) -> dict:
 
 def run_job(cfg_json: str, key: str, cache_dir: str | None,
             outputs: tuple[str, ...] = ()) -> dict:
-    """Worker entry point: run one job from its configuration JSON; never raises.
-
-    ``outputs`` may ask for "speckle" (the streaming speckle autocorrelation of the
-    coronagraphic frames, engine.speckle; stored as /results/speckle_corr (3, n_lags),
-    decorrelation_time_s (3,), and /results/speckle_lag_s) and "optical_gains" (the stage-2
-    pyramid optical gains at this job's operating point, engine.optical_gains; CAO jobs only;
-    /results/optical_gains (n_modes,) and the scalar optical_gain_mean)."""
+    """Worker entry point: run one job from its configuration JSON with its optional
+    ``outputs`` (engine.job.run_job: "speckle", stored as /results/speckle_corr
+    (3, n_lags), decorrelation_time_s (3,) and /results/speckle_lag_s; "optical_gains",
+    CAO jobs only, /results/optical_gains (n_modes,) and the scalar optical_gain_mean);
+    never raises."""
     _set_worker_threads()
     try:
         from caosweep.config import config_from_dict
-        from caosweep.engine.loop import simulate
+        from caosweep.engine import job
 
         cfg = config_from_dict(json.loads(cfg_json))
-        observer = _observer(cfg, outputs)
-        res = simulate(cfg, cache_dir=cache_dir, observer=observer)
-        return _record(cfg, key, res, observer, cache_dir, outputs)
+        return _record(key, job.run_job(cfg, outputs, cache_dir))
     except Exception as exc:                          # recorded, the sweep goes on
         return _failed(key, exc)
 
@@ -145,7 +129,7 @@ def run_job(cfg_json: str, key: str, cache_dir: str | None,
 def run_batch(cfg_jsons: tuple[str, ...], keys: tuple[str, ...], cache_dir: str | None,
               outputs: tuple[str, ...] = ()) -> list[dict]:
     """Worker entry point for jobs that share one turbulence (engine.loop.turbulence_group):
-    run them in lock step (engine.loop.simulate_batch; each job's numbers are those it gives
+    run them in lock step (engine.job.run_jobs; each job's numbers are those it gives
     alone) and return their records; never raises.  If the batch fails as a whole, each job
     is run alone, so one bad job fails alone."""
     if len(cfg_jsons) == 1:
@@ -153,31 +137,29 @@ def run_batch(cfg_jsons: tuple[str, ...], keys: tuple[str, ...], cache_dir: str 
     _set_worker_threads()
     try:
         from caosweep.config import config_from_dict
-        from caosweep.engine.loop import simulate_batch
+        from caosweep.engine import job
 
         cfgs = [config_from_dict(json.loads(c)) for c in cfg_jsons]
-        observers = [_observer(c, outputs) for c in cfgs]
-        results = simulate_batch(cfgs, cache_dir=cache_dir, observers=observers)
-        return [_record(c, k, r, o, cache_dir, outputs)
-                for c, k, r, o in zip(cfgs, keys, results, observers)]
+        return [_record(k, out) for k, out in zip(keys, job.run_jobs(cfgs, outputs,
+                                                                      cache_dir))]
     except Exception:
         return [run_job(c, k, cache_dir, outputs) for c, k in zip(cfg_jsons, keys)]
 
 
 def run_budget_job(cfg_json: str, key: str, cache_dir: str | None) -> dict:
-    """Worker entry point of a budget job: the error budget (engine.budget.run_budget) of
-    the section ``run.stages`` of its configuration selects (1: stage 1 alone, 2: CAO), as
-    a store record (store.hdf5.record_from_budget); never raises."""
+    """Worker entry point of a budget job: the error budget (engine.job.run_job with
+    ``budget``) of the section ``run.stages`` of its configuration selects (1: stage 1
+    alone, 2: CAO), as a store record (store.hdf5.record_from_budget); never raises."""
     _set_worker_threads()
     try:
         from caosweep.config import config_from_dict
-        from caosweep.engine.budget import SECTIONS, run_budget
+        from caosweep.engine import job
+        from caosweep.engine.budget import SECTIONS
 
         cfg = config_from_dict(json.loads(cfg_json))
-        t0 = time.perf_counter()
-        b = run_budget(cfg, cache_dir=cache_dir, stages=(cfg.run.stages,))
-        return hdf5.record_from_budget(key, b.summary(), SECTIONS[cfg.run.stages],
-                                       time.perf_counter() - t0)
+        out = job.run_job(cfg, cache_dir=cache_dir, budget=True)
+        return hdf5.record_from_budget(key, out.budget.summary(), SECTIONS[cfg.run.stages],
+                                       out.budget_wall_s)
     except Exception as exc:                          # recorded, the sweep goes on
         return _failed(key, exc)
 
