@@ -70,7 +70,7 @@ class JobLoop:
 
     def __init__(self, cfg: SystemConfig, stage1, stage2, science: ScienceAccumulator,
                  monitor: DivergenceMonitor, series: WfeSeries, burn_steps: int,
-                 observer=None, **record):
+                 observer=None, result_fields: dict | None = None):
         self.cfg = cfg
         self.stage1, self.stage2 = stage1, stage2          # stage2 None: stage 1 alone
         self.science = science
@@ -79,7 +79,9 @@ class JobLoop:
         self.burn_steps = burn_steps
         self._on_r1 = _hook(observer, "stage1_residual")
         self._on_r2 = _hook(observer, "stage2_residual")
-        self.record = record     # result fields fixed at the start (photons, gains, keys)
+        # keyword arguments of result.job_result fixed at the start (keep_step_series,
+        # optical_gains, calibration_key, calibration_wall_s)
+        self.result_fields = dict(result_fields or {})
 
     def step(self, k: int, phi: np.ndarray, wfe_turb: np.ndarray) -> bool:
         """Advance by step ``k`` with the turbulence ``phi`` (pupil pixels [m]); False once
@@ -110,7 +112,8 @@ class JobLoop:
         """The job's :class:`JobResult` (``wfe_turb``: the batch's turbulence series [m];
         walls: this job's share of the batch's [s])."""
         return job_result(self.cfg, self.series, wfe_turb, self.burn_steps, self.monitor,
-                          self.science, loop_wall_s=loop_wall, wall_s=wall, **self.record)
+                          self.science, loop_wall_s=loop_wall, wall_s=wall,
+                          **self.result_fields)
 
 
 def _calibrations(cfg: SystemConfig, calibration: Calibration | None, cache_dir,
@@ -166,8 +169,9 @@ def build_job(cfg: SystemConfig, calibration: Calibration | None, cache_dir, obs
                    DivergenceMonitor(cfg.rate_ratio, cfg.step_s, run.divergence_factor,
                                      turbulence),
                    WfeSeries.empty(n_steps), burn_steps, observer,
-                   keep_step_series=keep_step_series, optical_gains=og,
-                   calibration_key=cal.key, calibration_wall_s=t_cal)
+                   result_fields={"keep_step_series": keep_step_series,
+                                  "optical_gains": og, "calibration_key": cal.key,
+                                  "calibration_wall_s": t_cal})
 
 
 def run_lockstep(cfgs: list[SystemConfig], calibrations: list | None = None,
