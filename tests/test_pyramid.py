@@ -11,6 +11,7 @@ from caosweep.optics.pyramid import (
     _images_fft,
     bin_images_numba,
     bin_images_numpy,
+    checkerboard_blocks,
     hilbert_kernel,
     make_pyramid,
     pyramid_operators,
@@ -134,6 +135,44 @@ def test_fast_images_equal_literal_fft_model(pup, rng, fft_px):
     # float32 arithmetic: signal error negligible against the signal itself
     s_fast, s_ref = py.signal(fast), py.signal(ref)
     assert np.abs(s_fast - s_ref).max() < 1e-5 * np.abs(s_ref).max()
+
+
+def test_checkerboard_path_equals_dense_products(pup, pyr, rng):
+    # the closed-form operators vanish at even lags, so images() runs the half-length
+    # products on the even / odd pixels; the dense float32 products are its reference
+    # (identical to the bit with a BLAS that sums in order, as OpenBLAS does here)
+    assert pyr._split is not None
+    assert checkerboard_blocks(*pyramid_operators(216, 120, 480)) is None
+    assert make_pyramid(pup, 18, LAM, fft_px=480)._split is None
+    for rms in (0.1, 1.0, 3.0):
+        opd = _aberrated(pup.n, rng, rms)
+        fast = pyr.images(opd)
+        dense = pyr._images_dense()          # the same field, left in the scratch buffer
+        assert np.abs(fast - dense).max() <= 1e-6 * dense.max()
+    # odd pupil sizes: unequal numbers of even and odd pixels
+    p15 = make_pupil(D, 1.16, 15)
+    py15 = make_pyramid(p15, 5, LAM, gap_px=5)
+    assert py15._split is not None
+    opd = _aberrated(15, rng)
+    fast = py15.images(opd)
+    assert np.abs(fast - py15._images_dense()).max() <= 1e-6 * fast.max()
+    assert np.abs(fast - py15.images_reference(opd)).max() < 2e-6 * fast.max()
+
+
+def test_float64_precision_equals_reference_and_float32_error_is_stated(pup, pyr, rng):
+    # float64: the closed-form reference to rounding; float32 (default): the signals of a
+    # typical residual within 1e-5 of the largest float64 signal (measured ~5e-7)
+    py64 = make_pyramid(pup, 18, LAM, precision="float64")
+    assert py64.precision == "float64" and pyr.precision == "float32"
+    for rms in (0.3, 1.0):
+        opd = _aberrated(pup.n, rng, rms)
+        ref = py64.images_reference(opd)
+        i64, i32 = py64.images(opd), pyr.images(opd)
+        assert np.abs(i64 - ref).max() < 1e-12 * ref.max()
+        s64, s32 = py64.signal(i64), pyr.signal(i32)
+        assert np.abs(s32 - s64).max() < 1e-5 * np.abs(s64).max()
+    with pytest.raises(ValueError, match="precision"):
+        make_pyramid(pup, 18, LAM, precision="float16")
 
 
 def test_bin_kernel_numba_equals_numpy(rng):

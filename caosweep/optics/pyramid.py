@@ -195,13 +195,15 @@ def bin_images_numpy(t: np.ndarray, q: np.ndarray, px_per_subap: int) -> np.ndar
 
 @njit(cache=True, fastmath=True)
 def bin_images_numba(t, q, px_per_subap):
-    """numba version of :func:`bin_images_numpy` (same formula and output; float32
-    intensities summed per detector-pixel row segment, float64 accumulation)."""
+    """numba version of :func:`bin_images_numpy` (same formula and output; intensities
+    summed per detector-pixel row segment in the precision of ``t``, float64
+    accumulation)."""
     n = t.shape[0]
     p = px_per_subap
     ns = n // p
     out = np.zeros((4, ns, ns))
-    row = np.empty(n, np.float32)
+    row = np.empty(n, t.dtype)
+    zero = np.zeros(1, t.dtype)[0]
     scale = 1.0 / (16.0 * p * p)
     for k in range(4):
         by = k % 2
@@ -216,7 +218,7 @@ def bin_images_numba(t, q, px_per_subap):
                 fi = t[i, c1 + j] + q[ri, c0 + j]
                 row[j] = fr * fr + fi * fi
             for b in range(ns):
-                acc = np.float32(0.0)
+                acc = zero
                 for jj in range(p):
                     acc += row[b * p + jj]
                 out[k, bi, b] += acc
@@ -224,6 +226,100 @@ def bin_images_numba(t, q, px_per_subap):
             for b in range(ns):
                 out[k, a, b] *= scale
     return out
+
+
+@njit(cache=True)
+def _row_transform_split_numba(s, g_even, g_odd, t_even, t_odd):
+    """:func:`_row_transform_numba` for the checkerboard operators (``R_s[j', j] = 0`` for
+    even ``j' - j``, :func:`checkerboard_blocks`): ``g_even = S_odd [B_+; B_-]^T`` holds the
+    columns ``j'`` even and ``g_odd = S_even [A_+; A_-]^T`` the odd ones; the rows ``i`` of
+    ``T`` go to ``t_even[i // 2]`` (even ``i``) or ``t_odd[i // 2]`` (odd ``i``), columns in
+    natural order ``[Tr_+, Tr_-, Ti_+, Ti_-]`` (same values as the dense kernel)."""
+    n = s.shape[1]
+    ne = (n + 1) // 2
+    no = n // 2
+    for i in range(n):
+        row = t_even[i // 2] if i % 2 == 0 else t_odd[i // 2]
+        for b in range(2):
+            for jj in range(ne):
+                j = 2 * jj
+                row[b * n + j] = s[i, j] - g_even[n + i, b * ne + jj]
+                row[(2 + b) * n + j] = s[n + i, j] + g_even[i, b * ne + jj]
+            for jj in range(no):
+                j = 2 * jj + 1
+                row[b * n + j] = s[i, j] - g_odd[n + i, b * no + jj]
+                row[(2 + b) * n + j] = s[n + i, j] + g_odd[i, b * no + jj]
+
+
+@njit(cache=True, fastmath=True)
+def bin_images_split_numba(t_even, t_odd, q_even, q_odd, px_per_subap):
+    """:func:`bin_images_numba` on the even/odd row blocks of the checkerboard path:
+    ``T`` row ``i`` is ``t_even[i // 2]`` / ``t_odd[i // 2]`` (even / odd ``i``) and
+    ``Q = [R_+; R_-] T`` row ``(b, i)`` is ``q_even[b ne + i // 2]`` / ``q_odd[b no + i // 2]``
+    (``ne, no`` = number of even, odd rows).  Same formula, order of operations and output
+    as :func:`bin_images_numba`."""
+    n = t_even.shape[1] // 4
+    ne = (n + 1) // 2
+    no = n // 2
+    p = px_per_subap
+    ns = n // p
+    out = np.zeros((4, ns, ns))
+    row = np.empty(n, t_even.dtype)
+    zero = np.zeros(1, t_even.dtype)[0]
+    scale = 1.0 / (16.0 * p * p)
+    for k in range(4):
+        by = k % 2
+        bx = k // 2
+        c0 = bx * n
+        c1 = (2 + bx) * n
+        for i in range(n):
+            if i % 2 == 0:
+                trow = t_even[i // 2]
+                qrow = q_even[by * ne + i // 2]
+            else:
+                trow = t_odd[i // 2]
+                qrow = q_odd[by * no + i // 2]
+            bi = i // p
+            for j in range(n):
+                fr = trow[c0 + j] - qrow[c1 + j]
+                fi = trow[c1 + j] + qrow[c0 + j]
+                row[j] = fr * fr + fi * fi
+            for b in range(ns):
+                acc = zero
+                for jj in range(p):
+                    acc += row[b * p + jj]
+                out[k, bi, b] += acc
+        for a in range(ns):
+            for b in range(ns):
+                out[k, a, b] *= scale
+    return out
+
+
+def checkerboard_blocks(r_plus: np.ndarray, r_minus: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The nonzero blocks of the operators when they are checkerboards, else None.
+
+    The discrete Hilbert kernel vanishes at even lags (:func:`hilbert_kernel`) and the
+    image shift ``2 c`` is even, so the closed-form operators satisfy ``R_s[j', j] = 0``
+    whenever ``j' - j`` is even: an odd output pixel depends only on the even input
+    pixels and vice versa.  Each product with ``R`` then splits into two products of half
+    the inner length (half the multiply-adds), with the terms of every sum in the same
+    order as in the dense product.
+
+    Returns
+    -------
+    ``(A, B)``: ``A = [R_+[odd, even]; R_-[odd, even]]`` (``2 no x ne``) and
+    ``B = [R_+[even, odd]; R_-[even, odd]]`` (``2 ne x no``), float64, with ``ne, no`` the
+    numbers of even and odd pixels; None when some entry at an even lag is nonzero (the
+    finite-``M`` operators).
+    """
+    n = r_plus.shape[0]
+    even_lag = (np.arange(n)[:, None] - np.arange(n)[None, :]) % 2 == 0
+    if np.any(r_plus[even_lag] != 0) or np.any(r_minus[even_lag] != 0):
+        return None
+    a = np.vstack([r_plus[1::2, 0::2], r_minus[1::2, 0::2]])
+    b = np.vstack([r_plus[0::2, 1::2], r_minus[0::2, 1::2]])
+    return a, b
 
 
 def slopes_numpy(frame: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, float]:
@@ -303,6 +399,9 @@ class Pyramid:
         (M -> infinity, the default).
     reference_signal : (n_meas,) noise-free signal of a flat wavefront (subtracted).
     flat_images : (4, n_subap, n_subap) noise-free images of a flat wavefront.
+    precision : "float32" (default) or "float64", the arithmetic of :meth:`images`
+        (float32: images within 2e-6 of the peak, signals within 1e-5 of the largest
+        signal of the float64 result; tested).
     """
 
     n_subap: int
@@ -315,19 +414,25 @@ class Pyramid:
     fft_px: int | None
     reference_signal: np.ndarray
     flat_images: np.ndarray
+    precision: str
     _amplitude: np.ndarray     # (n, n) float64 pupil amplitude
-    _amplitude32: np.ndarray   # (n, n) float32 pupil amplitude
+    _amplitude32: np.ndarray   # (n, n) pupil amplitude in the working precision
     _r_plus: np.ndarray        # (n, n) float64 R_+
     _r_minus: np.ndarray       # (n, n) float64 R_-
-    _r_stack: np.ndarray       # (2n, n) float32 [R_+; R_-]
-    _r_stack_t: np.ndarray     # (n, 2n) float32, its transpose (contiguous)
+    _r_stack: np.ndarray       # (2n, n) [R_+; R_-], working precision (dense path)
+    _r_stack_t: np.ndarray     # (n, 2n) its transpose (contiguous)
     _iy: np.ndarray            # valid subaperture rows
     _ix: np.ndarray            # valid subaperture columns
-    _buf_s: np.ndarray         # (2n, n) float32 scratch [Er; Ei]
-    _buf_g: np.ndarray         # (2n, 2n) float32 scratch S R^T
-    _buf_t: np.ndarray         # (n, 4n) float32 scratch row-transformed field
-    _buf_q: np.ndarray         # (2n, 4n) float32 scratch R T
-    _buf_ph: np.ndarray        # (n, n) float32 scratch phase [rad]
+    _buf_s: np.ndarray         # (2n, n) scratch [Er; Ei]
+    _buf_g: np.ndarray         # (2n, 2n) scratch S R^T (dense path)
+    _buf_t: np.ndarray         # (n, 4n) scratch row-transformed field (dense path)
+    _buf_q: np.ndarray         # (2n, 4n) scratch R T (dense path)
+    _buf_ph: np.ndarray        # (n, n) scratch phase [rad]
+    # checkerboard path (checkerboard_blocks): (A, A^T, B, B^T) in the working precision
+    # and the scratch (S_even, S_odd, G_even, G_odd, T_even, T_odd, Q_even, Q_odd); None
+    # for the dense (finite-M) operators
+    _split: tuple | None
+    _split_buf: tuple | None
 
     @property
     def n_valid(self) -> int:
@@ -367,7 +472,7 @@ class Pyramid:
         Order ``(+x,+y), (+x,-y), (-x,+y), (-x,-y)``.
         """
         opd = self._check_opd(opd_m)
-        s, g, t, q, ph = self._buf_s, self._buf_g, self._buf_t, self._buf_q, self._buf_ph
+        s, ph = self._buf_s, self._buf_ph
         n = opd.shape[0]
         # E = A exp(i 2 pi opd / lambda) as [Er; Ei] in float32 (SIMD cos/sin)
         np.multiply(opd, 2.0 * np.pi / self.wavelength_m, out=ph, casting="same_kind")
@@ -375,6 +480,24 @@ class Pyramid:
         np.sin(ph, out=s[n:])
         s[:n] *= self._amplitude32
         s[n:] *= self._amplitude32
+        if self._split is None:
+            return self._images_dense()
+        # checkerboard operators: every product on the even / odd pixels separately
+        a, a_t, b, b_t = self._split
+        se, so, ge, go, te, to, qe, qo = self._split_buf
+        np.copyto(se, s[:, 0::2])
+        np.copyto(so, s[:, 1::2])
+        np.matmul(se, a_t, out=go)
+        np.matmul(so, b_t, out=ge)
+        _row_transform_split_numba(s, ge, go, te, to)
+        np.matmul(a, te, out=qo)
+        np.matmul(b, to, out=qe)
+        return bin_images_split_numba(te, to, qe, qo, self.px_per_subap)
+
+    def _images_dense(self) -> np.ndarray:
+        """The dense products of :meth:`images` on the field in ``_buf_s`` (any operators;
+        the finite-M path, and the checkerboard path's test reference)."""
+        s, g, t, q = self._buf_s, self._buf_g, self._buf_t, self._buf_q
         np.matmul(s, self._r_stack_t, out=g)
         _row_transform_numba(s, g, t)
         np.matmul(self._r_stack, t, out=q)
@@ -470,7 +593,8 @@ def _images_fft(opd_m, amplitude, wavelength_m, fft_px, shift_px, px_per_subap):
 
 
 def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 24,
-                 min_illumination: float = 0.5, fft_px: int | None = None) -> Pyramid:
+                 min_illumination: float = 0.5, fft_px: int | None = None,
+                 precision: str = "float32") -> Pyramid:
     """Build an unmodulated pyramid WFS on ``pupil``.
 
     Parameters
@@ -488,6 +612,8 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
         images.  The run time does not depend on M (precomputed operators); with
         ``4 c`` the signals differ from the limit by 10-20 %, with ``16 c`` by < 0.5 %
         (``docs/physics/pyramid.md``).
+    precision : "float32" (default) or "float64": the arithmetic of the image products
+        (float64 costs ~2x; see :class:`Pyramid`).
 
     Returns
     -------
@@ -502,13 +628,25 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
         raise ValueError(f"gap_px must be >= 0, got {gap_px}")
     if not 0 < min_illumination <= 1:
         raise ValueError(f"min_illumination must be in (0, 1], got {min_illumination}")
+    if precision not in ("float32", "float64"):
+        raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
+    dt = np.dtype(precision)
     shift = (n + gap_px + 1) // 2
     if fft_px is not None and (fft_px < 4 * shift or fft_px % 2):
         raise ValueError(f"fft_px must be even and >= 4 c = {4 * shift}, got {fft_px}")
     p = n // n_subap
     r_plus, r_minus = pyramid_operators(n, shift, fft_px)
-    r_stack = np.ascontiguousarray(np.vstack([r_plus, r_minus]), dtype=np.float32)
+    r_stack = np.ascontiguousarray(np.vstack([r_plus, r_minus]), dtype=dt)
     r_stack_t = np.ascontiguousarray(r_stack.T)
+    blocks = checkerboard_blocks(r_plus, r_minus)
+    split = split_buf = None
+    if blocks is not None:
+        ne, no = (n + 1) // 2, n // 2
+        split = tuple(np.ascontiguousarray(m, dtype=dt)
+                      for m in (blocks[0], blocks[0].T, blocks[1], blocks[1].T))
+        split_buf = tuple(np.empty(shape, dt) for shape in (
+            (2 * n, ne), (2 * n, no), (2 * n, 2 * ne), (2 * n, 2 * no),
+            (ne, 4 * n), (no, 4 * n), (2 * ne, 4 * n), (2 * no, 4 * n)))
     amp = np.ascontiguousarray(pupil.amplitude, dtype=np.float64)
     illumination = amp.reshape(n_subap, p, n_subap, p).mean(axis=(1, 3))
     valid = illumination >= min_illumination - 1e-12
@@ -518,17 +656,19 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
                   gap_px=int(2 * shift - n), shift_px=int(shift),
                   fft_px=None if fft_px is None else int(fft_px),
                   reference_signal=np.zeros(2 * iy.size), flat_images=np.zeros(0),
-                  _amplitude=amp, _amplitude32=amp.astype(np.float32), _r_plus=r_plus,
+                  precision=precision,
+                  _amplitude=amp, _amplitude32=amp.astype(dt), _r_plus=r_plus,
                   _r_minus=r_minus, _r_stack=r_stack, _r_stack_t=r_stack_t, _iy=iy, _ix=ix,
-                  _buf_s=np.empty((2 * n, n), np.float32),
-                  _buf_g=np.empty((2 * n, 2 * n), np.float32),
-                  _buf_t=np.empty((n, 4 * n), np.float32),
-                  _buf_q=np.empty((2 * n, 4 * n), np.float32),
-                  _buf_ph=np.empty((n, n), np.float32))
+                  _buf_s=np.empty((2 * n, n), dt),
+                  _buf_g=np.empty((2 * n, 2 * n), dt),
+                  _buf_t=np.empty((n, 4 * n), dt),
+                  _buf_q=np.empty((2 * n, 4 * n), dt),
+                  _buf_ph=np.empty((n, n), dt),
+                  _split=split, _split_buf=split_buf)
     flat = pyr.images(np.zeros((n, n)))
     ref = pyr.raw_signal(flat)
     for a in (valid, illumination, iy, ix, amp, pyr._amplitude32, r_plus, r_minus, r_stack,
-              r_stack_t, flat, ref):
+              r_stack_t, flat, ref, *(split or ())):
         a.setflags(write=False)
     object.__setattr__(pyr, "flat_images", flat)
     object.__setattr__(pyr, "reference_signal", ref)
