@@ -229,35 +229,38 @@ def bin_images_numba(t, q, px_per_subap):
 
 
 @njit(cache=True)
-def _row_transform_split_numba(s, g_even, g_odd, t_even, t_odd):
+def _row_transform_split_numba(se, so, g_even, g_odd, t_even, t_odd):
     """:func:`_row_transform_numba` for the checkerboard operators (``R_s[j', j] = 0`` for
-    even ``j' - j``, :func:`checkerboard_blocks`): ``g_even = S_odd [B_+; B_-]^T`` holds the
-    columns ``j'`` even and ``g_odd = S_even [A_+; A_-]^T`` the odd ones; the rows ``i`` of
-    ``T`` go to ``t_even[i // 2]`` (even ``i``) or ``t_odd[i // 2]`` (odd ``i``), columns in
-    natural order ``[Tr_+, Tr_-, Ti_+, Ti_-]`` (same values as the dense kernel)."""
-    n = s.shape[1]
-    ne = (n + 1) // 2
-    no = n // 2
+    even ``j' - j``, :func:`checkerboard_blocks`), on the even / odd columns
+    ``se, so`` of ``S = [Er; Ei]``: ``g_even = so [B_+; B_-]^T`` holds the output columns
+    ``j'`` even and ``g_odd = se [A_+; A_-]^T`` the odd ones.  Row ``i`` of ``T`` goes to
+    ``t_even[i // 2]`` (even ``i``) or ``t_odd[i // 2]`` (odd ``i``); each of its four
+    blocks ``[Tr_+, Tr_-, Ti_+, Ti_-]`` holds the even columns, then the odd ones (same
+    values as the dense kernel, contiguous loops)."""
+    n = se.shape[0] // 2
+    ne = se.shape[1]
+    no = so.shape[1]
     for i in range(n):
         row = t_even[i // 2] if i % 2 == 0 else t_odd[i // 2]
         for b in range(2):
+            cr = b * n
+            ci = (2 + b) * n
             for jj in range(ne):
-                j = 2 * jj
-                row[b * n + j] = s[i, j] - g_even[n + i, b * ne + jj]
-                row[(2 + b) * n + j] = s[n + i, j] + g_even[i, b * ne + jj]
+                row[cr + jj] = se[i, jj] - g_even[n + i, b * ne + jj]
+                row[ci + jj] = se[n + i, jj] + g_even[i, b * ne + jj]
             for jj in range(no):
-                j = 2 * jj + 1
-                row[b * n + j] = s[i, j] - g_odd[n + i, b * no + jj]
-                row[(2 + b) * n + j] = s[n + i, j] + g_odd[i, b * no + jj]
+                row[cr + ne + jj] = so[i, jj] - g_odd[n + i, b * no + jj]
+                row[ci + ne + jj] = so[n + i, jj] + g_odd[i, b * no + jj]
 
 
 @njit(cache=True, fastmath=True)
 def bin_images_split_numba(t_even, t_odd, q_even, q_odd, px_per_subap):
-    """:func:`bin_images_numba` on the even/odd row blocks of the checkerboard path:
-    ``T`` row ``i`` is ``t_even[i // 2]`` / ``t_odd[i // 2]`` (even / odd ``i``) and
-    ``Q = [R_+; R_-] T`` row ``(b, i)`` is ``q_even[b ne + i // 2]`` / ``q_odd[b no + i // 2]``
-    (``ne, no`` = number of even, odd rows).  Same formula, order of operations and output
-    as :func:`bin_images_numba`."""
+    """:func:`bin_images_numba` on the layout of :func:`_row_transform_split_numba`:
+    ``T`` row ``i`` is ``t_even[i // 2]`` / ``t_odd[i // 2]`` (even / odd ``i``), its
+    column blocks even columns first; ``Q = [R_+; R_-] T`` row ``(b, i)`` is
+    ``q_even[b ne + i // 2]`` / ``q_odd[b no + i // 2]`` (``ne, no`` = numbers of even,
+    odd pixels).  Same formula, order of operations and output as
+    :func:`bin_images_numba` (each detector pixel's row segment summed in pixel order)."""
     n = t_even.shape[1] // 4
     ne = (n + 1) // 2
     no = n // 2
@@ -280,10 +283,14 @@ def bin_images_split_numba(t_even, t_odd, q_even, q_odd, px_per_subap):
                 trow = t_odd[i // 2]
                 qrow = q_odd[by * no + i // 2]
             bi = i // p
-            for j in range(n):
-                fr = trow[c0 + j] - qrow[c1 + j]
-                fi = trow[c1 + j] + qrow[c0 + j]
-                row[j] = fr * fr + fi * fi
+            for jj in range(ne):
+                fr = trow[c0 + jj] - qrow[c1 + jj]
+                fi = trow[c1 + jj] + qrow[c0 + jj]
+                row[2 * jj] = fr * fr + fi * fi
+            for jj in range(no):
+                fr = trow[c0 + ne + jj] - qrow[c1 + ne + jj]
+                fi = trow[c1 + ne + jj] + qrow[c0 + ne + jj]
+                row[2 * jj + 1] = fr * fr + fi * fi
             for b in range(ns):
                 acc = zero
                 for jj in range(p):
@@ -489,7 +496,7 @@ class Pyramid:
         np.copyto(so, s[:, 1::2])
         np.matmul(se, a_t, out=go)
         np.matmul(so, b_t, out=ge)
-        _row_transform_split_numba(s, ge, go, te, to)
+        _row_transform_split_numba(se, so, ge, go, te, to)
         np.matmul(a, te, out=qo)
         np.matmul(b, to, out=qe)
         return bin_images_split_numba(te, to, qe, qo, self.px_per_subap)
