@@ -11,9 +11,11 @@ from scipy import stats
 from caosweep.config import AtmosphereConfig
 from caosweep.optics.atmosphere import make_atmosphere, pupil_runs
 from caosweep.optics.detector import (
+    BULK_UNIFORMS_MIN,
     POISSON_INVERSION_MAX,
     add_detector_noise,
     add_detector_noise_reference,
+    poisson_normal_numba,
 )
 from caosweep.optics.dm import make_dm, surface_stencils
 from caosweep.optics.kernels import (
@@ -176,14 +178,35 @@ def test_read_noise_is_added_gaussian_and_last(rng):
     assert stats.normaltest(resid).pvalue > 1e-4
 
 
+@pytest.mark.parametrize("scale", [0.01, 1.0, 5.0])
+def test_bulk_uniforms_give_the_one_at_a_time_draws_and_state(rng, scale):
+    # a SH-sized frame (faint and PTRS pixels mixed) through the bulk-uniform path equals
+    # the kernel drawing one uniform at a time, and leaves the generator in the same state,
+    # including a buffered 32-bit half
+    lam = scale * rng.exponential(8.0, size=BULK_UNIFORMS_MIN + 3000)
+    lam[::97] = 300.0 * scale
+    g_bulk, g_seq = np.random.default_rng(21), np.random.default_rng(21)
+    g_bulk.integers(0, 9, dtype=np.uint32)
+    g_seq.integers(0, 9, dtype=np.uint32)
+    got = add_detector_noise(lam, 0.6, g_bulk)
+    ref = np.empty(lam.size)
+    assert poisson_normal_numba(lam, np.exp(-lam), 0.6, g_seq, ref) == 0
+    np.testing.assert_array_equal(got, ref)
+    assert g_bulk.bit_generator.state == g_seq.bit_generator.state
+    assert g_bulk.integers(0, 2**31, dtype=np.uint32) == g_seq.integers(0, 2**31,
+                                                                        dtype=np.uint32)
+
+
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -1e-9, 1e19])
 def test_invalid_means_raise_before_any_draw(bad):
-    lam = np.array([1.0, 2.0, bad, 3.0])
     g = np.random.default_rng(1)
     state = g.bit_generator.state
-    with pytest.raises(ValueError):
-        add_detector_noise(lam, 0.5, g)
-    assert g.bit_generator.state == state
+    for size in (4, BULK_UNIFORMS_MIN):              # the one-at-a-time and the bulk path
+        lam = np.full(size, 2.0)
+        lam[2] = bad
+        with pytest.raises(ValueError):
+            add_detector_noise(lam, 0.5, g)
+        assert g.bit_generator.state == state
 
 
 # ---- DM surface -----------------------------------------------------------------------

@@ -21,6 +21,10 @@ POISSON_INVERSION_MAX = 30.0
 #: 1 / k for the inversion's pmf recursion (a multiply instead of a divide: 2x faster);
 #: its length bounds the search (P(X >= 4096) underflows for any mean below 30).
 _INV_K = np.concatenate([[0.0], 1.0 / np.arange(1, 4096, dtype=np.float64)])
+#: From this many pixels on (a SH frame, not a pyramid frame), :func:`add_detector_noise`
+#: takes its uniforms from numpy's bulk ``rng.random(m)`` (~2.5 ns each against ~7 ns for
+#: one call from numba; a fixed ~10 us to save and restore the generator's state).
+BULK_UNIFORMS_MIN = 4096
 #: numpy's largest accepted Poisson mean (``rng.poisson`` raises ValueError above it).
 POISSON_LAM_MAX = float(np.iinfo(np.int64).max - np.sqrt(np.iinfo(np.int64).max) * 10)
 #: Stirling-series coefficients of numpy's ``random_loggam`` (distributions.c).
@@ -79,6 +83,89 @@ def _poisson_ptrs(rng, lam):
             return k
 
 
+@njit(inline="always")
+def _poisson_ptrs_buffer(u, pos, lam):
+    """:func:`_poisson_ptrs` taking its uniforms from ``u[pos:]``: returns ``(k, pos)``
+    after the draw, or ``(-1, pos)`` if ``u`` ran out."""
+    slam = np.sqrt(lam)
+    b = 0.931 + 2.53 * slam
+    a = -0.059 + 0.02483 * b
+    vr = 0.9277 - 3.6224 / (b - 2)
+    while True:
+        if pos + 2 > u.size:
+            return -1, pos
+        uu = u[pos] - 0.5
+        v = u[pos + 1]
+        pos += 2
+        us = 0.5 - abs(uu)
+        k = np.int64(np.floor((2 * a / us + b) * uu + lam + 0.43))
+        if us >= 0.07 and v <= vr:
+            return k, pos
+        if k < 0 or (us < 0.013 and v > us):
+            continue
+        inv_alpha = 1.1239 + 1.1328 / (b - 3.4)
+        if (np.log(v) + np.log(inv_alpha) - np.log(a / (us * us) + b)
+                <= -lam + k * np.log(lam) - _loggam(k + 1.0)):
+            return k, pos
+
+
+@njit(inline="always")
+def _inverse_cdf_draw(u, v, p0, inv_k, k_max):
+    """Poisson(v) by inversion of its CDF from the uniform ``u`` (``p0 = exp(-v)``): the
+    first four terms without branches (the data-dependent exit of the search costs a
+    mispredicted branch, ~7 ns, at every pixel otherwise), then the sequential search."""
+    c0 = p0
+    p1 = p0 * (v * inv_k[1])
+    c1 = c0 + p1
+    p2 = p1 * (v * inv_k[2])
+    c2 = c1 + p2
+    p3 = p2 * (v * inv_k[3])
+    c3 = c2 + p3
+    k = np.int64(u > c0) + np.int64(u > c1) + np.int64(u > c2) + np.int64(u > c3)
+    if k == 4:
+        k = 3
+        pk = p3
+        cdf = c3
+        while u > cdf and pk > 0.0 and k < k_max:
+            k += 1
+            pk *= v * inv_k[k]
+            cdf += pk
+    return k
+
+
+@njit(cache=True)
+def poisson_buffer_numba(lam, exp_neg_lam, u, out):
+    """The Poisson stage of :func:`poisson_normal_numba` (without the fast path's Gaussian
+    branch) with its uniforms taken in order from ``u`` (numpy's bulk ``rng.random(m)``:
+    the same doubles the one-at-a-time calls would return) instead of from the generator:
+    the same draws.  Returns the number of uniforms used, or -1 if ``u`` ran out (``out``
+    then incomplete).  ``lam`` must be valid (finite, >= 0, <= :data:`POISSON_LAM_MAX`)."""
+    inv_k = _INV_K
+    k_max = inv_k.size - 1
+    pos = 0
+    m = u.size
+    for i in range(lam.size):
+        v = lam[i]
+        if v < POISSON_INVERSION_MAX:
+            if pos >= m:
+                return -1
+            out[i] = _inverse_cdf_draw(u[pos], v, exp_neg_lam[i], inv_k, k_max)
+            pos += 1
+        else:
+            k, pos = _poisson_ptrs_buffer(u, pos, v)
+            if k < 0:
+                return -1
+            out[i] = k
+    return pos
+
+
+@njit(cache=True)
+def add_read_noise_numba(out, ron_e, rng):
+    """``out[i] += ron_e N(0, 1)`` in index order (numba's port of numpy's ziggurat)."""
+    for i in range(out.size):
+        out[i] += ron_e * rng.standard_normal()
+
+
 @njit(cache=True)
 def poisson_normal_numba(lam, exp_neg_lam, ron_e, rng, out, gaussian_above_e=0.0):
     """``out[i] = Poisson(lam[i]) + ron_e N(0, 1)``, all Poisson draws first, then (if
@@ -113,27 +200,7 @@ def poisson_normal_numba(lam, exp_neg_lam, ron_e, rng, out, gaussian_above_e=0.0
         if gaussian_above_e > 0.0 and v >= gaussian_above_e:
             out[i] = v + np.sqrt(v) * rng.standard_normal()
         elif v < POISSON_INVERSION_MAX:
-            u = rng.random()
-            # the first four terms without branches (the data-dependent exit of the
-            # search costs a mispredicted branch, ~7 ns, at every pixel otherwise)
-            p0 = exp_neg_lam[i]
-            c0 = p0
-            p1 = p0 * (v * inv_k[1])
-            c1 = c0 + p1
-            p2 = p1 * (v * inv_k[2])
-            c2 = c1 + p2
-            p3 = p2 * (v * inv_k[3])
-            c3 = c2 + p3
-            k = np.int64(u > c0) + np.int64(u > c1) + np.int64(u > c2) + np.int64(u > c3)
-            if k == 4:
-                k = 3
-                pk = p3
-                cdf = c3
-                while u > cdf and pk > 0.0 and k < k_max:
-                    k += 1
-                    pk *= v * inv_k[k]
-                    cdf += pk
-            out[i] = k
+            out[i] = _inverse_cdf_draw(rng.random(), v, exp_neg_lam[i], inv_k, k_max)
         else:
             out[i] = _poisson_ptrs(rng, v)
     if ron_e > 0.0:
@@ -180,12 +247,45 @@ def add_detector_noise(photons: np.ndarray, ron_e: float,
     out = np.empty(flat.shape)
     with np.errstate(invalid="ignore", over="ignore"):
         p0 = np.exp(-flat)                      # numpy's vectorised exp: 5x numba's scalar
+    if (flat.size >= BULK_UNIFORMS_MIN and gaussian_above_e == 0
+            and type(rng.bit_generator) is np.random.PCG64
+            and _poisson_bulk(flat, p0, rng, out)):
+        if ron_e > 0:
+            add_read_noise_numba(out, float(ron_e), rng)
+        return out.reshape(lam.shape)
     status = poisson_normal_numba(flat, p0, float(ron_e), rng, out, float(gaussian_above_e))
     if status == 1:
         raise ValueError("photons must be finite and >= 0")
     if status == 2:
         raise ValueError("photons: a mean above the Poisson limit (~9.2e18)")
     return out.reshape(lam.shape)
+
+
+def _poisson_bulk(flat: np.ndarray, p0: np.ndarray, rng: np.random.Generator,
+                  out: np.ndarray) -> bool:
+    """The Poisson stage with numpy's bulk uniforms (:func:`poisson_buffer_numba`), for a
+    PCG64 generator: the uniforms are drawn ahead (one per faint pixel, ~2.2 per bright
+    one for PTRS, plus a margin), the generator is then put back to its state before and
+    advanced by exactly the number used, so it ends where the one-at-a-time draws would
+    have left it (the same draws and the same state: tested).  False, with ``rng``
+    untouched, for invalid means (the caller's kernel then reports them) or if the
+    uniforms ran out."""
+    if not (np.isfinite(flat).all() and flat.min() >= 0 and flat.max() <= POISSON_LAM_MAX):
+        return False
+    n_big = int(np.count_nonzero(flat >= POISSON_INVERSION_MAX))
+    bg = rng.bit_generator
+    state = bg.state
+    u = rng.random(flat.size + 2 * n_big + n_big // 2 + 64)
+    used = poisson_buffer_numba(flat, p0, u, out)
+    bg.state = state
+    if used < 0:
+        return False
+    bg.advance(used)
+    if state["has_uint32"]:                 # advance() drops the buffered 32-bit half
+        st = bg.state
+        st["has_uint32"], st["uinteger"] = state["has_uint32"], state["uinteger"]
+        bg.state = st
+    return True
 
 
 def add_detector_noise_reference(photons: np.ndarray, ron_e: float,
