@@ -147,7 +147,7 @@ def test_checkerboard_path_equals_dense_products(pup, pyr, rng):
     for rms in (0.1, 1.0, 3.0):
         opd = _aberrated(pup.n, rng, rms)
         fast = pyr.images(opd)
-        dense = pyr._images_dense()          # the same field, left in the scratch buffer
+        dense = pyr._images_dense(opd)
         assert np.abs(fast - dense).max() <= 1e-6 * dense.max()
     # odd pupil sizes: unequal numbers of even and odd pixels
     p15 = make_pupil(D, 1.16, 15)
@@ -155,7 +155,7 @@ def test_checkerboard_path_equals_dense_products(pup, pyr, rng):
     assert py15._split is not None
     opd = _aberrated(15, rng)
     fast = py15.images(opd)
-    assert np.abs(fast - py15._images_dense()).max() <= 1e-6 * fast.max()
+    assert np.abs(fast - py15._images_dense(opd)).max() <= 1e-6 * fast.max()
     assert np.abs(fast - py15.images_reference(opd)).max() < 2e-6 * fast.max()
 
 

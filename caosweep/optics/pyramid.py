@@ -435,11 +435,13 @@ class Pyramid:
     _buf_t: np.ndarray         # (n, 4n) scratch row-transformed field (dense path)
     _buf_q: np.ndarray         # (2n, 4n) scratch R T (dense path)
     _buf_ph: np.ndarray        # (n, n) scratch phase [rad]
-    # checkerboard path (checkerboard_blocks): (A, A^T, B, B^T) in the working precision
-    # and the scratch (S_even, S_odd, G_even, G_odd, T_even, T_odd, Q_even, Q_odd); None
-    # for the dense (finite-M) operators
+    # checkerboard path (checkerboard_blocks): (A, A^T, B, B^T) in the working precision,
+    # the scratch (S_even, S_odd, G_even, G_odd, T_even, T_odd, Q_even, Q_odd) and
+    # (phase_even, phase_odd, amplitude_even, amplitude_odd) of the even / odd columns;
+    # None for the dense (finite-M) operators
     _split: tuple | None
     _split_buf: tuple | None
+    _split_field: tuple | None
 
     @property
     def n_valid(self) -> int:
@@ -479,21 +481,16 @@ class Pyramid:
         Order ``(+x,+y), (+x,-y), (-x,+y), (-x,-y)``.
         """
         opd = self._check_opd(opd_m)
-        s, ph = self._buf_s, self._buf_ph
-        n = opd.shape[0]
-        # E = A exp(i 2 pi opd / lambda) as [Er; Ei] in float32 (SIMD cos/sin)
-        np.multiply(opd, 2.0 * np.pi / self.wavelength_m, out=ph, casting="same_kind")
-        np.cos(ph, out=s[:n])
-        np.sin(ph, out=s[n:])
-        s[:n] *= self._amplitude32
-        s[n:] *= self._amplitude32
+        k = 2.0 * np.pi / self.wavelength_m
         if self._split is None:
+            _pupil_field(opd, k, self._amplitude32, self._buf_ph, self._buf_s)
             return self._images_dense()
-        # checkerboard operators: every product on the even / odd pixels separately
+        # checkerboard operators: every product on the even / odd columns separately
         a, a_t, b, b_t = self._split
         se, so, ge, go, te, to, qe, qo = self._split_buf
-        np.copyto(se, s[:, 0::2])
-        np.copyto(so, s[:, 1::2])
+        ph_e, ph_o, amp_e, amp_o = self._split_field
+        _pupil_field(opd[:, 0::2], k, amp_e, ph_e, se)
+        _pupil_field(opd[:, 1::2], k, amp_o, ph_o, so)
         np.matmul(se, a_t, out=go)
         np.matmul(so, b_t, out=ge)
         _row_transform_split_numba(se, so, ge, go, te, to)
@@ -501,10 +498,14 @@ class Pyramid:
         np.matmul(b, to, out=qe)
         return bin_images_split_numba(te, to, qe, qo, self.px_per_subap)
 
-    def _images_dense(self) -> np.ndarray:
-        """The dense products of :meth:`images` on the field in ``_buf_s`` (any operators;
-        the finite-M path, and the checkerboard path's test reference)."""
+    def _images_dense(self, opd_m: np.ndarray | None = None) -> np.ndarray:
+        """The dense products of :meth:`images` on the field of ``opd_m`` (by default the
+        one already in ``_buf_s``; any operators: the finite-M path, and the
+        checkerboard path's test reference)."""
         s, g, t, q = self._buf_s, self._buf_g, self._buf_t, self._buf_q
+        if opd_m is not None:
+            _pupil_field(self._check_opd(opd_m), 2.0 * np.pi / self.wavelength_m,
+                         self._amplitude32, self._buf_ph, s)
         np.matmul(s, self._r_stack_t, out=g)
         _row_transform_numba(s, g, t)
         np.matmul(self._r_stack, t, out=q)
@@ -577,6 +578,17 @@ class Pyramid:
                                           gaussian_above_e))
 
 
+def _pupil_field(opd_m, k_rad_per_m, amplitude, ph, out):
+    """``out = [Er; Ei] = [A cos(k opd); A sin(k opd)]`` in the precision of ``out``
+    (numpy's SIMD cos / sin; ``ph`` is the phase scratch of ``opd_m``'s shape)."""
+    m = ph.shape[0]
+    np.multiply(opd_m, k_rad_per_m, out=ph, casting="same_kind")
+    np.cos(ph, out=out[:m])
+    np.sin(ph, out=out[m:])
+    out[:m] *= amplitude
+    out[m:] *= amplitude
+
+
 def _images_fft(opd_m, amplitude, wavelength_m, fft_px, shift_px, px_per_subap):
     """Literal 2-D FFT Fourier-filtering model in complex128 (Verinaud 2004; Fauvarque
     et al. 2017).  Returns (binned images (4, ns, ns), full intensity (M, M) in units of
@@ -646,7 +658,7 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
     r_stack = np.ascontiguousarray(np.vstack([r_plus, r_minus]), dtype=dt)
     r_stack_t = np.ascontiguousarray(r_stack.T)
     blocks = checkerboard_blocks(r_plus, r_minus)
-    split = split_buf = None
+    split = split_buf = split_field = None
     if blocks is not None:
         ne, no = (n + 1) // 2, n // 2
         split = tuple(np.ascontiguousarray(m, dtype=dt)
@@ -654,6 +666,10 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
         split_buf = tuple(np.empty(shape, dt) for shape in (
             (2 * n, ne), (2 * n, no), (2 * n, 2 * ne), (2 * n, 2 * no),
             (ne, 4 * n), (no, 4 * n), (2 * ne, 4 * n), (2 * no, 4 * n)))
+        amp_dt = np.asarray(pupil.amplitude, dtype=dt)
+        split_field = (np.empty((n, ne), dt), np.empty((n, no), dt),
+                       np.ascontiguousarray(amp_dt[:, 0::2]),
+                       np.ascontiguousarray(amp_dt[:, 1::2]))
     amp = np.ascontiguousarray(pupil.amplitude, dtype=np.float64)
     illumination = amp.reshape(n_subap, p, n_subap, p).mean(axis=(1, 3))
     valid = illumination >= min_illumination - 1e-12
@@ -671,11 +687,11 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
                   _buf_t=np.empty((n, 4 * n), dt),
                   _buf_q=np.empty((2 * n, 4 * n), dt),
                   _buf_ph=np.empty((n, n), dt),
-                  _split=split, _split_buf=split_buf)
+                  _split=split, _split_buf=split_buf, _split_field=split_field)
     flat = pyr.images(np.zeros((n, n)))
     ref = pyr.raw_signal(flat)
     for a in (valid, illumination, iy, ix, amp, pyr._amplitude32, r_plus, r_minus, r_stack,
-              r_stack_t, flat, ref, *(split or ())):
+              r_stack_t, flat, ref, *(split or ()), *(split_field or ())[2:]):
         a.setflags(write=False)
     object.__setattr__(pyr, "flat_images", flat)
     object.__setattr__(pyr, "reference_signal", ref)

@@ -1,0 +1,160 @@
+"""Interleaved A/B timing of this tree against a git revision, in one process
+(``python benchmarks/ab.py REV [--quick]``).  Printed, never asserted.
+
+On a shared machine wall times move by 20-100 % from minute to minute, so absolute numbers
+from different runs cannot be compared; a ratio measured in one process, alternating the
+two versions call by call and taking the minimum of many repeats of each, can.  The old
+version is the package of ``REV`` (``git archive``) imported under the name
+``caosweep_ab_old``; both versions calibrate from the same cache directory.
+
+Reports, old and new: the hot kernels (pyramid images, detector noise of a SH frame, SH
+spots, science PSF) and the loops (stage 1 alone with 4 kHz turbulence, the CAO) in ms per
+stage-1 frame, the ratio new / old, and whether the loop's results are identical (they
+should be, unless a change is meant to alter numbers).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import pathlib
+import re
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+OLD = "caosweep_ab_old"
+
+
+def import_revision(rev: str, into: str):
+    """Import the ``caosweep`` package of git revision ``rev`` as :data:`OLD`."""
+    import importlib
+
+    data = subprocess.run(["git", "archive", rev, "caosweep"], capture_output=True,
+                          check=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(data)) as tar:
+        tar.extractall(into, filter="data")
+    root = pathlib.Path(into, "caosweep")
+    for f in root.rglob("*.py"):
+        f.write_text(re.sub(r"\bcaosweep\b(?=[.\s])", OLD, f.read_text()))
+    root.rename(pathlib.Path(into, OLD))
+    sys.path.insert(0, into)
+    return importlib.import_module(OLD)
+
+
+def _min_time(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def interleaved(fns: dict, repeat: int) -> dict:
+    """Minimum wall time [s] of each callable, calling them in turn ``repeat`` times."""
+    for fn in fns.values():
+        fn()
+    best = {k: float("inf") for k in fns}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            best[k] = min(best[k], _min_time(fn))
+    return best
+
+
+def kernels(old, repeat: int) -> list[tuple[str, float, float]]:
+    import importlib
+
+    import numpy as np
+
+    rows = []
+    rng = np.random.default_rng(0)
+    mods = {}
+    for tag, pkg in (("old", OLD), ("new", "caosweep")):
+        mods[tag] = {m: importlib.import_module(f"{pkg}.optics.{m}")
+                     for m in ("pupil", "pyramid", "detector", "shack_hartmann", "science")}
+    p = mods["new"]["pupil"].make_pupil(8.0, 1.16, 216)
+    opd = rng.normal(size=(216, 216)) * 30e-9
+    objs = {t: (m["pyramid"].make_pyramid(p, 18, 790e-9),
+                m["shack_hartmann"].make_shack_hartmann(p, 36, 790e-9),
+                m["science"].make_science_camera(p, 760e-9, 2.0, 20.0)) for t, m in mods.items()}
+    lam = 265.0 * objs["new"][1].spots(opd)
+    cases = {
+        "pyramid images": {t: (lambda o=o: o[0].images(opd)) for t, o in objs.items()},
+        "detector noise, SH frame mag 5": {
+            t: (lambda m=m: m["detector"].add_detector_noise(lam, 0.5, rng))
+            for t, m in mods.items()},
+        "detector noise, SH frame mag 9": {
+            t: (lambda m=m: m["detector"].add_detector_noise(lam / 40, 0.5, rng))
+            for t, m in mods.items()},
+        "SH spots": {t: (lambda o=o: o[1].spots(opd)) for t, o in objs.items()},
+        "science PSF + coronagraph": {t: (lambda o=o: o[2].images(opd))
+                                      for t, o in objs.items()},
+    }
+    for name, fns in cases.items():
+        b = interleaved(fns, repeat)
+        rows.append((name, 1e3 * b["old"], 1e3 * b["new"]))
+    return rows
+
+
+def loops(old, duration_s: float, repeat: int, cache: str) -> list[tuple]:
+    import importlib
+
+    rows = []
+    for label, over in (("stage 1, 4 kHz turbulence", {"run.stages": 1}),
+                        ("CAO (2 stages)", {"run.stages": 2})):
+        runs = {}
+        for tag, pkg in (("old", OLD), ("new", "caosweep")):
+            config = importlib.import_module(f"{pkg}.config")
+            calib = importlib.import_module(f"{pkg}.engine.calibration")
+            loop = importlib.import_module(f"{pkg}.engine.loop")
+            cfg = config.apply_overrides(config.SystemConfig(), dict(over, **{
+                "run.duration_s": duration_s, "run.burn_in_s": 0.0, "star.mag_I": 5.0}))
+            cal = calib.calibrate(cfg, cache_dir=cache)
+            runs[tag] = (loop.simulate, cfg, cal)
+        results = {}
+
+        def run(tag):
+            sim, cfg, cal = runs[tag]
+            results[tag] = sim(cfg, cal, cache_dir=cache)
+
+        best = {"old": float("inf"), "new": float("inf")}
+        run("old")
+        run("new")
+        for _ in range(repeat):
+            for tag in ("old", "new"):
+                run(tag)
+                r = results[tag]
+                best[tag] = min(best[tag], r.loop_wall_s / r.stage1_frames)
+        same = results["old"].wfe_nm == results["new"].wfe_nm
+        rows.append((label, 1e3 * best["old"], 1e3 * best["new"],
+                     results["old"].wfe_nm, results["new"].wfe_nm, same))
+    return rows
+
+
+def main() -> None:
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    if not args:
+        sys.exit("usage: python benchmarks/ab.py REV [--quick] [--kernels-only]")
+    quick = "--quick" in sys.argv
+    with tempfile.TemporaryDirectory() as tmp:
+        old = import_revision(args[0], tmp)
+        print(f"A/B against {args[0]} (interleaved, min of repeats, one process)")
+        print("kernels [ms per call]: old, new, new/old")
+        for name, t_old, t_new in kernels(old, 10 if quick else 40):
+            print(f"  {name:32s} {t_old:7.3f} {t_new:7.3f}  x{t_new / t_old:.2f}")
+        if "--kernels-only" in sys.argv:
+            return
+        cache = os.environ.get("CAOSWEEP_AB_CACHE", os.path.join(tmp, "cache"))
+        print("loops [ms per stage-1 frame, mag 5]: old, new, new/old, WFE old/new [nm]")
+        for label, t_old, t_new, w_old, w_new, same in loops(
+                old, 0.03 if quick else 0.08, 2 if quick else 4, cache):
+            print(f"  {label:28s} {t_old:7.2f} {t_new:7.2f}  x{t_new / t_old:.2f}  "
+                  f"{w_old:.3f} / {w_new:.3f} ({'identical' if same else 'DIFFERENT'})")
+
+
+if __name__ == "__main__":
+    main()
