@@ -100,6 +100,11 @@ def kernels(old, repeat: int) -> list[tuple[str, float, float]]:
     return rows
 
 
+def _run(job: tuple, cache: str):
+    sim, cfg, cal = job
+    return sim(cfg, cal, cache_dir=cache)
+
+
 def loops(old, duration_s: float, repeat: int, cache: str) -> list[tuple]:
     import importlib
 
@@ -115,19 +120,11 @@ def loops(old, duration_s: float, repeat: int, cache: str) -> list[tuple]:
                 "run.duration_s": duration_s, "run.burn_in_s": 0.0, "star.mag_I": 5.0}))
             cal = calib.calibrate(cfg, cache_dir=cache)
             runs[tag] = (loop.simulate, cfg, cal)
-        results = {}
-
-        def run(tag):
-            sim, cfg, cal = runs[tag]
-            results[tag] = sim(cfg, cal, cache_dir=cache)
-
+        results = {tag: _run(runs[tag], cache) for tag in ("old", "new")}    # warm-up
         best = {"old": float("inf"), "new": float("inf")}
-        run("old")
-        run("new")
         for _ in range(repeat):
             for tag in ("old", "new"):
-                run(tag)
-                r = results[tag]
+                r = results[tag] = _run(runs[tag], cache)
                 best[tag] = min(best[tag], r.loop_wall_s / r.stage1_frames)
         same = results["old"].wfe_nm == results["new"].wfe_nm
         rows.append((label, 1e3 * best["old"], 1e3 * best["new"],

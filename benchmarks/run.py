@@ -1,7 +1,15 @@
 """cao-sweep benchmarks (``make bench``): timings and ratios, printed, never asserted.
 
 Measures, at the default sampling (216 px pupil, 36x36 SH, 18x18 pyramid):
-- each hot kernel against its numpy reference (speed-up ratio),
+- each hot kernel against its numpy reference (speed-up ratio) and against a measured limit
+  of this machine (:func:`limits`): the kernel's floor is its operation count at the rate
+  the machine reaches on the operation that bounds it (float32 / float64 GEMM flops for the
+  pyramid products, the SH MFT, the DM stencil and the atmosphere interpolation; complex64
+  FFT flops ``5 N log2 N`` per transform for the PSF; the bulk rate of numpy's uniform and
+  normal draws for the detector noise, which must draw one of each per pixel; streaming
+  read bandwidth for the float32 mat-vecs); "of limit" = floor / measured time,
+- the same for the loops: the floor of a stage-1 frame is the sum of its kernel calls'
+  floors,
 - wall ms per simulated stage-1 frame of three loops: stage 1 alone single-rate, like
   for like with an OOPAO-style loop (``stages = 1``, ``stage2.rate_hz = 1000``: one
   turbulence step per SH frame; issue 3's target is 10x faster than the ~60 ms per frame
@@ -30,18 +38,90 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 
 def _best(fn, repeat=20):
+    """Best (minimum) wall time of ``repeat`` calls after one warm-up: on a shared machine
+    the minimum moves far less with the load than the median."""
+    return _min_time(fn, repeat)
+
+
+def _min_time(fn, repeat=20):
     fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return times[len(times) // 2]
+    return min(_timed(fn) for _ in range(repeat))
+
+
+def _timed(fn):
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def limits() -> dict:
+    """Measured throughput of this machine's bounding operations (best of repeats, one
+    thread): GEMM [flop/s] in float32 and float64 (432^3, the pyramid's size), batched
+    complex64 FFTs of 432 points [flop/s, 5 N log2 N per transform], numpy's bulk uniform
+    and standard-normal draws [s per value], and the streaming read of a 6.4 MB float32
+    array (the reconstructor's size) [bytes/s]."""
+    import math
+
+    import numpy as np
+    import scipy.fft
+
+    rng = np.random.default_rng(0)
+    out = {}
+    for dt, key in ((np.float32, "sgemm_flops"), (np.float64, "dgemm_flops")):
+        a = rng.standard_normal((432, 432)).astype(dt)
+        c = np.empty_like(a)
+        out[key] = 2 * 432 ** 3 / _min_time(lambda a=a, c=c: np.matmul(a, a, out=c))
+    x = (rng.standard_normal((216, 432)) + 1j * rng.standard_normal((216, 432))).astype(
+        np.complex64)
+    out["fft_c64_flops"] = 216 * 5 * 432 * math.log2(432) / _min_time(
+        lambda: scipy.fft.fft(x, axis=1, workers=1))
+    n = 200_000
+    out["uniform_s"] = _min_time(lambda: rng.random(n)) / n
+    out["normal_s"] = _min_time(lambda: rng.standard_normal(n)) / n
+    big = rng.standard_normal(800 * 1992).astype(np.float32)
+    out["read_bytes_per_s"] = big.nbytes / _min_time(lambda: np.dot(big, big))
+    return out
+
+
+def _dm_flops(dm) -> float:
+    """2 flops per actuator and stencil pixel (the shared-stencil DM surface)."""
+    st = dm._stencils
+    return 2.0 * dm.n_valid * (st.stencils[0].size if st is not None else 0)
+
+
+def floors(lim: dict, sh, pyr, cam, dms, n_layers: int, n_pupil_px: int, n_sh_px: int,
+           n_recon: tuple) -> dict:
+    """Floor [s] of each kernel at the measured limits (module docstring)."""
+    import math
+
+    n = pyr.n_pupil
+    ne, no = (n + 1) // 2, n // 2
+    # pyramid: the four half-length float32 GEMMs of the checkerboard path
+    pyr_flops = 2 * (2 * n * ne * 2 * no + 2 * n * no * 2 * ne + 2 * no * ne * 4 * n
+                     + 2 * ne * no * 4 * n)
+    q, m = sh._mft.shape                     # nodes x pupil samples per lenslet axis
+    # SH MFT, complex float64, folded (a quarter of the dense W E W^T multiply-adds)
+    sh_flops = sh.n_valid * 8 * (q * m * m + q * q * m) / 4
+    nf, h = cam.n_fft, 2 * cam.half_width_px + 1
+    psf_flops = (n + h) * 5 * nf * math.log2(nf)
+    noise_s = lambda px: px * (lim["uniform_s"] + lim["normal_s"])   # noqa: E731
+    return {
+        "atmosphere": 2 * 4 * n_layers * n * n / lim["dgemm_flops"],
+        "atmosphere_pupil": 2 * 4 * n_layers * n_pupil_px / lim["dgemm_flops"],
+        "sh_spots": sh_flops / lim["dgemm_flops"],
+        "detector_noise": noise_s(n_sh_px),
+        "pyramid_noise": noise_s(4 * pyr.n_subap ** 2),
+        "dm_surface": _dm_flops(dms[0]) / lim["dgemm_flops"],
+        "dm2_surface": _dm_flops(dms[1]) / lim["dgemm_flops"],
+        "reconstructor": 4 * n_recon[0] * n_recon[1] / lim["read_bytes_per_s"],
+        "pyramid_images": pyr_flops / lim["sgemm_flops"],
+        "science_images": psf_flops / lim["fft_c64_flops"],
+    }
 
 
 def kernels() -> dict:
-    """Median ms per call of each kernel and of its numpy reference."""
+    """Best ms per call of each kernel and of its numpy reference, the machine's limits
+    and each kernel's floor at them (:func:`limits`, :func:`floors`)."""
     import numpy as np
 
     from caosweep.config import SystemConfig
@@ -93,7 +173,31 @@ def kernels() -> dict:
     out["science_images_numpy_ms"] = 1e3 * _best(lambda: cam.reference_images(opd), 5)
     for name in KERNELS:
         out[f"{name}_speedup"] = out[_ref_key(out, name)] / out[_fast_key(out, name)]
+    lim = limits()
+    dm2 = make_dm(p, 19)
+    fl = floors(lim, sh, pyr, cam, (dm, dm2), len(cfg.atmosphere.altitude_m), p.n_valid,
+                lam.size, recon.shape)
+    out["limits"] = lim
+    out["floors_ms"] = {k: 1e3 * v for k, v in fl.items()}
+    out["pyramid_noise_ms"] = 1e3 * _best(
+        lambda: add_detector_noise(500.0 * pyr.flat_images, 0.5, rng))
+    out["dm2_surface_ms"] = 1e3 * _best(lambda: dm2.surface_m(
+        rng.normal(size=dm2.n_valid) * 1e-8))
     return out
+
+
+def frame_floor_ms(k: dict, label: str) -> float:
+    """Floor of one stage-1 frame of the loop ``label`` [ms]: the sum of its kernel calls'
+    floors (default cadences: 4 turbulence steps per SH frame, a PSF every 5 steps; the
+    single-rate loop one step per frame and a PSF every 5 frames)."""
+    f = k["floors_ms"]
+    steps = 1 if label == "single-rate stage 1" else 4
+    ms = (steps * f["atmosphere_pupil"] + f["sh_spots"] + f["detector_noise"]
+          + f["dm_surface"] + 2 * f["reconstructor"] + steps / 5 * f["science_images"])
+    if label == "CAO (2 stages)":
+        ms += 4 * (f["pyramid_images"] + f["pyramid_noise"] + f["dm2_surface"]
+                   + 2 * f["reconstructor"] / 4)
+    return ms
 
 
 #: Kernels timed against a numpy reference, in the order printed.
@@ -163,17 +267,28 @@ def _child(what: str, *args) -> dict:
 def main() -> None:
     quick = "--quick" in sys.argv
     dur = 0.05 if quick else 0.25
-    print("cao-sweep benchmarks (1 thread; median of repeats; machine load affects them)")
+    print("cao-sweep benchmarks (1 thread; best of repeats; machine load affects them; "
+          "benchmarks/ab.py REV compares with a revision in one process)")
     with tempfile.TemporaryDirectory() as cache:
         cal = _child("calibration", cache)
         print(f"calibration: cold {cal['calibration_cold_s']:.1f} s, cached "
               f"{cal['calibration_cached_s']:.2f} s, peak {cal['peak_rss_mb']:.0f} MB")
         k = _child("kernels")
-        print("kernels [ms per call] and speed-up over the numpy reference:")
+        lim = k["limits"]
+        print(f"limits: sgemm {lim['sgemm_flops'] / 1e9:.0f} GFlop/s, dgemm "
+              f"{lim['dgemm_flops'] / 1e9:.0f} GFlop/s, complex64 FFT "
+              f"{lim['fft_c64_flops'] / 1e9:.1f} GFlop/s, uniform "
+              f"{lim['uniform_s'] * 1e9:.1f} ns, normal {lim['normal_s'] * 1e9:.1f} ns, "
+              f"read {lim['read_bytes_per_s'] / 1e9:.0f} GB/s")
+        print("kernels [ms per call], speed-up over the numpy reference, fraction of the "
+              "floor at the limits:")
         for name in KERNELS:
             fast, ref = k[_fast_key(k, name)], k[_ref_key(k, name)]
             print(f"  {name:16s} {fast:7.2f} ms  (numpy reference {ref:7.2f} ms, "
-                  f"x{k[name + '_speedup']:.1f})")
+                  f"x{k[name + '_speedup']:.1f}; floor {k['floors_ms'][name]:.3f} ms, "
+                  f"{k['floors_ms'][name] / fast:4.0%} of limit)")
+        print(f"  pyramid_noise    {k['pyramid_noise_ms']:7.3f} ms  (floor "
+              f"{k['floors_ms']['pyramid_noise']:.3f} ms)")
         print(f"  sh_measure (photon + read noise)      {k['sh_measure_noisy_ms']:7.2f} ms")
         print(f"  pyramid_measure (photon + read noise) {k['pyramid_measure_noisy_ms']:7.2f} ms")
         print("loops [wall ms per simulated stage-1 frame, best of 3]:")
@@ -184,8 +299,10 @@ def main() -> None:
                      f"({OOPAO_MS_PER_FRAME:g} ms; issue 3 target x10: "
                      f"{'met' if ms <= OOPAO_MS_PER_FRAME / 10 else 'NOT met'})"
                      if label == "single-rate stage 1" else "")
+            floor = frame_floor_ms(k, label)
             print(f"  {label:26s} {ms:6.2f} ms, "
                   f"{r['projected_wall_per_simulated_s']:5.1f} s per simulated second, "
+                  f"floor {floor:.2f} ms ({floor / ms:.0%} of limit), "
                   f"peak {r['peak_rss_mb']:.0f} MB{extra}")
     print(f"(peak RSS of this driver: "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)")

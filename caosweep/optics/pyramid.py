@@ -632,7 +632,8 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
         ``4 c`` the signals differ from the limit by 10-20 %, with ``16 c`` by < 0.5 %
         (``docs/physics/pyramid.md``).
     precision : "float32" (default) or "float64": the arithmetic of the image products
-        (float64 costs ~2x; see :class:`Pyramid`).
+        (float64 costs ~4x: half-rate GEMMs and scalar-speed cos / sin; see
+        :class:`Pyramid`).
 
     Returns
     -------
