@@ -15,6 +15,7 @@ from caosweep.optics.detector import (
     POISSON_INVERSION_MAX,
     add_detector_noise,
     add_detector_noise_reference,
+    poisson_buffer_numba,
     poisson_normal_numba,
 )
 from caosweep.optics.dm import make_dm, surface_stencils
@@ -195,6 +196,14 @@ def test_bulk_uniforms_give_the_one_at_a_time_draws_and_state(rng, scale):
     assert g_bulk.bit_generator.state == g_seq.bit_generator.state
     assert g_bulk.integers(0, 2**31, dtype=np.uint32) == g_seq.integers(0, 2**31,
                                                                         dtype=np.uint32)
+
+
+def test_bulk_kernel_reports_running_out_of_uniforms(rng):
+    lam = np.array([3.0, 500.0, 2.0])
+    out = np.empty(3)
+    u = rng.random(10)
+    assert poisson_buffer_numba(lam, np.exp(-lam), u, out) >= 4    # 1 + >= 2 + 1 used
+    assert poisson_buffer_numba(lam, np.exp(-lam), u[:2], out) == -1
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -1e-9, 1e19])
