@@ -138,25 +138,27 @@ def test_fast_images_equal_literal_fft_model(pup, rng, fft_px):
 
 
 def test_checkerboard_path_equals_dense_products(pup, pyr, rng):
-    # the closed-form operators vanish at even lags, so images() runs the half-length
-    # products on the even / odd pixels; the dense float32 products are its reference
-    # (identical to the bit with a BLAS that sums in order, as OpenBLAS does here)
-    assert pyr._split is not None
+    # the closed-form operators vanish at even lags, so the products can run on the even /
+    # odd pixels with half the inner length; the dense float32 products are the reference
+    # (images() takes that path only where it is identical to the bit: OpenBLAS here for
+    # 216 px, not for 72 px)
+    assert checkerboard_blocks(*pyramid_operators(216, 120, None)) is not None
     assert checkerboard_blocks(*pyramid_operators(216, 120, 480)) is None
-    assert make_pyramid(pup, 18, LAM, fft_px=480)._split is None
+    py480 = make_pyramid(pup, 18, LAM, fft_px=480)
+    assert py480._split is None and not py480.checkerboard
     for rms in (0.1, 1.0, 3.0):
         opd = _aberrated(pup.n, rng, rms)
-        fast = pyr.images(opd)
-        dense = pyr._images_dense(opd)
-        assert np.abs(fast - dense).max() <= 1e-6 * dense.max()
+        split, dense = pyr._images_split(opd), pyr._images_dense(opd)
+        assert np.abs(split - dense).max() <= 1e-6 * dense.max()
+        if pyr.checkerboard:
+            assert np.array_equal(pyr.images(opd), dense)
     # odd pupil sizes: unequal numbers of even and odd pixels
     p15 = make_pupil(D, 1.16, 15)
     py15 = make_pyramid(p15, 5, LAM, gap_px=5)
-    assert py15._split is not None
     opd = _aberrated(15, rng)
-    fast = py15.images(opd)
-    assert np.abs(fast - py15._images_dense(opd)).max() <= 1e-6 * fast.max()
-    assert np.abs(fast - py15.images_reference(opd)).max() < 2e-6 * fast.max()
+    split = py15._images_split(opd)
+    assert np.abs(split - py15._images_dense(opd)).max() <= 1e-6 * split.max()
+    assert np.abs(split - py15.images_reference(opd)).max() < 2e-6 * split.max()
 
 
 def test_float64_precision_equals_reference_and_float32_error_is_stated(pup, pyr, rng):

@@ -409,6 +409,14 @@ class Pyramid:
     precision : "float32" (default) or "float64", the arithmetic of :meth:`images`
         (float32: images within 2e-6 of the peak, signals within 1e-5 of the largest
         signal of the float64 result; tested).
+    checkerboard : True if :meth:`images` runs the checkerboard path (half the
+        multiply-adds; :func:`checkerboard_blocks`).  It is taken only for operators that
+        are checkerboards and only if it reproduces the dense products to the bit on a
+        probe field at construction: it sums the same terms in the same order, which a
+        BLAS that accumulates in order (OpenBLAS here for pupils of 96 px and more, not
+        for 60-72 px where its small-matrix kernels sum otherwise) turns into identical
+        results.  So the images are the dense products' either way, and numbers do not
+        depend on the path.
     """
 
     n_subap: int
@@ -422,6 +430,7 @@ class Pyramid:
     reference_signal: np.ndarray
     flat_images: np.ndarray
     precision: str
+    checkerboard: bool
     _amplitude: np.ndarray     # (n, n) float64 pupil amplitude
     _amplitude32: np.ndarray   # (n, n) pupil amplitude in the working precision
     _r_plus: np.ndarray        # (n, n) float64 R_+
@@ -481,11 +490,14 @@ class Pyramid:
         Order ``(+x,+y), (+x,-y), (-x,+y), (-x,-y)``.
         """
         opd = self._check_opd(opd_m)
+        if self.checkerboard:
+            return self._images_split(opd)
+        return self._images_dense(opd)
+
+    def _images_split(self, opd: np.ndarray) -> np.ndarray:
+        """:meth:`images` by the checkerboard path (:func:`checkerboard_blocks`): every
+        product on the even / odd columns separately, half the multiply-adds."""
         k = 2.0 * np.pi / self.wavelength_m
-        if self._split is None:
-            _pupil_field(opd, k, self._amplitude32, self._buf_ph, self._buf_s)
-            return self._images_dense()
-        # checkerboard operators: every product on the even / odd columns separately
         a, a_t, b, b_t = self._split
         se, so, ge, go, te, to, qe, qo = self._split_buf
         ph_e, ph_o, amp_e, amp_o = self._split_field
@@ -680,7 +692,7 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
                   gap_px=int(2 * shift - n), shift_px=int(shift),
                   fft_px=None if fft_px is None else int(fft_px),
                   reference_signal=np.zeros(2 * iy.size), flat_images=np.zeros(0),
-                  precision=precision,
+                  precision=precision, checkerboard=False,
                   _amplitude=amp, _amplitude32=amp.astype(dt), _r_plus=r_plus,
                   _r_minus=r_minus, _r_stack=r_stack, _r_stack_t=r_stack_t, _iy=iy, _ix=ix,
                   _buf_s=np.empty((2 * n, n), dt),
@@ -689,6 +701,10 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
                   _buf_q=np.empty((2 * n, 4 * n), dt),
                   _buf_ph=np.empty((n, n), dt),
                   _split=split, _split_buf=split_buf, _split_field=split_field)
+    if split is not None:
+        probe = 0.05 * wavelength_m * np.random.default_rng(0).standard_normal((n, n))
+        object.__setattr__(pyr, "checkerboard", bool(np.array_equal(
+            pyr._images_split(probe), pyr._images_dense(probe))))
     flat = pyr.images(np.zeros((n, n)))
     ref = pyr.raw_signal(flat)
     for a in (valid, illumination, iy, ix, amp, pyr._amplitude32, r_plus, r_minus, r_stack,
