@@ -22,8 +22,10 @@ from caosweep.optics.shack_hartmann import (
     bin_intensity_numpy,
     cog_numba,
     cog_numpy,
+    expected_flux_cog,
     make_shack_hartmann,
     upsample_opd,
+    window_sums_numba,
 )
 
 D_M, OBS_M, NPUP, NSUB, LAM_M = 8.0, 1.16, 216, 36, 790e-9
@@ -148,6 +150,22 @@ def test_numba_kernel_equals_numpy_reference(pupil, rng):
     for thr in (-1.0, 0.0, 2.5):
         np.testing.assert_allclose(cog_numba(frame, s._coord_px, thr),
                                    cog_numpy(frame, s._coord_px, thr), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("p", [2, 3, 6, 7, 8, 10])
+def test_window_sums_equal_numpys_and_the_expected_flux_cog_its_formula(rng, p):
+    frame = rng.poisson(7.0, size=(300, p, p)) + rng.normal(size=(300, p, p))
+    coord = np.arange(p) - (p - 1) / 2
+    if p < 8:                                        # numpy sums these in order
+        cols, rows = window_sums_numba(frame)
+        assert np.array_equal(cols, frame.sum(axis=1))
+        assert np.array_equal(rows, frame.sum(axis=2))
+    expected = rng.uniform(-1.0, 300.0, size=300)
+    got = expected_flux_cog(frame, coord, expected)
+    ok = expected > 0
+    ref_x = np.where(ok, (frame.sum(axis=1) @ coord) / np.where(ok, expected, 1.0), 0.0)
+    ref_y = np.where(ok, (frame.sum(axis=2) @ coord) / np.where(ok, expected, 1.0), 0.0)
+    assert np.array_equal(got, np.stack([ref_x, ref_y, expected]))
 
 
 def test_bin_intensity_reference_sums_blocks():

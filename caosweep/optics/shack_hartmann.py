@@ -417,6 +417,33 @@ def cog_numba(frame, coord_px, threshold_e):
     return out
 
 
+#: Windows narrower than this are summed by :func:`window_sums_numba` (numpy sums a
+#: contiguous run of fewer than 8 values in order; from 8 on pairwise, in another order).
+_SEQUENTIAL_SUM_MAX_PX = 7
+
+
+@njit(cache=True)
+def window_sums_numba(frame):
+    """``(frame.sum(axis=1), frame.sum(axis=2))`` of an ``(n, p, p)`` float64 array, each
+    sum in index order: the values numpy returns for ``p`` < 8 (tested), ~8x faster than
+    numpy's reductions over these tiny axes."""
+    n, p, _ = frame.shape
+    cols = np.empty((n, p))
+    rows = np.empty((n, p))
+    for k in range(n):
+        for j in range(p):
+            cols[k, j] = frame[k, 0, j]
+        for i in range(1, p):
+            for j in range(p):
+                cols[k, j] += frame[k, i, j]
+        for i in range(p):
+            s = frame[k, i, 0]
+            for j in range(1, p):
+                s += frame[k, i, j]
+            rows[k, i] = s
+    return cols, rows
+
+
 def expected_flux_cog(frame: np.ndarray, coord_px: np.ndarray,
                       expected_e: np.ndarray) -> np.ndarray:
     """Expected-flux centroids: ``cx = sum_ij v_ij x_j / N_k`` and ``cy = sum_ij v_ij y_i
@@ -431,8 +458,13 @@ def expected_flux_cog(frame: np.ndarray, coord_px: np.ndarray,
 
     Returns (3, n): x centroids [px], y centroids [px], ``N_k`` [e-] (as :func:`cog_numpy`).
     """
-    sx = frame.sum(axis=1) @ coord_px
-    sy = frame.sum(axis=2) @ coord_px
+    f = np.asarray(frame, dtype=np.float64)
+    if f.ndim == 3 and f.shape[1] == f.shape[2] <= _SEQUENTIAL_SUM_MAX_PX:
+        cols, rows = window_sums_numba(np.ascontiguousarray(f))
+    else:
+        cols, rows = f.sum(axis=1), f.sum(axis=2)
+    sx = cols @ coord_px
+    sy = rows @ coord_px
     ok = expected_e > 0
     safe = np.where(ok, expected_e, 1.0)
     return np.stack([np.where(ok, sx / safe, 0.0), np.where(ok, sy / safe, 0.0),
