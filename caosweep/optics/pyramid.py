@@ -267,7 +267,8 @@ def bin_images_split_numba(t_even, t_odd, q_even, q_odd, px_per_subap):
     p = px_per_subap
     ns = n // p
     out = np.zeros((4, ns, ns))
-    row = np.empty(n, t_even.dtype)
+    row_eo = np.empty(n, t_even.dtype)    # intensities, even columns then odd ones
+    row = np.empty(n, t_even.dtype)       # the same in column order
     zero = np.zeros(1, t_even.dtype)[0]
     scale = 1.0 / (16.0 * p * p)
     for k in range(4):
@@ -283,14 +284,15 @@ def bin_images_split_numba(t_even, t_odd, q_even, q_odd, px_per_subap):
                 trow = t_odd[i // 2]
                 qrow = q_odd[by * no + i // 2]
             bi = i // p
-            for jj in range(ne):
+            for jj in range(n):
                 fr = trow[c0 + jj] - qrow[c1 + jj]
                 fi = trow[c1 + jj] + qrow[c0 + jj]
-                row[2 * jj] = fr * fr + fi * fi
+                row_eo[jj] = fr * fr + fi * fi
             for jj in range(no):
-                fr = trow[c0 + ne + jj] - qrow[c1 + ne + jj]
-                fi = trow[c1 + ne + jj] + qrow[c0 + ne + jj]
-                row[2 * jj + 1] = fr * fr + fi * fi
+                row[2 * jj] = row_eo[jj]
+                row[2 * jj + 1] = row_eo[ne + jj]
+            if ne > no:
+                row[n - 1] = row_eo[ne - 1]
             for b in range(ns):
                 acc = zero
                 for jj in range(p):
