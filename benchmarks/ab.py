@@ -91,6 +91,10 @@ def kernels(old, repeat: int) -> list[tuple[str, float, float]]:
             t: (lambda m=m: m["detector"].add_detector_noise(lam / 40, 0.5, rng))
             for t, m in mods.items()},
         "SH spots": {t: (lambda o=o: o[1].spots(opd)) for t, o in objs.items()},
+        "SH measure, mag 5 (noise, centroid)": {
+            t: (lambda o=o: o[1].measure(opd, 265.0, rng, 0.5)) for t, o in objs.items()},
+        "pyramid measure (noise, slopes)": {
+            t: (lambda o=o: o[0].measure(opd, 500.0, rng, 0.5)) for t, o in objs.items()},
         "science PSF + coronagraph": {t: (lambda o=o: o[2].images(opd))
                                       for t, o in objs.items()},
     }
