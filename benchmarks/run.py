@@ -96,9 +96,10 @@ def floors(lim: dict, sh, pyr, cam, dms, n_layers: int, n_pupil_px: int, n_sh_px
 
     n = pyr.n_pupil
     ne, no = (n + 1) // 2, n // 2
-    # pyramid: the four half-length float32 GEMMs of the checkerboard path
-    pyr_flops = 2 * (2 * n * ne * 2 * no + 2 * n * no * 2 * ne + 2 * no * ne * 4 * n
-                     + 2 * ne * no * 4 * n)
+    # pyramid: the four half-length float32 GEMMs of the checkerboard path, else the two
+    # dense ones (24 n^3 flops)
+    pyr_flops = (2 * (2 * n * ne * 2 * no + 2 * n * no * 2 * ne + 2 * no * ne * 4 * n
+                      + 2 * ne * no * 4 * n) if pyr.checkerboard else 24 * n ** 3)
     q, m = sh._mft.shape                     # nodes x pupil samples per lenslet axis
     # SH MFT, complex float64, folded (a quarter of the dense W E W^T multiply-adds)
     sh_flops = sh.n_valid * 8 * (q * m * m + q * q * m) / 4
