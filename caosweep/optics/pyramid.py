@@ -27,7 +27,10 @@ Model (details, choices and numbers in ``docs/physics/pyramid.md``):
   ``s`` from the other image.  :meth:`Pyramid.images` evaluates
   ``|(I + i R_sy) E (I + i R_sx)^T|^2 / 16`` with two stacked real float32 matrix products
   (exactly the FFT model, at a cost independent of ``M``); :meth:`Pyramid.images_reference`
-  is the literal 2-D FFT computation in complex128 that tests compare it with.
+  is the literal 2-D FFT computation in complex128 that tests compare it with.  In the
+  default limit below the ``R_s`` vanish at even lags, so each product runs on the even /
+  odd pixels with half the multiply-adds (:func:`checkerboard_blocks`,
+  ``Pyramid.checkerboard``; same results as the dense products).
 * Default: the limit ``M -> infinity`` in closed form (continuous focal plane, no
   periodic copies of the images), ``R_+(D) = h(D) - h(D + 2c)``,
   ``R_-(D) = -h(D) + h(D - 2c)`` with ``h`` the discrete Hilbert kernel; the smallest
