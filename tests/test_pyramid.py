@@ -11,6 +11,7 @@ from caosweep.optics.pyramid import (
     _images_fft,
     bin_images_numba,
     bin_images_numpy,
+    checkerboard_blocks,
     hilbert_kernel,
     make_pyramid,
     pyramid_operators,
@@ -134,6 +135,46 @@ def test_fast_images_equal_literal_fft_model(pup, rng, fft_px):
     # float32 arithmetic: signal error negligible against the signal itself
     s_fast, s_ref = py.signal(fast), py.signal(ref)
     assert np.abs(s_fast - s_ref).max() < 1e-5 * np.abs(s_ref).max()
+
+
+def test_checkerboard_path_equals_dense_products(pup, pyr, rng):
+    # the closed-form operators vanish at even lags, so the products can run on the even /
+    # odd pixels with half the inner length; the dense float32 products are the reference
+    # (images() takes that path only where it is identical to the bit: OpenBLAS here for
+    # 216 px, not for 72 px)
+    assert checkerboard_blocks(*pyramid_operators(216, 120, None)) is not None
+    assert checkerboard_blocks(*pyramid_operators(216, 120, 480)) is None
+    py480 = make_pyramid(pup, 18, LAM, fft_px=480)
+    assert py480._split is None and not py480.checkerboard
+    for rms in (0.1, 1.0, 3.0):
+        opd = _aberrated(pup.n, rng, rms)
+        split, dense = pyr._images_split(opd), pyr._images_dense(opd)
+        assert np.abs(split - dense).max() <= 1e-6 * dense.max()
+        if pyr.checkerboard:
+            assert np.array_equal(pyr.images(opd), dense)
+    # odd pupil sizes: unequal numbers of even and odd pixels
+    p15 = make_pupil(D, 1.16, 15)
+    py15 = make_pyramid(p15, 5, LAM, gap_px=5)
+    opd = _aberrated(15, rng)
+    split = py15._images_split(opd)
+    assert np.abs(split - py15._images_dense(opd)).max() <= 1e-6 * split.max()
+    assert np.abs(split - py15.images_reference(opd)).max() < 2e-6 * split.max()
+
+
+def test_float64_precision_equals_reference_and_float32_error_is_stated(pup, pyr, rng):
+    # float64: the closed-form reference to rounding; float32 (default): the signals of a
+    # typical residual within 1e-5 of the largest float64 signal (measured ~5e-7)
+    py64 = make_pyramid(pup, 18, LAM, precision="float64")
+    assert py64.precision == "float64" and pyr.precision == "float32"
+    for rms in (0.3, 1.0):
+        opd = _aberrated(pup.n, rng, rms)
+        ref = py64.images_reference(opd)
+        i64, i32 = py64.images(opd), pyr.images(opd)
+        assert np.abs(i64 - ref).max() < 1e-12 * ref.max()
+        s64, s32 = py64.signal(i64), pyr.signal(i32)
+        assert np.abs(s32 - s64).max() < 1e-5 * np.abs(s64).max()
+    with pytest.raises(ValueError, match="precision"):
+        make_pyramid(pup, 18, LAM, precision="float16")
 
 
 def test_bin_kernel_numba_equals_numpy(rng):
