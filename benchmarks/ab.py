@@ -98,9 +98,11 @@ def kernels(old, repeat: int) -> list[tuple[str, float, float]]:
             for t, m in mods.items()},
         "SH spots": {t: (lambda o=o: o[1].spots(opd)) for t, o in objs.items()},
         "SH measure, mag 5 (noise, centroid)": {
-            t: (lambda o=o: o[1].measure(wfs_input(o[1]), 265.0, rng, 0.5)) for t, o in objs.items()},
+            t: (lambda o=o: o[1].measure(wfs_input(o[1]), 265.0, rng, 0.5))
+            for t, o in objs.items()},
         "pyramid measure (noise, slopes)": {
-            t: (lambda o=o: o[0].measure(wfs_input(o[0]), 500.0, rng, 0.5)) for t, o in objs.items()},
+            t: (lambda o=o: o[0].measure(wfs_input(o[0]), 500.0, rng, 0.5))
+            for t, o in objs.items()},
         "science PSF + coronagraph": {t: (lambda o=o: o[2].images(opd))
                                       for t, o in objs.items()},
     }
