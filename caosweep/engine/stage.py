@@ -163,15 +163,17 @@ def make_stage2(cfg: SystemConfig, cal: Calibration, rng: np.random.Generator,
     coarse calibration's, the surface is DM2's on the full pupil).  ``optical_gains``
     (n_modes,): the reconstructor is ``diag(1 / OG) R`` (Deo et al. 2018,
     :func:`caosweep.engine.calibration.compensated_reconstructor`) on the physical
-    path; the fast path keeps the coarse calibration's reconstructor (as before the
-    loop's split into objects)."""
+    path only: the configuration refuses ``stage2.optical_gain_compensation`` with the fast
+    path (in ``SystemConfig.__post_init__``), and so does this function."""
     mirror = cal.stage2.dm                       # DM2 on the full pupil (both paths)
     s2, sample = (cal.stage2, None) if coarse is None else coarse
     if mirror.n_valid != s2.dm.n_valid:
         raise RuntimeError("fast path: the binned-pupil DM2 has a different set of "
                            "valid actuators")
+    if optical_gains is not None and coarse is not None:
+        raise ValueError("optical-gain compensation is not available on the fast path")
     reconstruct = s2.reconstruct
-    if optical_gains is not None and coarse is None:
+    if optical_gains is not None:
         reconstruct = MatVec32(compensated_reconstructor(s2.reconstructor, optical_gains))
     return Stage(s2.wfs, reconstruct, make_controller(cfg.stage2, s2.basis.n_modes),
                  s2.commands, mirror, detector_noise(cfg, 2, rng),
