@@ -1,0 +1,98 @@
+"""Stability margins of a discrete loop ``L = z^-d B / A`` (one stage, one mode).
+
+* Gain margins: the loop gain may be scaled by kappa in ``(kappa_low, kappa_high)``
+  with every closed-loop pole (roots of ``A + kappa z^-d B``) inside the unit circle;
+  found by bisection on the spectral radius from kappa = 1.  ``20 log10 kappa_high`` is
+  the classical (upper) gain margin; ``kappa_low`` matters for an optical gain < 1
+  (a pyramid's), which scales the loop gain.  Unlike a Bode reading this is valid when
+  L itself has unstable poles (e.g. the predictor's ``1 / (1 - z^-d H)``).
+* Phase margin: ``min (180 deg + arg L)`` over the unit-gain crossings ``|L| = 1`` on a
+  fine frequency grid (Franklin, Powell and Workman, *Digital Control of Dynamic
+  Systems*, Sec. 7.4); none (inf) if |L| never crosses 1.
+* Modulus margin: ``1 / max |R|``, the distance of the Nyquist curve to -1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.polynomial import polynomial as P
+
+
+def characteristic_polynomial(b, a, delay_frames: int, kappa: float = 1.0) -> np.ndarray:
+    """``A(z^-1) + kappa z^-d B(z^-1)`` in ascending powers of z^-1 (= descending powers of
+    z after multiplying by z^n: its roots are the closed-loop poles)."""
+    return P.polyadd(np.asarray(a, float),
+                     kappa * np.concatenate([np.zeros(delay_frames), np.asarray(b, float)]))
+
+
+def spectral_radius(b, a, delay_frames: int, kappa: float = 1.0) -> float:
+    """Largest closed-loop pole modulus (< 1: stable)."""
+    c = np.trim_zeros(characteristic_polynomial(b, a, delay_frames, kappa), "b")
+    return float(np.max(np.abs(np.roots(c)))) if c.size > 1 else 0.0
+
+
+def _bisect(b, a, d, lo, hi, stable_at_lo, tol=1e-6):
+    for _ in range(200):
+        if abs(hi - lo) <= tol * max(1.0, abs(hi)):
+            break
+        mid = 0.5 * (lo + hi)
+        if (spectral_radius(b, a, d, mid) < 1.0) == stable_at_lo:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@dataclass(frozen=True)
+class Margins:
+    """Stability of one loop: spectral radius at kappa = 1, gain-scaling range
+    (kappa_low, kappa_high) and phase [deg] and modulus margins."""
+
+    spectral_radius: float
+    kappa_low: float
+    kappa_high: float
+    phase_margin_deg: float
+    phase_crossover_hz: float
+    modulus_margin: float
+
+    @property
+    def stable(self) -> bool:
+        return self.spectral_radius < 1.0
+
+    @property
+    def gain_margin_db(self) -> float:
+        return float(20 * np.log10(self.kappa_high)) if self.kappa_high > 0 else -np.inf
+
+
+def loop_margins(b, a, delay_frames: int, rate_hz: float, kappa_max: float = 100.0,
+                 n_freq: int = 20001) -> Margins:
+    """The margins of ``L = z^-d B / A`` at ``rate_hz`` (module docstring)."""
+    d = int(delay_frames)
+    rho = spectral_radius(b, a, d)
+    if rho >= 1.0:
+        lo = hi = float("nan")
+    else:
+        hi = kappa_max if spectral_radius(b, a, d, kappa_max) < 1 else \
+            _bisect(b, a, d, 1.0, kappa_max, True)
+        lo = 0.0 if spectral_radius(b, a, d, 1e-9) < 1 else _bisect(b, a, d, 1.0, 1e-9, True)
+    f = np.linspace(1e-6, 0.5, n_freq) * rate_hz
+    zi = np.exp(-2j * np.pi * f / rate_hz)
+    num = zi ** d * P.polyval(zi, np.asarray(b, float))
+    den = P.polyval(zi, np.asarray(a, float))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lmag = np.abs(num / den)
+        r = den / (den + num)
+    cross = np.nonzero(np.diff(np.sign(lmag - 1.0)) != 0)[0]
+    pm, fc = np.inf, float("nan")
+    for i in cross:
+        ph = np.degrees(np.angle(num[i] / den[i]))
+        m = (180.0 + ph) % 360.0
+        m = m - 360.0 if m > 180.0 else m
+        if abs(m) < abs(pm):
+            pm, fc = m, float(f[i])
+    rmax = float(np.nanmax(np.abs(r)))
+    return Margins(spectral_radius=rho, kappa_low=float(lo), kappa_high=float(hi),
+                   phase_margin_deg=float(pm), phase_crossover_hz=fc,
+                   modulus_margin=1.0 / rmax if rmax > 0 else np.inf)

@@ -1,0 +1,132 @@
+"""Predictive stage-2 control: a per-mode linear (Wiener) predictor of the disturbance,
+identified on the loop's own pseudo-open-loop (POL) data, then frozen.
+
+**POL reconstruction.**  With the package's convention (residual = disturbance + DM) the
+measurement of frame k is ``m_k = psi_k + u_k + w_k`` (u_k: command applied during frame k,
+w_k: noise), so ``p_k = m_k - u_k = psi_k + w_k`` is the disturbance the WFS would have
+measured without correction (e.g. Gendron & Lena 1994; the POL of Dessenne et al. 1998).
+This assumes a unit-gain, linear WFS; a pyramid's optical gain kappa < 1 leaves
+``p = kappa psi - (1 - kappa) u`` (docs/CONTROLLERS.md).
+
+**Predictor.**  The command applied d frames later must cancel ``psi_{k+d}``; the linear
+minimum-variance predictor of ``p_{k+d}`` from ``p_k .. p_{k-q+1}`` (q = ``order``) solves
+the normal (Wiener-Hopf / Yule-Walker) equations
+
+    sum_j r_{|i-j|} h_j = r_{i+d},   i = 0 .. q-1,
+
+with r the autocovariance of p (Box & Jenkins, *Time Series Analysis*, Ch. 5).  As w is
+white and independent of psi, the same h is the best predictor of psi_{k+d} from the noisy
+past: the noise is filtered by r_0.  The error variance is ``r_0 - h . r_{d..d+q-1}``; for
+an AR(p) process with q >= p it equals ``sigma^2 sum_{j<d} psi_j^2`` (psi_j: impulse
+response), e.g. ``sigma^2 (1 - a^2d) / (1 - a^2)`` for AR(1).
+
+**Timing.**  Until the end of training the controller is the plain integrator (gain g);
+POL samples are stored for frames ``[train_start, train_start + train_frames)``; at the end
+the autocovariances (biased estimator, so the Toeplitz matrix is positive semi-definite)
+give h per mode, and from then on ``u_{k+d} = -sum_i h_i p_{k-i}``.  In transfer-function
+form (unit optical gain) the frozen loop is ``R = 1 - z^-d H(z)``, ``N = z^-d H(z)``, i.e.
+``C = H / (1 - z^-d H)`` (:mod:`caosweep.control.general_loop`).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+from scipy.linalg import toeplitz
+
+
+def autocovariance(x: np.ndarray, max_lag: int) -> np.ndarray:
+    """Biased autocovariance estimate ``r_j = (1/N) sum_k x_k x_{k-j}``, j = 0..max_lag, of
+    the rows of ``x`` (n_series, N) (no mean removed: the predictor is for the raw
+    sequence); shape (n_series, max_lag + 1)."""
+    x = np.atleast_2d(np.asarray(x, dtype=np.float64))
+    n = x.shape[1]
+    return np.stack([np.einsum("ij,ij->i", x[:, j:], x[:, :n - j]) / n
+                     for j in range(max_lag + 1)], axis=1)
+
+
+def wiener_predictor(r: np.ndarray, order: int, horizon: int,
+                     ridge: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """Coefficients h (n, order) of the ``horizon``-step linear predictor
+    ``x_{k+horizon} ~ sum_i h_i x_{k-i}`` from autocovariances r (n, >= order + horizon),
+    and its error variance (n,).  ``ridge`` (relative to r_0) keeps a rank-deficient
+    Toeplitz system solvable."""
+    r = np.atleast_2d(np.asarray(r, dtype=np.float64))
+    if r.shape[1] < order + horizon:
+        raise ValueError(f"r: needs {order + horizon} lags, got {r.shape[1]}")
+    mats = np.stack([toeplitz(row[:order]) for row in r])
+    mats += ridge * np.maximum(r[:, :1, None], 1e-300) * np.eye(order)
+    rhs = r[:, horizon:horizon + order]
+    h = np.linalg.solve(mats, rhs[..., None])[..., 0]
+    err = r[:, 0] - np.einsum("ij,ij->i", h, rhs)
+    return h, err
+
+
+class PredictiveController:
+    """Integrator during training, then per-mode POL Wiener predictor (module docstring);
+    implements the Controller protocol (:mod:`caosweep.control.base`).
+
+    Parameters
+    ----------
+    n_modes : modes; gain : integrator gain before the switch; order : q, predictor taps;
+    train_start_frames, train_frames : the training segment [frames of this stage];
+    delay_frames : d (also the prediction horizon).
+    """
+
+    def __init__(self, n_modes: int, gain: float, order: int, train_start_frames: int,
+                 train_frames: int, delay_frames: int = 2):
+        if delay_frames < 1:
+            raise ValueError("delay_frames: must be >= 1")
+        if train_frames <= order + delay_frames:
+            raise ValueError(f"train_frames: must exceed order + delay = "
+                             f"{order + delay_frames}, got {train_frames}")
+        self.n_modes = int(n_modes)
+        self.delay_frames = int(delay_frames)
+        self.gain = float(gain)
+        self.order = int(order)
+        self.train_start = int(train_start_frames)
+        self.train_frames = int(train_frames)
+        self.state = np.zeros(self.n_modes)
+        self.frame = 0
+        self.coefficients: np.ndarray | None = None       # (n_modes, order) once frozen
+        self.prediction_error_var: np.ndarray | None = None
+        self._train = np.zeros((self.n_modes, self.train_frames))
+        self._hist = np.zeros((self.n_modes, self.order))   # p_k, p_{k-1}, ...
+        self._pipeline = deque([np.zeros(self.n_modes) for _ in range(self.delay_frames)])
+
+    @property
+    def applied(self) -> np.ndarray:
+        """Command u_k applied during the current frame."""
+        return self._pipeline[0]
+
+    @property
+    def frozen(self) -> bool:
+        return self.coefficients is not None
+
+    def _identify(self) -> None:
+        r = autocovariance(self._train, self.order + self.delay_frames)
+        self.coefficients, self.prediction_error_var = wiener_predictor(
+            r, self.order, self.delay_frames)
+        self._train = None
+
+    def step(self, measurement: np.ndarray) -> np.ndarray:
+        """Close frame k with m_k; return u_{k+1}."""
+        m = np.asarray(measurement, dtype=np.float64)
+        pol = m - self._pipeline[0]
+        self._hist = np.roll(self._hist, 1, axis=1)
+        self._hist[:, 0] = pol
+        i = self.frame - self.train_start
+        if self.coefficients is None:
+            if 0 <= i < self.train_frames:
+                self._train[:, i] = pol
+            self.state = self.state - self.gain * m
+            cmd = self.state.copy()
+            if i == self.train_frames - 1:
+                self._identify()
+        else:
+            cmd = -np.einsum("ij,ij->i", self.coefficients, self._hist)
+        self.frame += 1
+        self._pipeline.popleft()
+        self._pipeline.append(cmd)
+        return self._pipeline[0]
