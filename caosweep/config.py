@@ -167,6 +167,10 @@ class BeamConfig:
 #: Shack-Hartmann centroid estimators (stage*.sh_centroid).
 SH_CENTROIDS = ("expected-flux", "cog")
 
+#: Stage controllers (stage*.controller; docs/CONTROLLERS.md).  Stage 1 runs the integrator
+#: only: the notch targets the lines at multiples of F1 that stage 2 sees.
+STAGE2_CONTROLLERS = ("integrator", "integrator_notch", "predictive")
+
 
 @dataclass(frozen=True)
 class StageConfig:
@@ -213,6 +217,18 @@ class StageConfig:
     # lambda/d at the WFS wavelength, d = subaperture pitch; 0 = none (the paper).  Its flux
     # loss is modelled (optics.spatial_filter.FieldStop).
     spatial_filter_lambda_d: float = 0.0
+    # The stage controller (docs/CONTROLLERS.md): "integrator" (the paper), or, stage 2 only,
+    # "integrator_notch" (the integrator plus delay-compensated resonant terms of gain
+    # notch_gain and pole radius notch_radius at every multiple of F1 up to F2/2) or
+    # "predictive" (integrator until the end of training, then a per-mode Wiener predictor
+    # of predictor_order taps identified on the pseudo-open-loop data of
+    # [predictor_train_start_s, predictor_train_start_s + predictor_train_s), then frozen).
+    controller: str = "integrator"
+    notch_gain: float = 0.01
+    notch_radius: float = 0.995
+    predictor_order: int = 16
+    predictor_train_start_s: float = 0.02
+    predictor_train_s: float = 0.06
 
     def validate(self, section: str) -> None:
         if self.wfs not in ("shack-hartmann", "pyramid"):
@@ -241,9 +257,29 @@ class StageConfig:
             raise ConfigError(f"{section}.spatial_filter_lambda_d: only for a Shack-Hartmann "
                               f"(0 for {self.wfs!r}), got {self.spatial_filter_lambda_d:g}")
         _check(section, "pyramid_fft_px", self.pyramid_fft_px, ge=0, le=16384, integer=True)
+        self._validate_controller(section)
         if self.n_modes > self.n_act ** 2:
             raise ConfigError(f"{section}.n_modes: must be <= n_act^2 = {self.n_act ** 2}, "
                               f"got {self.n_modes}")
+
+
+    def _validate_controller(self, section: str) -> None:
+        allowed = STAGE2_CONTROLLERS if section == "stage2" else ("integrator",)
+        if self.controller not in allowed:
+            raise ConfigError(f"{section}.controller: must be one of {', '.join(allowed)}, "
+                              f"got {self.controller!r}")
+        _check(section, "notch_gain", self.notch_gain, ge=0, le=10)
+        _check(section, "notch_radius", self.notch_radius, ge=0, lt=1)
+        _check(section, "predictor_order", self.predictor_order, ge=1, le=512, integer=True)
+        _check(section, "predictor_train_start_s", self.predictor_train_start_s, ge=0,
+               le=3600)
+        _check(section, "predictor_train_s", self.predictor_train_s, gt=0, le=3600)
+        frames = int(round(self.predictor_train_s * self.rate_hz))
+        need = self.predictor_order + self.delay_frames
+        if self.controller == "predictive" and frames <= need:
+            raise ConfigError(f"{section}.predictor_train_s: must hold more than "
+                              f"predictor_order + delay_frames = {need} frames at "
+                              f"{self.rate_hz:g} Hz, got {self.predictor_train_s:g}")
 
 
 def _stage1_default() -> StageConfig:
@@ -412,6 +448,13 @@ class SystemConfig:
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ConfigError(f"stage2.rate_hz: must be an integer multiple of stage1.rate_hz "
                               f"= {self.stage1.rate_hz:g}, got {self.stage2.rate_hz:g}")
+        st2 = self.stage2
+        train_end = st2.predictor_train_start_s + st2.predictor_train_s
+        if st2.controller == "predictive" and train_end > self.run.burn_in_s:
+            warnings.warn(f"stage2.predictor_train_s: the predictor's training ends at "
+                          f"{train_end:g} s, after run.burn_in_s = {self.run.burn_in_s:g} s: "
+                          f"the statistics include integrator frames", ConfigWarning,
+                          stacklevel=3)
         bias = self.science_cadence_bias()
         if bias:
             warnings.warn(bias, ConfigWarning, stacklevel=3)

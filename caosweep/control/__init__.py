@@ -19,5 +19,42 @@ positive residual is removed by a negative command.  The transfer functions (rej
 depend on the sign; :mod:`~caosweep.control.integrator` and
 :mod:`~caosweep.control.timedomain` both follow it.
 
+**Stage controllers** (Controller protocol, :mod:`~caosweep.control.base`), built by
+:func:`make_controller` from ``stageN.controller``: "integrator"
+(:class:`~caosweep.control.integrator.DelayedIntegrator`, the paper's), and for stage 2
+"integrator_notch" (:mod:`~caosweep.control.notch`, on the general
+:mod:`~caosweep.control.linear` controller) and "predictive"
+(:mod:`~caosweep.control.predictive`); their Sec. 2 analysis with margins is
+:mod:`~caosweep.control.general_loop` and :mod:`~caosweep.control.margins`
+(docs/CONTROLLERS.md).
+
 The derivations are in ``docs/CONTROL.md``.
 """
+
+from __future__ import annotations
+
+
+def make_controller(cfg, stage: int, n_modes: int):
+    """The controller of AO stage ``stage`` (1 or 2) of the SystemConfig ``cfg`` for
+    ``n_modes`` modes, as selected by ``stage<stage>.controller`` (validated by the config).
+
+    "integrator" returns exactly the :class:`~caosweep.control.integrator.DelayedIntegrator`
+    the loop has always used (bit for bit).  The frame counts of the predictor's training
+    segment are its times [s] times the stage rate, rounded.
+    """
+    from caosweep.control.integrator import DelayedIntegrator
+
+    st = cfg.stage(stage)
+    if st.controller == "integrator":
+        return DelayedIntegrator(n_modes, st.gain, st.delay_frames)
+    if st.controller == "integrator_notch":
+        from caosweep.control.notch import make_notch_integrator
+        return make_notch_integrator(n_modes, st.gain, st.notch_gain, st.notch_radius,
+                                     cfg.stage1.rate_hz, cfg.stage2.rate_hz, st.delay_frames)
+    if st.controller == "predictive":
+        from caosweep.control.predictive import PredictiveController
+        return PredictiveController(n_modes, st.gain, st.predictor_order,
+                                    int(round(st.predictor_train_start_s * st.rate_hz)),
+                                    int(round(st.predictor_train_s * st.rate_hz)),
+                                    st.delay_frames)
+    raise ValueError(f"stage{stage}.controller: unknown controller {st.controller!r}")

@@ -25,14 +25,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.polynomial import polynomial as P
 
-from caosweep.config import ConfigError
+from caosweep.config import STAGE2_CONTROLLERS, ConfigError
 from caosweep.control import analysis as an
 from caosweep.control.margins import Margins, loop_margins
 from caosweep.control.notch import notch_integrator_coefficients
 from caosweep.control.predictive import wiener_predictor
 
 #: The stage-2 controllers (config ``stage2.controller``, ``cao-sweep analyze --controller``).
-CONTROLLERS = ("integrator", "integrator_notch", "predictive")
+CONTROLLERS = STAGE2_CONTROLLERS
 
 
 @dataclass(frozen=True)

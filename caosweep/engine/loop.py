@@ -49,6 +49,7 @@ from dataclasses import asdict
 import numpy as np
 
 from caosweep.config import SystemConfig
+from caosweep.control import make_controller
 from caosweep.control.integrator import DelayedIntegrator
 from caosweep.engine.calibration import (
     Calibration,
@@ -269,8 +270,7 @@ class _Job:
                                    "valid actuators")
         self.ctl1 = DelayedIntegrator(s1.basis.n_modes, cfg.stage1.gain,
                                       cfg.stage1.delay_frames)
-        self.ctl2 = DelayedIntegrator(self.s2.basis.n_modes, cfg.stage2.gain,
-                                      cfg.stage2.delay_frames)
+        self.ctl2 = make_controller(cfg, 2, self.s2.basis.n_modes)
         self.R2 = self.s2.reconstructor
         self.R2mv = None
         self.og_used = None

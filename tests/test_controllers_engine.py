@@ -1,0 +1,72 @@
+"""The stage-2 controller choice in the physical loop (issue 22): "integrator" is today's
+loop bit for bit, bad values are refused in one line, and no controller diverges on the
+(reduced) default system."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from caosweep.config import ConfigError, ConfigWarning, SystemConfig, apply_overrides
+from caosweep.control import make_controller
+from caosweep.control.integrator import DelayedIntegrator
+from caosweep.engine import loop
+from caosweep.engine.loop import simulate
+
+
+def test_integrator_is_the_delayed_integrator():
+    cfg = SystemConfig()
+    ctl = make_controller(cfg, 2, 7)
+    assert type(ctl) is DelayedIntegrator
+    assert (ctl.gain, ctl.delay_frames, ctl.n_modes) == (cfg.stage2.gain, 2, 7)
+
+
+def test_integrator_choice_is_bit_for_bit_the_old_loop(small_cfg, cache_dir, monkeypatch):
+    """The loop with the factory equals the loop with the old explicit
+    ``DelayedIntegrator(n_modes, stage2.gain, stage2.delay_frames)``, to the last bit."""
+    cfg = apply_overrides(small_cfg, {"run.duration_s": 0.03, "run.burn_in_s": 0.01,
+                                      "star.mag_I": 8, "stage2.controller": "integrator"})
+    a = simulate(cfg, cache_dir=cache_dir, keep_step_series=True)
+    monkeypatch.setattr(loop, "make_controller", lambda c, stage, n: DelayedIntegrator(
+        n, c.stage2.gain, c.stage2.delay_frames))
+    b = simulate(cfg, cache_dir=cache_dir, keep_step_series=True)
+    assert np.array_equal(a.wfe_step_series_nm, b.wfe_step_series_nm)
+    assert np.array_equal(a.coronagraphic_psf, b.coronagraphic_psf)
+
+
+@pytest.mark.parametrize("key,value,start", [
+    ("stage2.controller", "lqg", "stage2.controller: must be one of integrator, "
+                                 "integrator_notch, predictive, got 'lqg'"),
+    ("stage1.controller", "predictive", "stage1.controller: must be one of integrator,"),
+    ("stage2.notch_radius", 1.0, "stage2.notch_radius: must be < 1"),
+])
+def test_bad_controller_values_are_refused_in_one_line(key, value, start):
+    with pytest.raises(ConfigError) as exc:
+        apply_overrides(SystemConfig(), {key: value})
+    assert str(exc.value).startswith(start) and "\n" not in str(exc.value)
+
+
+def test_predictor_training_after_burn_in_warns_and_too_short_is_refused():
+    with pytest.warns(ConfigWarning, match="predictor_train_s"):
+        apply_overrides(SystemConfig(), {"stage2.controller": "predictive",
+                                         "run.burn_in_s": 0.05})
+    with pytest.raises(ConfigError, match="stage2.predictor_train_s: must hold more than"):
+        apply_overrides(SystemConfig(), {"stage2.controller": "predictive",
+                                         "stage2.predictor_train_s": 0.001})
+
+
+@pytest.mark.parametrize("name", ["integrator", "integrator_notch", "predictive"])
+def test_no_controller_diverges_on_the_default_system(name, small_cfg, cache_dir):
+    """Reduced default system (conftest.SMALL_SYSTEM, paper gains, I = 7.41, grey 80/20),
+    0.15 s with the predictor frozen at 0.08 s: every controller runs to the end and
+    corrects: CAO residual below the stage-1 residual and a fifth of the turbulence (the
+    6x6 pyramid with 20 modes adds little here: 169 nm vs 182 nm for the integrator)."""
+    cfg = apply_overrides(small_cfg, {"run.duration_s": 0.15, "run.burn_in_s": 0.1,
+                                      "stage2.controller": name})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConfigWarning)
+        r = simulate(cfg, cache_dir=cache_dir)
+    assert r.status == "ok", r.message
+    assert r.wfe_nm < r.wfe_stage1_nm < 0.2 * r.wfe_turbulence_nm
