@@ -179,3 +179,19 @@ def test_unstable_design_is_refused_in_one_line():
     with pytest.raises(ConfigError, match="unstable") as exc:
         gl.require_stable(des)
     assert "\n" not in str(exc.value)
+
+
+def test_cli_analyze_controller_prints_margins_and_refuses_unstable():
+    import json
+
+    from conftest import run_cli
+    code, out, _ = run_cli(["analyze", "--controller", "integrator_notch", "--json"])
+    assert code == 0
+    doc = json.loads(out)
+    assert doc["controller"] == "integrator_notch" and doc["gain_margin_db"] > 0
+    assert doc["var_residual"] < doc["var_integrator_residual"]
+    code, out, _ = run_cli(["analyze", "--controller", "predictive"])
+    assert code == 0 and "gain margin" in out and "phase margin" in out
+    code, _, err = run_cli(["analyze", "--controller", "integrator_notch", "--notch-gain",
+                            "3", "--notch-radius", "0.999"])
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "unstable" in err
