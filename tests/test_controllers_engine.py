@@ -70,3 +70,22 @@ def test_no_controller_diverges_on_the_default_system(name, small_cfg, cache_dir
         r = simulate(cfg, cache_dir=cache_dir)
     assert r.status == "ok", r.message
     assert r.wfe_nm < r.wfe_stage1_nm < 0.2 * r.wfe_turbulence_nm
+
+
+def test_sweep_axis_controller2_sets_stage2_controller_and_searches_with_the_base():
+    from conftest import small_spec_text
+
+    from caosweep.sweep.expand import grid_jobs, search2_jobs
+    from caosweep.sweep.spec import SpecError, parse_spec_text
+    text = small_spec_text(axes='mag = [7.0]\ngain2_factor = [1.0]\n'
+                                'controller2 = ["integrator", "predictive"]')
+    spec = parse_spec_text(text)
+    assert spec.axes["controller2"] == ["integrator", "predictive"]
+    jobs = grid_jobs(spec, {}, {(7.0, spec.base.atmosphere.r0_m, "grey", 0.8): 0.4})
+    assert [j.config.stage2.controller for j in jobs] == ["integrator", "predictive"]
+    assert [j.params["controller2"] for j in jobs] == ["integrator", "predictive"]
+    assert len({j.key for j in jobs}) == 2
+    assert {j.config.stage2.controller for j in search2_jobs(spec, 0, {})} == {"integrator"}
+    with pytest.raises(SpecError, match=r"axes.controller2: must be a non-empty list of "
+                                        r"distinct names among"):
+        parse_spec_text(small_spec_text(axes='controller2 = ["lqg"]'))

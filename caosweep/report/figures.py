@@ -996,8 +996,10 @@ FIGURES: tuple[tuple[str, FigureFunc, Callable[[SweepData], str]], ...] = (
 
 def plan(data: SweepData) -> list[tuple[str, FigureFunc | None, str]]:
     """(label, function or None, reason absent) for every figure of :data:`FIGURES`."""
+    # issue 22 (report/controllers.py imports this module: imported here)
+    from caosweep.report.controllers import controllers_need, fig_controllers
     out = []
-    for label, func, need in FIGURES:
+    for label, func, need in FIGURES + (("controllers", fig_controllers, controllers_need),):
         why = need(data)
         out.append((label, None if why else func, why))
     return out

@@ -70,7 +70,7 @@ class SweepStopped(Exception):
 
 
 JOB_COLUMNS = ("key", "index", "kind", "seed", "mag", "r0", "beam", "split", "gain1", "gain2",
-               "stages", "gain1_factor", "gain2_factor")
+               "stages", "gain1_factor", "gain2_factor", "controller2")
 
 
 def spec_fingerprint(spec: SweepSpec) -> str:
@@ -235,7 +235,7 @@ def jobs_table(jobs: list[Job]) -> dict[str, list]:
         for c in JOB_COLUMNS:
             cols[c].append(row[c])
     for ax in ("mag", "r0", "split", "beam", "gain1", "gain2", "gain1_factor", "gain2_factor",
-               "stages"):
+               "stages", "controller2"):
         cols[f"i_{ax}"] = [j.axis_index.get(ax, -1) for j in jobs]
     return cols
 

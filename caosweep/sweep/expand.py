@@ -79,7 +79,8 @@ def make_job(spec: SweepSpec, index: int, kind: str, params: dict, axis_index: d
     the identical stage-1 search job."""
     seed = job_seed(spec.seed)
     if params["stages"] == 1:
-        params = dict(params, gain2=spec.base.stage2.gain)
+        params = dict(params, gain2=spec.base.stage2.gain,
+                      controller2=spec.base.stage2.controller)
     duration, burn_in = spec.duration_s, spec.burn_in_s
     if spec.fidelity == "fast" and kind in ("search1", "search2"):
         # the fast path's shorter gain searches (docs/FASTPATH.md)
@@ -89,6 +90,7 @@ def make_job(spec: SweepSpec, index: int, kind: str, params: dict, axis_index: d
          "beam.mode": params["beam"], "beam.split": params["split"],
          "stage1.gain": params["gain1"], "stage2.gain": params["gain2"],
          "run.stages": params["stages"], "run.duration_s": duration,
+         "stage2.controller": params.get("controller2", spec.base.stage2.controller),
          "run.burn_in_s": burn_in, "run.seed": seed}
     try:
         cfg = apply_overrides(spec.base, o)
@@ -114,6 +116,7 @@ def _base_params(spec: SweepSpec, values: dict) -> dict:
     p = {"mag": values.get("mag", b.star.mag_I), "r0": values.get("r0", b.atmosphere.r0_m),
          "gain1": values.get("gain1", b.stage1.gain), "gain2": values.get("gain2", b.stage2.gain),
          "stages": values.get("stages", b.run.stages),
+         "controller2": values.get("controller2", b.stage2.controller),
          "gain1_factor": values.get("gain1_factor", float("nan")),
          "gain2_factor": values.get("gain2_factor", float("nan"))}
     p.update(_beam_params(spec, values))
@@ -145,7 +148,7 @@ def search1_jobs(spec: SweepSpec, start: int) -> list[Job]:
     for _, p in search_points(spec):
         for g in spec.gain_search1:
             q = dict(p, gain1=g, stages=1, gain1_factor=float("nan"),
-                     gain2_factor=float("nan"))
+                     gain2_factor=float("nan"), controller2=spec.base.stage2.controller)
             jobs.append(make_job(spec, start + len(jobs), "search1", q, {}))
     return jobs
 
@@ -159,7 +162,7 @@ def search2_jobs(spec: SweepSpec, start: int, opt1: dict[tuple, float]) -> list[
         g1 = opt1.get(fp, p["gain1"])
         for g in spec.gain_search2:
             q = dict(p, gain1=g1, gain2=g, stages=2, gain1_factor=float("nan"),
-                     gain2_factor=float("nan"))
+                     gain2_factor=float("nan"), controller2=spec.base.stage2.controller)
             jobs.append(make_job(spec, start + len(jobs), "search2", q, {}))
     return jobs
 

@@ -12,7 +12,8 @@ keys are documented in docs/SWEEPS.md; summary:
               "fast", docs/FASTPATH.md)
     [system]  configuration overrides: dotted keys or nested tables (stage2.rate_hz = 1000)
     [axes]    mag, r0, split (grey fraction to stage 1), beam ("dichroic" or grey fractions),
-              gain1, gain2, gain1_factor, gain2_factor, stages (1 or 2)
+              gain1, gain2, gain1_factor, gain2_factor, stages (1 or 2), controller2
+              (stage-2 controllers, config.STAGE2_CONTROLLERS; docs/CONTROLLERS.md)
 """
 
 from __future__ import annotations
@@ -24,11 +25,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from caosweep.config import FIDELITIES, ConfigError, SystemConfig, apply_overrides
+from caosweep.config import (
+    FIDELITIES,
+    STAGE2_CONTROLLERS,
+    ConfigError,
+    SystemConfig,
+    apply_overrides,
+)
 
 #: Axis name -> (description of allowed values, validator)
 AXES_ORDER = ("mag", "r0", "split", "beam", "gain1", "gain2", "gain1_factor", "gain2_factor",
-              "stages")
+              "stages", "controller2")
 SWEEP_KEYS = {"name", "seed", "duration_s", "burn_in_s", "description", "gain_search1",
               "gain_search2", "outputs", "fidelity"}
 OUTPUTS = {"speckle", "optical_gains", "budget"}
@@ -93,6 +100,16 @@ def _num_list(where: str, key: str, v, lo=None, hi=None, lo_open=False, integer=
     if len(set(v)) != len(v):
         raise SpecError(f"{where}: {key}: values must be distinct, got {v!r}")
     return [int(x) if integer else float(x) for x in v]
+
+
+def _controller_list(where: str, key: str, v) -> list[str]:
+    """A non-empty list of distinct stage-2 controller names (axis controller2)."""
+    allowed = ", ".join(f'"{c}"' for c in STAGE2_CONTROLLERS)
+    if not isinstance(v, list) or not v or any(x not in STAGE2_CONTROLLERS for x in v) \
+            or len(set(v)) != len(v):
+        raise SpecError(f"{where}: {key}: must be a non-empty list of distinct names among "
+                        f"{allowed}, got {v!r}")
+    return list(v)
 
 
 def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C901
@@ -196,6 +213,8 @@ def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C90
             axes[k] = _num_list(where, key, v, 0, 10, lo_open=True)
         elif k == "stages":
             axes[k] = _num_list(where, key, v, 1, 2, integer=True)
+        elif k == "controller2":                    # issue 22: stage2.controller
+            axes[k] = _controller_list(where, key, v)
     if "split" in axes and "beam" in axes:
         raise SpecError(f"{where}: axes.split: give either axes.split or axes.beam, not both")
     for g in ("1", "2"):

@@ -1,0 +1,71 @@
+"""Issue 22: stage-2 controllers in the Proxima case (dichroic, I = 7.41, r0 = 0.157 m).
+
+One batch (same turbulence step for step) of CAO jobs differing only in the stage-2
+controller and its parameters; prints one JSON line per job (WFE, raw contrast in the
+annuli A1-A3, at 40 mas) and writes them to the file given as first argument.
+Usage: python benchmarks/controllers_proxima.py OUT.jsonl DURATION_S BURN_IN_S PRESET
+PRESET "scan" (g1 = 0.6: integrator g2 = 0.4/0.6/0.8, notch, predictor orders 8/32) or
+"gains" (integrator over (g1, g2), predictor and notch at g1 = 0.3/0.45) or "low"
+(lower stage-1 gains).  The predictor
+trains on [0.02 s, burn-in - 0.02 s), so its statistics exclude the training.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+from caosweep.config import SystemConfig, apply_overrides
+from caosweep.engine.loop import simulate_batch
+
+
+def main() -> None:
+    out, duration, burn = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
+    preset = sys.argv[4] if len(sys.argv) > 4 else "scan"
+    base = {"beam.mode": "dichroic", "star.mag_I": 7.41, "atmosphere.r0_m": 0.157,
+            "run.duration_s": duration, "run.burn_in_s": burn,
+            "stage2.predictor_train_start_s": 0.02,
+            "stage2.predictor_train_s": burn - 0.04}
+    if preset == "scan":
+        g = {"stage1.gain": 0.6}
+        variants = [("integrator", {**g, "stage2.gain": g2}) for g2 in (0.4, 0.6, 0.8)]
+        variants += [("integrator_notch", {**g, "stage2.gain": 0.6, "stage2.notch_gain": k,
+                                           "stage2.notch_radius": 0.995}) for k in (0.01, 0.05)]
+        variants += [("predictive", {**g, "stage2.gain": 0.6, "stage2.predictor_order": q})
+                     for q in (8, 32)]
+    elif preset == "low":
+        variants = [("integrator", {"stage1.gain": g1, "stage2.gain": g2})
+                    for g1, g2 in ((0.2, 0.8), (0.2, 0.6), (0.3, 0.6), (0.1, 0.8))]
+        variants += [("predictive", {"stage1.gain": g1, "stage2.gain": 0.8,
+                                     "stage2.predictor_order": q})
+                     for g1, q in ((0.2, 16), (0.2, 32))]
+    else:
+        variants = [("integrator", {"stage1.gain": g1, "stage2.gain": g2})
+                    for g1, g2 in ((0.6, 0.8), (0.45, 0.8), (0.3, 0.8), (0.45, 1.0))]
+        variants += [("integrator_notch", {"stage1.gain": 0.45, "stage2.gain": 0.8})]
+        variants += [("predictive", {"stage1.gain": g1, "stage2.gain": 0.8,
+                                     "stage2.predictor_order": q})
+                     for g1, q in ((0.45, 8), (0.45, 16), (0.3, 16))]
+    cfgs = [apply_overrides(SystemConfig(), dict(base, **{"stage2.controller": n}, **o))
+            for n, o in variants]
+    t0 = time.perf_counter()
+    results = simulate_batch(cfgs)
+    wall = time.perf_counter() - t0
+    with open(out, "w") as fh:
+        for (name, o), r in zip(variants, results):
+            doc = {"controller": name, **o, "duration_s": duration,
+                   "burn_in_s": burn, "status": r.status, "message": r.message,
+                   "wfe_nm": r.wfe_nm, "wfe_stage1_nm": r.wfe_stage1_nm,
+                   "contrast_A1": r.annulus_mean_contrast.get("A1"),
+                   "contrast_A2": r.annulus_mean_contrast.get("A2"),
+                   "contrast_A3": r.annulus_mean_contrast.get("A3"),
+                   "contrast_40mas": r.contrast_40mas, "n_psf": r.n_psf,
+                   "batch_wall_s": wall}
+            line = json.dumps(doc)
+            fh.write(line + "\n")
+            print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()
