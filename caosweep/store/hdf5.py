@@ -6,7 +6,8 @@ Layout (schema version ``SCHEMA_VERSION``; listing in docs/ARCHITECTURE.md)::
     /                       attrs: provenance (schema_version, package_version, git_commit,
                             git_dirty, spec_text, spec_hash, root_seed, created_utc, host,
                             python, packages (JSON), sweep_name, axes (JSON list), fidelity)
-    /grid/<axis>            axis values in spec order (float, or strings for "beam")
+    /grid/<axis>            axis values in spec order (float, or strings for "beam" and
+                            "controller2")
     /jobs/<column>          one row per job of the sweep, in expansion order: key, index,
                             seed, i_<axis> (index on the axis), <axis> (value), and every
                             other job parameter as a column
