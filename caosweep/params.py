@@ -8,7 +8,8 @@ commands (``--r0``); :data:`PARAMS` says which configuration key it sets
 executor, the store and the CLI read their names from here.
 
 The spec's checks of axis values use :attr:`Param.lo` / ``hi`` / ``lo_open`` / ``integer``
-(``beam`` has its own values: "dichroic" or grey fractions).
+(``beam`` has its own values: "dichroic" or grey fractions; ``controller2`` the names of
+:data:`caosweep.config.STAGE2_CONTROLLERS`).
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ PARAMS: dict[str, Param] = {p.name: p for p in (
           lo_open=True),
     Param("stages", "run.stages", "--stages", "", "1 = stage 1 alone, 2 = CAO", 1, 2,
           integer=True),
+    Param("controller2", "stage2.controller", None, "", "Stage-2 controller "
+          "(config.STAGE2_CONTROLLERS; docs/CONTROLLERS.md)"),
 )}
 
 class JobParams(TypedDict):
@@ -70,6 +73,7 @@ class JobParams(TypedDict):
     stages: int
     gain1_factor: float
     gain2_factor: float
+    controller2: str
 
 
 #: Sweep axes, in spec order.

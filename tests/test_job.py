@@ -15,7 +15,7 @@ from caosweep.engine.divergence import DIVERGENCE_MIN_FRAMES, DivergenceMonitor
 
 def test_make_controller_is_the_configured_delayed_integrator(small_cfg):
     cfg = apply_overrides(small_cfg, {"stage2.gain": 0.37, "stage2.delay_frames": 3})
-    c = make_controller(cfg.stage2, 20)
+    c = make_controller(cfg, 2, 20)
     assert isinstance(c, Controller)
     assert (c.n_modes, c.delay_frames, c.gain) == (20, 3, 0.37)
     m = np.ones(20)

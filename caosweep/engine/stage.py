@@ -150,7 +150,7 @@ def make_stage1(cfg: SystemConfig, cal: Calibration, rng: np.random.Generator
     ``cal``, frames of ``cfg.rate_ratio`` steps."""
     s1 = cal.stage1
     return AveragingStage(s1.wfs, s1.reconstruct,
-                          make_controller(cfg.stage1, s1.basis.n_modes), s1.commands, s1.dm,
+                          make_controller(cfg, 1, s1.basis.n_modes), s1.commands, s1.dm,
                           detector_noise(cfg, 1, rng), lowpass=_lowpass(cfg, cal, 1),
                           frame_steps=cfg.rate_ratio)
 
@@ -175,6 +175,6 @@ def make_stage2(cfg: SystemConfig, cal: Calibration, rng: np.random.Generator,
     reconstruct = s2.reconstruct
     if optical_gains is not None:
         reconstruct = MatVec32(compensated_reconstructor(s2.reconstructor, optical_gains))
-    return Stage(s2.wfs, reconstruct, make_controller(cfg.stage2, s2.basis.n_modes),
+    return Stage(s2.wfs, reconstruct, make_controller(cfg, 2, s2.basis.n_modes),
                  s2.commands, mirror, detector_noise(cfg, 2, rng),
                  lowpass=_lowpass(cfg, cal, 2), sample=sample)

@@ -80,7 +80,8 @@ def make_job(spec: SweepSpec, index: int, kind: str, params: dict, axis_index: d
     the identical stage-1 search job."""
     seed = job_seed(spec.seed)
     if params["stages"] == 1:
-        params = dict(params, gain2=spec.base.stage2.gain)
+        params = dict(params, gain2=spec.base.stage2.gain,
+                      controller2=spec.base.stage2.controller)
     duration, burn_in = spec.duration_s, spec.burn_in_s
     if kind in ("search1", "search2") and spec.search_duration is not None:
         # shorter gain searches (sweep.search_duration_s; the fast path's default)
@@ -143,7 +144,7 @@ def search1_jobs(spec: SweepSpec, start: int) -> list[Job]:
     for _, p in search_points(spec):
         for g in spec.gain_search1:
             q = dict(p, gain1=g, stages=1, gain1_factor=float("nan"),
-                     gain2_factor=float("nan"))
+                     gain2_factor=float("nan"), controller2=spec.base.stage2.controller)
             jobs.append(make_job(spec, start + len(jobs), "search1", q, {}))
     return jobs
 
@@ -157,7 +158,7 @@ def search2_jobs(spec: SweepSpec, start: int, opt1: dict[tuple, float]) -> list[
         g1 = opt1.get(fp, p["gain1"])
         for g in spec.gain_search2:
             q = dict(p, gain1=g1, gain2=g, stages=2, gain1_factor=float("nan"),
-                     gain2_factor=float("nan"))
+                     gain2_factor=float("nan"), controller2=spec.base.stage2.controller)
             jobs.append(make_job(spec, start + len(jobs), "search2", q, {}))
     return jobs
 

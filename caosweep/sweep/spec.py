@@ -16,7 +16,8 @@ keys are documented in docs/SWEEPS.md; summary:
     [system]  configuration overrides: dotted keys or nested tables (stage2.rate_hz = 1000)
     [axes]    the axes of caosweep.params.AXES: mag, r0, split (grey fraction to stage 1),
               beam ("dichroic" or grey fractions), gain1, gain2, gain1_factor, gain2_factor,
-              stages (1 or 2)
+              stages (1 or 2), controller2
+              (stage-2 controllers, config.STAGE2_CONTROLLERS; docs/CONTROLLERS.md)
 
 Keys of earlier versions in [system] are read with a one-line ConfigWarning naming the file,
 the key and its new place: ``run.fidelity`` and ``fast.search_duration_s`` (now in [sweep]),
@@ -36,6 +37,7 @@ from typing import Any
 
 from caosweep.config import (
     FIDELITIES,
+    STAGE2_CONTROLLERS,
     ConfigError,
     ConfigWarning,
     SystemConfig,
@@ -186,6 +188,16 @@ def _beam_axis(where: str, key: str, v) -> list[str]:
     return vals
 
 
+def _controller_list(where: str, key: str, v) -> list[str]:
+    """A non-empty list of distinct stage-2 controller names (axis controller2)."""
+    allowed = ", ".join(f'"{c}"' for c in STAGE2_CONTROLLERS)
+    if not isinstance(v, list) or not v or any(x not in STAGE2_CONTROLLERS for x in v) \
+            or len(set(v)) != len(v):
+        raise SpecError(f"{where}: {key}: must be a non-empty list of distinct names among "
+                        f"{allowed}, got {v!r}")
+    return list(v)
+
+
 def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C901
     """Parse and validate the TOML ``text`` of a spec (``where`` names it in errors)."""
     try:
@@ -263,6 +275,8 @@ def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C90
         key = f"axes.{k}"
         if k == "beam":
             axes[k] = _beam_axis(where, key, v)
+        elif k == "controller2":                    # issue 22: stage2.controller
+            axes[k] = _controller_list(where, key, v)
         else:
             p = PARAMS[k]
             axes[k] = _num_list(where, key, v, p.lo, p.hi, lo_open=p.lo_open,

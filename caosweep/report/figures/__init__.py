@@ -10,7 +10,8 @@ Modules: :mod:`~.common` (FigureOut, labels, views, drawing helpers), :mod:`~.sp
 ("SplitVSMag"), :mod:`~.gains` ("OptiGainCheck"), :mod:`~.vs_mag` ("RMS_STG1_STG2",
 "contrast_mag"), :mod:`~.contrast_psf` ("contrast_and_psf"), :mod:`~.wfe_series` (WFE
 against time), :mod:`~.optical_gains` ("OpticalGain"), :mod:`~.speckle` ("CORRCOEFF"),
-:mod:`~.budget` (error budget).  The single-configuration commands draw theirs with the
+:mod:`~.budget` (error budget), :mod:`~.controllers` (WFE and A1 contrast per stage-2
+controller).  The single-configuration commands draw theirs with the
 same modules (``optical-gains --plot``, ``speckle --plot``, ``budget --plot``) and
 :mod:`~.control` (``analyze --plot``: the Sec. 2 figures).
 
@@ -33,6 +34,7 @@ from caosweep.report.data import SweepData
 from caosweep.report.figures.budget import fig_budget
 from caosweep.report.figures.common import FigureOut, beam_label, split_label, stage_views
 from caosweep.report.figures.contrast_psf import fig_contrast_psf
+from caosweep.report.figures.controllers import controllers_need, fig_controllers
 from caosweep.report.figures.gains import fig_gains, gain_axes
 from caosweep.report.figures.optical_gains import fig_optical_gains
 from caosweep.report.figures.speckle import fig_speckle
@@ -73,6 +75,7 @@ FIGURES: tuple[tuple[str, FigureFunc, Callable[[SweepData], str]], ...] = (
     ("budget", fig_budget,
      lambda d: "" if "budget_wfe_nm" in d.inventory["results_arrays"]
      else "the sweep holds no error budget (sweep.outputs = [\"budget\"])"),
+    ("controllers", fig_controllers, controllers_need),
 )
 
 
