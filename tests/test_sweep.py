@@ -468,10 +468,11 @@ def test_one_parameter_table_drives_expansion_columns_and_units():
     from caosweep.sweep.spec import AXES_ORDER
 
     assert AXES_ORDER == AXES == ("mag", "r0", "split", "beam", "gain1", "gain2",
-                                  "gain1_factor", "gain2_factor", "stages")
-    # the column names of existing results files stay
+                                  "gain1_factor", "gain2_factor", "stages", "controller2")
+    # the column names of existing results files stay (controller2, issue 22, appended)
     assert JOB_COLUMNS == ("key", "index", "kind", "seed", "mag", "r0", "beam", "split",
-                           "gain1", "gain2", "stages", "gain1_factor", "gain2_factor")
+                           "gain1", "gain2", "stages", "gain1_factor", "gain2_factor",
+                           "controller2")
     assert set(PARAMETERS) == set(JOB_COLUMNS[3:]) and PARAMETER_UNITS == UNITS
     assert set(JOB_COLUMNS[4:]) == set(PARAMS)
     assert UNITS["r0"] == "m" and PARAMS["r0"].config_key == "atmosphere.r0_m"
