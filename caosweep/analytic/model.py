@@ -1,0 +1,399 @@
+"""The analytic tier's job: a configuration to a :class:`caosweep.engine.result.JobResult`
+(docs/ANALYTIC.md).
+
+Per spatial frequency f of the science image's grid (cell averages over 4 x 4 sub-points
+inside the corrected field, cell centres elsewhere) the residual OPD PSD is
+
+* outside the stage-1 control region: the turbulence (fitting);
+* inside: ``sum_l w_l W(f) H(f . v_l)`` with H the cascade's line power
+  (:mod:`.temporal`: ``H_cao`` inside the stage-2 region, stage 1 alone between the two
+  radii), plus the SH aliasing ``sum_mn a_mn(f) sum_l w_l W(g_mn) |D|^2 Q1(g_mn . v_l)``,
+  plus the SH noise ``W_n1(f)`` times stage 1's noise gain (through stage 2 inside its
+  region);
+* inside the stage-2 region also the pyramid aliasing of the stage-1 residual (or of the
+  turbulence beyond stage 1's region) through ``|N2(g . v_l)|^2`` and the pyramid noise
+  ``W_n2(f) / OG^2`` times stage 2's noise gain.
+
+The pyramid's optical gain OG multiplies the stage-2 loop gain (unless
+``stage2.optical_gain_compensation``); it is taken as the coherent energy
+``exp(-sigma^2)`` of the final residual at the pyramid wavelength (the unmodulated pyramid
+is a knife edge on the PSF core; a model, docs/ANALYTIC.md), found by fixed-point
+iteration.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from caosweep.analytic import atmosphere as atm
+from caosweep.analytic import noise as nz
+from caosweep.analytic import psf as psfm
+from caosweep.analytic.aliasing import alias_weights, alias_weights_measured
+from caosweep.analytic.setup import Geometry, geometry
+from caosweep.analytic.temporal import Loops, Tables, make_tables, noise_gains
+from caosweep.config import BANDS_M, SystemConfig
+from caosweep.engine.result import JobResult
+from caosweep.optics.photometry import photons_per_subap_frame
+from caosweep.optics.science import contrast_curve
+
+#: Sub-points per cell side inside the corrected field (cell averages of the PSD).
+SUBSAMPLE = 4
+#: Alias orders |m|, |n| <= this: the SH (its measured response vanishes beyond the
+#: pupil's Nyquist frequency, 3 / d at 6 px per lenslet) and the pyramid.
+SH_ALIAS_ORDER = 2
+ALIAS_ORDER = 3
+#: Fixed-point iterations of the pyramid optical gain.
+OG_ITERATIONS = 3
+
+
+@dataclass
+class _Grid:
+    """The crop of the frequency grid where the loops act (cells k = -h..h)."""
+
+    df: float
+    k: np.ndarray          # (m,) cell indices
+    fx: np.ndarray         # (m, m) cell centres [cycles/m]
+    fy: np.ndarray
+    sx: np.ndarray         # (m, m, s^2) sub-points
+    sy: np.ndarray
+
+
+def _grid(geo: Geometry) -> _Grid:
+    df = float(geo.freq_cpm[1])
+    h = geo.half_width_px
+    k = np.arange(-h, h + 1)
+    fy, fx = np.meshgrid(k * df, k * df, indexing="ij")
+    o = ((np.arange(SUBSAMPLE) + 0.5) / SUBSAMPLE - 0.5) * df
+    oy, ox = np.meshgrid(o, o, indexing="ij")
+    return _Grid(df=df, k=k, fx=fx, fy=fy, sx=fx[..., None] + ox.ravel(),
+                 sy=fy[..., None] + oy.ravel())
+
+
+def _loops(cfg: SystemConfig, og: float) -> Loops:
+    s1, s2 = cfg.stage1, cfg.stage2
+    g2 = s2.gain if s2.optical_gain_compensation else s2.gain * og
+    return Loops(f1_hz=s1.rate_hz, f2_hz=s2.rate_hz, gain1=s1.gain, gain2=g2,
+                 delay1=s1.delay_frames, delay2=s2.delay_frames, stages=cfg.run.stages)
+
+
+def _lines(tab: Tables, name: str, fx, fy, vel, weights) -> np.ndarray:
+    """``sum_l w_l tab(name)(f . v_l)`` per layer, shape (L, ...)."""
+    return np.stack([w * tab(name, fx * v[0] + fy * v[1]) for v, w in zip(vel, weights)])
+
+
+@dataclass
+class _Stage1:
+    """Stage-1 quantities on the crop (cell averages), independent of stage 2."""
+
+    c1: np.ndarray           # (m, m) bool, cell centre in stage 1's region
+    c2: np.ndarray           # (m, m) bool, in stage 2's region (and stage 1's)
+    w_turb: np.ndarray       # (m, m) turbulence PSD cell averages
+    res1_layers: np.ndarray  # (L, m, m) stage-1 residual per layer (turbulence)
+    alias1: np.ndarray       # (m, m) SH aliasing in the stage-1 residual
+    noise1: np.ndarray       # (m, m) SH noise PSD per frame (before the loop)
+    sub_c2: np.ndarray       # (m, m, s^2) bool, sub-point in stage 2's region
+    res1_sub: np.ndarray     # (L, m, m, s^2) stage-1 residual per layer at the sub-points
+    sh_alias: tuple | None   # (cells, gx, gy, weight x W(g)) of the SH aliases
+    fitting: np.ndarray      # (m, m) turbulence PSD outside stage 1's region
+
+
+def _stage1(cfg, geo, g: _Grid, tab: Tables, vel, wl, noise_psd1) -> _Stage1:
+    a, tel = cfg.atmosphere, cfg.telescope
+    r = np.hypot(g.sx, g.sy)
+    w_sub = atm.von_karman_psd(r, a.r0_m, a.L0_m)
+    c1s = atm.control_region(g.sx, g.sy, cfg, 1)
+    c2s = atm.control_region(g.sx, g.sy, cfg, 2) & c1s if cfg.run.stages == 2 \
+        else np.zeros_like(c1s)
+    res1 = wl[:, None, None, None] * w_sub[None]
+    res1[:, c1s] = _lines(tab, "h_stage1", g.sx[c1s], g.sy[c1s], vel, wl) * w_sub[c1s]
+    c1 = atm.control_region(g.fx, g.fy, cfg, 1)
+    c2 = atm.control_region(g.fx, g.fy, cfg, 2) & c1 if cfg.run.stages == 2 \
+        else np.zeros_like(c1)
+    alias1 = np.zeros(g.fx.shape)
+    sh_alias = None
+    if not cfg.run.anti_aliasing and cfg.stage1.wfs == "shack-hartmann":
+        d1 = tel.diameter_m / cfg.stage1.n_subap
+        idx = np.flatnonzero(c1)
+        gx, gy, wgt = alias_weights_measured(geo.sh_response, g.fx.ravel()[idx],
+                                             g.fy.ravel()[idx], d1, SH_ALIAS_ORDER)
+        src = wgt * atm.von_karman_psd(np.hypot(gx, gy), a.r0_m, a.L0_m)
+        meas = _lines(tab, "m1", gx, gy, vel, wl) * _lines(tab, "q1_alone", gx, gy, vel,
+                                                            np.ones_like(wl))
+        alias1.ravel()[idx] = np.sum(src[None] * meas, axis=(0, 1))
+        sh_alias = (idx, gx, gy, src)
+    return _Stage1(c1=c1, c2=c2, w_turb=w_sub.mean(-1), res1_layers=res1.mean(-1),
+                   alias1=alias1, noise1=np.where(c1s, noise_psd1, 0.0).mean(-1), sub_c2=c2s,
+                   res1_sub=res1, sh_alias=sh_alias,
+                   fitting=np.where(c1s, 0.0, w_sub).mean(-1))
+
+
+def _sh_sigma_px(cfg, geo) -> float:
+    """Centroid noise of one full lenslet [px RMS per frame and axis]."""
+    st = cfg.stage1
+    n1 = photons_per_subap_frame(cfg, 1)
+    return math.sqrt(nz.sh_centroid_variance_px2(geo.sh_spot, n1, st.ron_e,
+                                                 st.sh_centroid, geo.sh_energy))
+
+
+def sh_noise_psd(cfg, geo, fx, fy) -> np.ndarray:
+    """The stage-1 reconstruction noise PSD per frame [m^2 m^2] at (fx, fy)
+    (noise.sh_noise_psd_measured with the measured lenslet response)."""
+    kx, ky = geo.sh_response(fx, fy)
+    d1 = cfg.telescope.diameter_m / cfg.stage1.n_subap
+    return nz.sh_noise_psd_measured(d1, _sh_sigma_px(cfg, geo),
+                                    np.abs(kx) ** 2 + np.abs(ky) ** 2)
+
+
+def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, wl, og,
+               noise_psd2_sub) -> dict:
+    """The terms of the CAO residual PSD on the crop (turbulence per layer, SH aliasing
+    and noise, pyramid aliasing and noise); outside stage 2's region the stage-1
+    residual."""
+    a = cfg.atmosphere
+    ng1_alone, ng1_cao, ng2 = noise_gains(loops)
+    m = s1.sub_c2
+    sub = s1.res1_sub.copy()
+    sub[:, m] = _lines(tab, "h_cao", g.sx[m], g.sy[m], vel, wl) * atm.von_karman_psd(
+        np.hypot(g.sx[m], g.sy[m]), a.r0_m, a.L0_m)
+    res_layers = sub.mean(-1)
+    # stage-1 aliasing through the cascade inside stage 2's region
+    alias1 = s1.alias1.copy()
+    if s1.sh_alias is not None:
+        idx, gx, gy, src = s1.sh_alias
+        in2 = s1.c2.ravel()[idx]
+        gx, gy, src = gx[:, in2], gy[:, in2], src[:, in2]
+        meas = _lines(tab, "m1", gx, gy, vel, wl) * _lines(tab, "q1_cao", gx, gy, vel,
+                                                            np.ones_like(wl))
+        alias1.ravel()[idx[in2]] = np.sum(src[None] * meas, axis=(0, 1))
+    noise1 = s1.noise1 * np.where(s1.c2, ng1_cao, ng1_alone)
+    alias2 = _pyramid_aliasing(cfg, g, s1, tab, vel, wl, ng1_alone, ng2)
+    noise2 = np.where(s1.sub_c2, noise_psd2_sub / og ** 2, 0.0).mean(-1) * ng2
+    return {"turbulence": res_layers, "aliasing1": alias1, "noise1": noise1,
+            "aliasing2": alias2, "noise2": noise2}
+
+
+def _pyramid_aliasing(cfg, g: _Grid, s1: _Stage1, tab, vel, wl, ng1_alone, ng2):
+    """Pyramid aliasing into stage 2's region: the stage-1 residual at g (turbulence per
+    layer through |N2(g.v)|^2, its aliasing and noise through the white-noise gain) or the
+    turbulence beyond stage 1's region."""
+    out = np.zeros(g.fx.shape)
+    if cfg.run.anti_aliasing or cfg.stage2.wfs != "pyramid":
+        return out
+    a, tel = cfg.atmosphere, cfg.telescope
+    d2 = tel.diameter_m / cfg.stage2.n_subap
+    idx = np.flatnonzero(s1.c2)
+    gx, gy, wgt = alias_weights("pyramid", g.fx.ravel()[idx], g.fy.ravel()[idx], d2,
+                                ALIAS_ORDER)
+    w_g = atm.von_karman_psd(np.hypot(gx, gy), a.r0_m, a.L0_m)
+    in1 = atm.control_region(gx, gy, cfg, 1)
+    h1 = _lines(tab, "h_stage1", gx, gy, vel, wl)
+    q2 = _lines(tab, "q2", gx, gy, vel, np.ones_like(wl))
+    turb = w_g * np.sum(np.where(in1[None], h1, wl[:, None, None]) * q2, axis=0)
+    # non-turbulent stage-1 residual at g: nearest crop cell
+    h = g.k[-1]
+    ix = np.rint(gx / g.df).astype(int) + h
+    iy = np.rint(gy / g.df).astype(int) + h
+    inside = in1 & (ix >= 0) & (ix <= 2 * h) & (iy >= 0) & (iy <= 2 * h)
+    fast1 = s1.alias1 + s1.noise1 * ng1_alone
+    other = np.where(inside, fast1[np.clip(iy, 0, 2 * h), np.clip(ix, 0, 2 * h)], 0.0) * ng2
+    out.ravel()[idx] = np.sum(wgt * (turb + other), axis=0)
+    return out
+
+
+def _failed_result(cfg, status: str, message: str, ph1, ph2, t0) -> JobResult:
+    nan = float("nan")
+    return JobResult(status=status, message=message, diverged_at_s=0.0 if status ==
+                     "diverged" else None, stages=cfg.run.stages, seed=cfg.run.seed,
+                     wfe_turbulence_nm=nan, wfe_stage1_nm=nan, wfe_stage2_nm=nan, wfe_nm=nan,
+                     stage1_photons_per_subap_frame=ph1, stage2_photons_per_subap_frame=ph2,
+                     gain1=cfg.stage1.gain, gain2=cfg.stage2.gain,
+                     separation_lambda_d=np.zeros(0), contrast=None, contrast_mean=None,
+                     contrast_40mas=nan, wall_s=time.perf_counter() - t0)
+
+
+def _embed(full: np.ndarray, crop: np.ndarray, h: int) -> np.ndarray:
+    out = full.copy()
+    idx = np.arange(-h, h + 1) % full.shape[0]
+    out[np.ix_(idx, idx)] = crop
+    out[0, 0] = 0.0                              # piston: not seen
+    return out
+
+
+def _variance(w_full, piston_weight, df) -> float:
+    return float(np.sum(w_full * piston_weight) * df * df)
+
+
+@dataclass
+class Residual:
+    """The residual PSDs of one configuration.
+
+    w_stage1, w_final : (n_fft, n_fft) OPD PSD [m^2 m^2] of the stage-1 and of the final
+    residual on the science FFT grid (FFT order); terms1, terms : the crop arrays of each
+    term (``turbulence`` per layer (L, m, m), ``fitting``, ``aliasing1``, ``noise1``,
+    ``aliasing2``, ``noise2``), for stage 1 and the final residual; optical_gain : the
+    pyramid OG used; df_cpm : grid pitch; piston_weight : ``1 - piston_filter``;
+    w_turbulence : the turbulence PSD on the full grid.
+    """
+
+    w_stage1: np.ndarray
+    w_final: np.ndarray
+    terms1: dict
+    terms: dict
+    optical_gain: float
+    df_cpm: float
+    piston_weight: np.ndarray
+    half_width_px: int
+    w_turbulence: np.ndarray
+
+    def variance_m2(self, w_full: np.ndarray) -> float:
+        """Piston-removed variance of a full-grid PSD [m^2]."""
+        return _variance(w_full, self.piston_weight, self.df_cpm)
+
+    def term_wfe_nm(self, final: bool = True) -> dict:
+        """WFE [nm] of each term: ``fitting`` (all the turbulence outside stage 1's
+        region, on the grid), ``servo_lag`` (the turbulence left inside it), the aliasing
+        and noise of each stage."""
+        t = self.terms if final else self.terms1
+        h = self.half_width_px
+        zero = np.zeros_like(self.w_final)
+        outside = _embed(self.w_turbulence, np.zeros(t["fitting"].shape), h)
+        out = {"fitting": self.variance_m2(outside + _embed(zero, t["fitting"], h)),
+               "servo_lag": self.variance_m2(_embed(zero, t["turbulence"].sum(0)
+                                                    - t["fitting"], h))}
+        for name in ("aliasing1", "noise1", "aliasing2", "noise2"):
+            if name in t:
+                out[name] = self.variance_m2(_embed(zero, t[name], h))
+        return {k: math.sqrt(max(v, 0.0)) * 1e9 for k, v in out.items()}
+
+
+def _fast(terms: dict) -> np.ndarray:
+    return sum(v for k, v in terms.items() if k not in ("turbulence", "fitting"))
+
+
+def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
+    """The residual PSDs of ``cfg`` (module docstring); None if a loop is unstable."""
+    loops = _loops(cfg, 1.0)
+    if not loops.stable():
+        return None
+    a, tel = cfg.atmosphere, cfg.telescope
+    g = _grid(geo)
+    vel = atm.layer_velocities(cfg)
+    wl = atm.layer_weights(cfg)
+    f_alias = (np.abs(g.sx).max() + (ALIAS_ORDER + 0.5) * cfg.stage1.n_subap / tel.diameter_m)
+    f_max = math.sqrt(2) * f_alias * max(float(np.hypot(*vel.T).max()), 1e-3) + 10.0
+    noise_on = cfg.run.noise
+    d2 = tel.diameter_m / cfg.stage2.n_subap
+    n_psd1 = sh_noise_psd(cfg, geo, g.sx, g.sy) \
+        if noise_on and cfg.stage1.wfs == "shack-hartmann" else np.zeros_like(g.sx)
+    tab = make_tables(loops, f_max)
+    s1 = _stage1(cfg, geo, g, tab, vel, wl, n_psd1)
+    terms1 = {"turbulence": s1.res1_layers, "fitting": s1.fitting, "aliasing1": s1.alias1,
+              "noise1": s1.noise1 * noise_gains(loops)[0]}
+    full_turb = atm.von_karman_psd(np.hypot(*np.meshgrid(geo.freq_cpm, geo.freq_cpm)),
+                                   a.r0_m, a.L0_m)
+    fy, fx = np.meshgrid(geo.freq_cpm, geo.freq_cpm, indexing="ij")
+    piston_w = 1.0 - atm.piston_filter(np.hypot(fx, fy), tel.diameter_m, tel.obstruction_m)
+    h = geo.half_width_px
+    w1_full = _embed(full_turb, terms1["turbulence"].sum(0) + _fast(terms1), h)
+    og, terms, w_full = 1.0, terms1, w1_full
+    if cfg.run.stages == 2:
+        lam2 = BANDS_M[cfg.beam.band(2)][0]
+        n_psd2 = np.zeros_like(g.sx)
+        if noise_on and cfg.stage2.wfs == "pyramid":
+            var_s = nz.pyramid_signal_variance(photons_per_subap_frame(cfg, 2),
+                                               cfg.stage2.ron_e, geo.pyr_transmitted)
+            n_psd2 = nz.pyramid_noise_psd(g.sx, g.sy, d2, math.sqrt(var_s),
+                                          geo.pyramid_sensitivity2(g.sx, g.sy), lam2)
+        for _ in range(OG_ITERATIONS if cfg.stage2.wfs == "pyramid" else 1):
+            loops = _loops(cfg, og)
+            if not loops.stable():
+                return None
+            tab = make_tables(loops, f_max)
+            terms = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, og, n_psd2)
+            terms["fitting"] = s1.fitting
+            w_full = _embed(full_turb, terms["turbulence"].sum(0) + _fast(terms), h)
+            sig2 = _variance(w_full, piston_w, g.df) * (2 * np.pi / lam2) ** 2
+            og = math.exp(-sig2) if cfg.stage2.wfs == "pyramid" else 1.0
+    return Residual(w_stage1=w1_full, w_final=w_full, terms1=terms1, terms=terms,
+                    optical_gain=og, df_cpm=g.df, piston_weight=piston_w, half_width_px=h,
+                    w_turbulence=full_turb)
+
+
+def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> JobResult:
+    """The analytic tier's result for ``cfg`` (module docstring; docs/ANALYTIC.md): the
+    fields of the physical path's JobResult that a long-exposure model gives (WFE per
+    stage, Strehl, contrast curves, A1-A3, images); no time series, ``n_psf`` = the
+    number of science frames the physical run would take.  An unstable loop gives status
+    "diverged" (NaN metrics), as the physical path's divergence test would."""
+    t0 = time.perf_counter()
+    geo = geo if geo is not None else geometry(cfg, cache_dir)
+    ph1, ph2 = photons_per_subap_frame(cfg, 1), photons_per_subap_frame(cfg, 2)
+    two = cfg.run.stages == 2
+    res = residual(cfg, geo)
+    if res is None:
+        return _failed_result(cfg, "diverged", "integrator loop unstable (analytic)",
+                              ph1, ph2, t0)
+    a, tel, sci = cfg.atmosphere, cfg.telescope, cfg.science
+    psf, coro, _ = psfm.images(res.w_final, res.df_cpm, sci.wavelength_m, geo)
+    exposure = cfg.run.duration_s - cfg.run.burn_in_s
+    n_frames = max(int(exposure * cfg.stage2.rate_hz / sci.psf_every_steps), 1)
+    vel = atm.layer_velocities(cfg)
+    kappa = psfm.speckle_kappa(res.terms["turbulence"], _fast(res.terms),
+                               psfm.layer_kappa(np.hypot(*vel.T), exposure, geo), n_frames)
+    prod = psfm.contrast_products(coro, psf, kappa, sci, geo.radius_lambda_d,
+                                  geo.lambda_over_d_mas)
+    nyq = 0.5 / tel.pixel_m
+    wfe_t = math.sqrt(atm.piston_removed_variance(a.r0_m, a.L0_m, tel.diameter_m,
+                                                  tel.obstruction_m, nyq)) * 1e9
+    wfe1 = math.sqrt(res.variance_m2(res.w_stage1)) * 1e9
+    wfe2 = math.sqrt(res.variance_m2(res.w_final)) * 1e9 if two else float("nan")
+    return JobResult(
+        status="ok", message="", diverged_at_s=None, stages=cfg.run.stages,
+        seed=cfg.run.seed, wfe_turbulence_nm=wfe_t, wfe_stage1_nm=wfe1, wfe_stage2_nm=wfe2,
+        wfe_nm=wfe2 if two else wfe1, stage1_photons_per_subap_frame=ph1,
+        stage2_photons_per_subap_frame=ph2, gain1=cfg.stage1.gain, gain2=cfg.stage2.gain,
+        separation_lambda_d=prod["separation_lambda_d"], contrast=prod["contrast"],
+        contrast_mean=prod["contrast_mean"], contrast_40mas=prod["contrast_40mas"],
+        annulus_mean_contrast=prod["annulus_mean_contrast"], psf=psf,
+        coronagraphic_psf=coro, strehl=prod["strehl"],
+        lambda_over_d_mas=geo.lambda_over_d_mas, n_psf=n_frames,
+        stage1_frames=int(round(cfg.run.duration_s * cfg.stage1.rate_hz)),
+        stage2_optical_gains=np.array([res.optical_gain]) if two else None,
+        calibration_key=geo.key, wall_s=time.perf_counter() - t0, loop_wall_s=0.0)
+
+
+def error_budget(cfg: SystemConfig, cache_dir=None) -> dict:
+    """Per term of stage 1 alone (``stage1``) and of the final residual (``final``): WFE
+    [nm] (:meth:`Residual.term_wfe_nm`) and ``contrast_mean`` (first-order image of the
+    term's PSD over the total's long-exposure peak, the budget command's normalisation);
+    ``separation_lambda_d``; empty if a loop is unstable."""
+    geo = geometry(cfg, cache_dir)
+    res = residual(cfg, geo)
+    if res is None:
+        return {}
+    sci = cfg.science
+    out = {"optical_gain": res.optical_gain}
+    h = res.half_width_px
+    zero = np.zeros_like(res.w_final)
+    for name, terms, total in (("stage1", res.terms1, res.w_stage1),
+                               ("final", res.terms, res.w_final)):
+        psf, _, _ = psfm.images(total, res.df_cpm, sci.wavelength_m, geo)
+        peak = float(psf.max())
+        wfe = res.term_wfe_nm(name == "final")
+        parts = {"fitting": _embed(res.w_turbulence, terms["fitting"], h),
+                 "servo_lag": _embed(zero, terms["turbulence"].sum(0) - terms["fitting"], h)}
+        parts.update({k: _embed(zero, terms[k], h) for k in wfe if k in terms})
+        sec = {}
+        for k, w in parts.items():
+            _, coro, _ = psfm.images(w, res.df_cpm, sci.wavelength_m, geo)
+            sep, _, mean = contrast_curve(coro, peak, geo.radius_lambda_d,
+                                          width_lambda_d=sci.annulus_width_lambda_d,
+                                          r_max_lambda_d=sci.field_lambda_d)
+            sec[k] = {"wfe_nm": wfe[k], "contrast_mean": mean}
+        out[name] = sec
+        out["separation_lambda_d"] = sep
+    return out

@@ -1,0 +1,281 @@
+"""The per-geometry set-up of the analytic tier, computed once and cached.
+
+Everything that does not depend on the turbulence, the flux or the gains: the spatial
+frequency grid of the science image, the pupil autocorrelation, the flat SH spot and the
+SH centroid gain, the pyramid's transmitted light and its sensitivity per spatial
+frequency.  The sensor constants are measured on the physical sensor models
+(:func:`caosweep.engine.calibration` builds them the same way), so that the analytic noise
+uses the same counts and the same estimators as the physical path.  Cached as
+``analytic-<key>.npz`` in the calibration cache folder (:mod:`caosweep.keys`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from caosweep.config import BANDS_M, SystemConfig
+from caosweep.keys import cache_root, content_key
+from caosweep.optics.pupil import make_pupil
+from caosweep.optics.science import make_science_camera
+
+#: Bump when the set-up changes, to invalidate old caches.
+SETUP_VERSION = 2
+#: Step of the grid of spatial frequencies on which the SH lenslet response is measured
+#: [cycles per lenslet].
+SH_PROBE_STEP = 0.125
+#: Amplitude of the SH probe sinusoids [rad at the WFS wavelength].
+SH_PROBE_RAD = 0.02
+#: Spatial frequencies [cycles per pupil] at which the pyramid sensitivity is measured.
+PYRAMID_PROBE_CPP = (1.0, 2.0, 3.0, 4.5, 6.0, 7.5, 8.5)
+#: Amplitude of the probe sinusoids [rad at the WFS wavelength] (small-phase regime).
+PYRAMID_PROBE_RAD = 0.02
+
+
+@dataclass(frozen=True, eq=False)
+class Geometry:
+    """Arrays of one geometry (module docstring).
+
+    n_fft : science FFT size; pixel_m : pupil pixel [m]; freq_cpm : (n_fft,) FFT-order
+    spatial frequencies [cycles/m]; acorr : (n_fft, n_fft) pupil autocorrelation in pixel
+    counts, FFT order; n_valid : pupil pixels; half_width_px, radius_lambda_d,
+    lambda_over_d_mas : the science camera's crop; sh_spot : (p, p) flat spot per photon
+    of a full lenslet; sh_energy : its energy in the window per photon; sh_gain : centroid
+    gain (slope / geometric tilt); sh_pixel_rad : SH pixel scale [rad]; pyr_transmitted :
+    mean light of a valid pyramid subaperture in its 4 pixels per photon;
+    pyr_probe_cpm : probe frequencies [cycles/m]; pyr_s2_axis, pyr_s2_diag : |S|^2
+    (signal^2 / rad^2, Sx and Sy summed) for probes along x and along the diagonal;
+    sh_k_cpm : (k,) probe axis [cycles/m]; sh_kx, sh_ky : (k, k) complex lenslet
+    response [px / m] on (fy, fx) (:meth:`sh_response`).
+    """
+
+    n_fft: int
+    pixel_m: float
+    freq_cpm: np.ndarray
+    acorr: np.ndarray
+    n_valid: int
+    half_width_px: int
+    radius_lambda_d: np.ndarray
+    lambda_over_d_mas: float
+    sh_spot: np.ndarray
+    sh_energy: float
+    sh_gain: float
+    sh_pixel_rad: float
+    pyr_transmitted: float
+    pyr_probe_cpm: np.ndarray
+    pyr_s2_axis: np.ndarray
+    pyr_s2_diag: np.ndarray
+    sh_k_cpm: np.ndarray
+    sh_kx: np.ndarray
+    sh_ky: np.ndarray
+    key: str = ""
+
+    def sh_response(self, fx, fy) -> tuple[np.ndarray, np.ndarray]:
+        """The measured lenslet response ``(Kx, Ky)`` [px per m of OPD amplitude] at
+        (fx, fy) [cycles/m]: a full lenslet centred at x_j under the OPD
+        ``a exp(2 pi i f.(x - x_j))`` gives the centroids ``Re(K a)`` (bilinear
+        interpolation on the probe grid; 0 beyond it, i.e. beyond the pupil's Nyquist
+        frequency, where the physical path's screens hold no power)."""
+        from scipy.ndimage import map_coordinates
+
+        k = self.sh_k_cpm
+        step = k[1] - k[0]
+        fx, fy = np.asarray(fx, float), np.asarray(fy, float)
+        coords = np.stack([(fy.ravel() - k[0]) / step, (fx.ravel() - k[0]) / step])
+        out = []
+        for arr in (self.sh_kx, self.sh_ky):
+            re = map_coordinates(arr.real, coords, order=1, mode="constant", cval=0.0)
+            im = map_coordinates(arr.imag, coords, order=1, mode="constant", cval=0.0)
+            out.append((re + 1j * im).reshape(fx.shape))
+        return out[0], out[1]
+
+    def pyramid_sensitivity2(self, fx, fy) -> np.ndarray:
+        """``|S(f)|^2`` interpolated in |f| from the probes and in angle between the axis
+        (theta = 0) and the diagonal (theta = 45 deg) as ``cos^2(2 theta)``."""
+        fx, fy = np.abs(np.asarray(fx, float)), np.abs(np.asarray(fy, float))
+        r = np.hypot(fx, fy)
+        ax = np.interp(r, self.pyr_probe_cpm, self.pyr_s2_axis)
+        dg = np.interp(r, self.pyr_probe_cpm, self.pyr_s2_diag)
+        with np.errstate(invalid="ignore"):
+            c2 = np.where(r > 0, np.cos(2 * np.arctan2(np.minimum(fx, fy),
+                                                        np.maximum(fx, fy))) ** 2, 1.0)
+        return ax * c2 + dg * (1 - c2)
+
+
+def setup_inputs(cfg: SystemConfig) -> dict:
+    """What the geometry depends on (its cache key is the hash of this)."""
+    def wfs(i):
+        st = cfg.stage(i)
+        return {k: getattr(st, k) for k in ("wfs", "n_subap", "detector_px", "min_illumination",
+                                            "sh_nyquist", "sh_threshold_e", "sh_centroid",
+                                            "pyramid_gap_px", "pyramid_fft_px",
+                                            "spatial_filter_lambda_d")} | {
+            "wavelength_m": BANDS_M[cfg.beam.band(i)][0]}
+    sci = cfg.science
+    return {"version": SETUP_VERSION, "telescope": asdict(cfg.telescope),
+            "stage1": wfs(1), "stage2": wfs(2),
+            "science": [sci.wavelength_m, sci.sampling_px_per_lambda_d, sci.field_lambda_d]}
+
+
+def setup_key(cfg: SystemConfig) -> str:
+    return content_key(setup_inputs(cfg), 16)
+
+
+def _sh_constants(sh, pupil) -> tuple[np.ndarray, float, float]:
+    """Flat spot per photon of the brightest (full) lenslet, its window energy, and the
+    centroid gain (slope [px] per geometric tilt [px], small tilt along x)."""
+    n = pupil.n
+    spots = sh.frame(np.zeros((n, n)), 1.0)
+    k = int(np.argmax(spots.sum(axis=(1, 2))))
+    spot = spots[k]
+    energy = float(sh.expected_flux[k]) if sh.expected_flux is not None else float(spot.sum())
+    x = (np.arange(n) - (n - 1) / 2.0) * pupil.pixel_m
+    tilt = 0.05 * sh.pixel_scale_rad
+    opd = np.broadcast_to(x[None, :] * tilt, (n, n)).copy()
+    s = sh.slopes(sh.frame(opd, 1.0), 1.0)
+    gain = float(s[k] / sh.tilt_to_pixels(tilt))
+    return spot, energy, gain
+
+
+def sh_lenslet_response(cfg: SystemConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Measure the response of one full lenslet of the physical SH (same sampling,
+    detector, centroid and field stop as stage 1) to sinusoids of every spatial
+    frequency on a grid of step :data:`SH_PROBE_STEP` / d up to the pupil's Nyquist
+    frequency: a 4 x 4 lenslet SH on an unobstructed pupil, the lenslet at (1, 1), OPD
+    ``a cos`` and ``a sin`` of ``2 pi g.(x - x_j)``, ``K = (s_cos + i s_sin) / a``.
+
+    Returns (axis [cycles/m], Kx, Ky) with K of shape (k, k) indexed (gy, gx).
+    """
+    from caosweep.optics.shack_hartmann import make_shack_hartmann
+
+    st, tel = cfg.stage1, cfg.telescope
+    n_ph = tel.pupil_px // st.n_subap
+    d = tel.diameter_m / st.n_subap
+    lam = BANDS_M[cfg.beam.band(1)][0]
+    pupil = make_pupil(4 * d, 0.0, 4 * n_ph)
+    sh = make_shack_hartmann(pupil, 4, lam, px_per_subap=st.detector_px // st.n_subap,
+                             nyquist=st.sh_nyquist, min_illumination=st.min_illumination,
+                             threshold_e=st.sh_threshold_e if st.sh_threshold_e >= 0
+                             else None, spatial_filter_lambda_d=st.spatial_filter_lambda_d,
+                             expected_flux=st.sh_centroid == "expected-flux")
+    iy, ix = np.nonzero(sh.valid)
+    j = int(np.flatnonzero((iy == 1) & (ix == 1))[0])
+    nv = sh.n_valid
+    x = (np.arange(pupil.n) - (pupil.n - 1) / 2.0) * pupil.pixel_m
+    xx, yy = np.meshgrid(x - (-0.5 * d), x - (-0.5 * d))
+    kmax = 0.5 * n_ph
+    axis = np.arange(-kmax, kmax + 1e-9, SH_PROBE_STEP) / d
+    a = SH_PROBE_RAD * lam / (2 * np.pi)
+    kx = np.zeros((axis.size, axis.size), complex)
+    ky = np.zeros_like(kx)
+    zero = np.zeros((pupil.n, pupil.n))
+    ref = sh.slopes(sh.frame(zero, 1.0), 1.0)
+    for iy_, gy in enumerate(axis):
+        for ix_, gx in enumerate(axis):
+            arg = 2 * np.pi * (gx * xx + gy * yy)
+            sc = sh.slopes(sh.frame(a * np.cos(arg), 1.0), 1.0) - ref
+            ss = sh.slopes(sh.frame(a * np.sin(arg), 1.0), 1.0) - ref
+            kx[iy_, ix_] = (sc[j] + 1j * ss[j]) / a
+            ky[iy_, ix_] = (sc[nv + j] + 1j * ss[nv + j]) / a
+    return axis, kx, ky
+
+
+def _pyramid_constants(pyr, pupil) -> tuple[float, np.ndarray, np.ndarray]:
+    ims = pyr.images(np.zeros((pupil.n, pupil.n)))
+    t = float(ims.sum(axis=0)[pyr.valid].mean())
+    n = pupil.n
+    x = (np.arange(n) - (n - 1) / 2.0) * pupil.pixel_m
+    xx, yy = np.meshgrid(x, x)
+    # subaperture centres of the valid subapertures, the basis sampled there
+    p = n // pyr.n_subap
+    xc = x.reshape(pyr.n_subap, p).mean(axis=1)
+    xcx, ycy = np.meshgrid(xc, xc)
+    iy, ix = np.nonzero(pyr.valid)
+    amp_m = PYRAMID_PROBE_RAD * pyr.wavelength_m / (2 * np.pi)
+    s2 = {}
+    for name, (ux, uy) in (("axis", (1.0, 0.0)), ("diag", (math.sqrt(0.5), math.sqrt(0.5)))):
+        vals = []
+        for k in PYRAMID_PROBE_CPP:
+            f = k / pupil.diameter_m
+            tot = 0.0
+            arg_c = 2 * np.pi * f * (ux * xcx + uy * ycy)[iy, ix]
+            for ph in (0.0, 0.5 * np.pi):
+                opd = amp_m * np.cos(2 * np.pi * f * (ux * xx + uy * yy) + ph)
+                sig = pyr.signal(pyr.images(opd))
+                for comp in np.split(sig, 2):
+                    c = 2 * np.mean(comp * np.cos(arg_c + ph))
+                    s = 2 * np.mean(comp * np.sin(arg_c + ph))
+                    tot += (c ** 2 + s ** 2) / PYRAMID_PROBE_RAD ** 2
+            vals.append(tot / 2.0)              # mean of the two probe phases
+        s2[name] = np.array(vals)
+    probes = np.array(PYRAMID_PROBE_CPP) / pupil.diameter_m
+    return t, probes, s2["axis"], s2["diag"]
+
+
+def build_geometry(cfg: SystemConfig) -> Geometry:
+    """Compute the :class:`Geometry` of ``cfg`` (seconds: builds both physical WFS)."""
+    from caosweep.engine.calibration import _build_wfs
+
+    tel, sci = cfg.telescope, cfg.science
+    pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px)
+    cam = make_science_camera(pupil, sci.wavelength_m, sci.sampling_px_per_lambda_d,
+                              sci.field_lambda_d)
+    nf = cam.n_fft
+    a = np.zeros((nf, nf))
+    a[:pupil.n, :pupil.n] = pupil.amplitude
+    fa = np.fft.fft2(a)
+    acorr = np.fft.ifft2(np.abs(fa) ** 2).real
+    arrays = {}
+    if cfg.stage1.wfs == "shack-hartmann":
+        sh, _ = _build_wfs(cfg, pupil, 1)
+        spot, energy, gain = _sh_constants(sh, pupil)
+        axis, kx, ky = sh_lenslet_response(cfg)
+        arrays.update(sh_spot=spot, sh_energy=energy, sh_gain=gain,
+                      sh_pixel_rad=sh.pixel_scale_rad, sh_k_cpm=axis, sh_kx=kx, sh_ky=ky)
+    else:
+        arrays.update(sh_spot=np.zeros((1, 1)), sh_energy=np.nan, sh_gain=np.nan,
+                      sh_pixel_rad=np.nan, sh_k_cpm=np.array([-1.0, 1.0]),
+                      sh_kx=np.zeros((2, 2), complex), sh_ky=np.zeros((2, 2), complex))
+    if cfg.stage2.wfs == "pyramid":
+        pyr, _ = _build_wfs(cfg, pupil, 2)
+        t, probes, s2a, s2d = _pyramid_constants(pyr, pupil)
+    else:
+        t, probes, s2a, s2d = np.nan, np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)
+    return Geometry(n_fft=nf, pixel_m=pupil.pixel_m,
+                    freq_cpm=np.fft.fftfreq(nf, pupil.pixel_m), acorr=acorr,
+                    n_valid=pupil.n_valid, half_width_px=cam.half_width_px,
+                    radius_lambda_d=cam.radius_lambda_d,
+                    lambda_over_d_mas=cam.lambda_over_d_mas, pyr_transmitted=t,
+                    pyr_probe_cpm=probes, pyr_s2_axis=s2a, pyr_s2_diag=s2d,
+                    key=setup_key(cfg), **arrays)
+
+
+_MEMO: dict[str, Geometry] = {}
+
+
+def geometry(cfg: SystemConfig, cache_dir=None, use_cache: bool = True) -> Geometry:
+    """The cached :class:`Geometry` of ``cfg`` (memory, then ``analytic-<key>.npz`` in
+    the cache folder, else built and saved)."""
+    key = setup_key(cfg)
+    if use_cache and key in _MEMO:
+        return _MEMO[key]
+    path = cache_root(cache_dir) / f"analytic-{key}.npz"
+    names = [f for f in Geometry.__dataclass_fields__ if f != "key"]
+    if use_cache and path.exists():
+        with np.load(path, allow_pickle=False) as z:
+            vals = {n: z[n] for n in names}
+        scal = {n: (int(vals[n]) if n in ("n_fft", "n_valid", "half_width_px")
+                    else float(vals[n])) for n in names if vals[n].ndim == 0}
+        geo = Geometry(**{**vals, **scal}, key=key)
+    else:
+        geo = build_geometry(cfg)
+        if use_cache:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez(tmp, **{n: np.asarray(getattr(geo, n)) for n in names})
+            tmp.replace(path)
+    if use_cache:
+        _MEMO[key] = geo
+    return geo

@@ -1,0 +1,385 @@
+"""The analytic tier (caosweep.analytic, issue 18): each term against its closed form, the
+one-mode limit against the Sec. 2 analysis, the image of a known PSD, the JobResult."""
+
+import math
+
+import numpy as np
+import pytest
+from conftest import SMALL_SYSTEM
+from scipy import integrate, special
+
+from caosweep.analytic import atmosphere as atm
+from caosweep.analytic import noise as nz
+from caosweep.analytic import psf as psfm
+from caosweep.analytic.aliasing import alias_weights, alias_weights_measured
+from caosweep.analytic.model import residual, simulate
+from caosweep.analytic.setup import geometry
+from caosweep.analytic.temporal import (
+    Loops,
+    make_tables,
+    noise_gains,
+    turbulence_line_power,
+)
+from caosweep.config import SystemConfig, apply_overrides
+from caosweep.control import analysis as an
+
+
+def small(**over):
+    return apply_overrides(SystemConfig(), {**SMALL_SYSTEM, "run.duration_s": 0.3,
+                                            "run.burn_in_s": 0.1, **over})
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("analytic-cache")
+
+
+def _var_nm2(cfg, cache, final=False):
+    res = residual(cfg, geometry(cfg, cache))
+    return res.variance_m2(res.w_final if final else res.w_stage1) * 1e18
+
+
+def _region_polar(cfg, stage, theta):
+    """(fc / cos theta, KL radius) of the control region along theta in [0, pi/4]."""
+    st, tel = cfg.stage(stage), cfg.telescope
+    fc = (st.n_act - 1) / (2 * tel.diameter_m)
+    rc = atm.kl_radius_lambda_d(st.n_modes, tel.obstruction_m / tel.diameter_m) \
+        / tel.diameter_m
+    return min(fc / math.cos(theta), rc)
+
+
+# ---- atmosphere and fitting ------------------------------------------------------------
+
+def test_von_karman_coefficient_is_0_023():
+    assert atm.VK_COEFF == pytest.approx(0.02290, abs=2e-5)
+
+
+def test_square_fitting_coefficient_closed_form():
+    """Outside a square band |fx|, |fy| < 1/(2d): sigma^2 = a (d/r0)^(5/3) with
+    a = 8 * 0.023 * (3/5) 2^(5/3) int_0^(pi/4) cos^(5/3) = 0.232 (Rigaut et al. 1998)."""
+    c, _ = integrate.quad(lambda t: math.cos(t) ** (5 / 3), 0, math.pi / 4)
+    a = 8 * atm.VK_COEFF * 0.6 * 2 ** (5 / 3) * c
+    assert a == pytest.approx(0.232, abs=0.003)
+
+
+def test_fitting_term_follows_the_d_over_r0_law(cache):
+    """Frozen screens (wind 0), no noise, no aliasing: the stage-1 residual is the
+    turbulence outside the control region (square of the DM and disk of the KL modes),
+    up to the grid's Nyquist square.  Against the polar integral of the same region, and
+    its coefficient a = sigma^2 / (d/r0)^(5/3) between the square's 0.232 and the
+    inscribed disk's 0.275."""
+    r0 = 0.2
+    cfg = small(**{"atmosphere.wind_scale": 0.0, "run.noise": False,
+                   "run.anti_aliasing": True, "run.stages": 1,
+                   "atmosphere.r0_m": r0, "atmosphere.L0_m": 1e4})
+    got = _var_nm2(cfg, cache) * 1e-18
+    tel = cfg.telescope
+    nyq = 0.5 / tel.pixel_m
+
+    def radial(theta):
+        lo, hi = _region_polar(cfg, 1, theta), nyq / math.cos(theta)
+        val, _ = integrate.quad(lambda r: atm.von_karman_psd(r, r0, 1e4) * r, lo, hi,
+                                limit=200)
+        return val
+    ref = 8 * integrate.quad(radial, 0, math.pi / 4, limit=200)[0]
+    assert got == pytest.approx(ref, rel=0.02)
+    d = tel.diameter_m / (cfg.stage1.n_act - 1)
+    k2 = (2 * math.pi / 550e-9) ** 2
+    # the infinite-band coefficient: add the part beyond the Nyquist square
+    beyond = 8 * integrate.quad(lambda t: integrate.quad(
+        lambda r: atm.von_karman_psd(r, r0, 1e4) * r, nyq / math.cos(t), np.inf)[0],
+        0, math.pi / 4)[0]
+    a = (got + beyond) * k2 / (d / r0) ** (5 / 3)
+    assert 0.232 < a < 0.275
+
+
+# ---- servo-lag ---------------------------------------------------------------------------
+
+def test_servo_lag_of_one_frozen_layer(cache):
+    """One layer (20 m/s), stage 1 alone single-rate at 250 Hz, g = 0.4, d = 2, no noise
+    or aliasing: servo-lag = int_C1 W(f) |R(f . v)|^2 (1 - piston) d^2f (budget.md), by
+    polar integration with analysis.integrator_rtf."""
+    over = {"atmosphere.fractional_r0": [1.0], "atmosphere.altitude_m": [0.0],
+            "atmosphere.wind_speed_mps": [20.0], "atmosphere.wind_direction_deg": [30.0],
+            "stage1.rate_hz": 250.0, "stage2.rate_hz": 250.0, "stage1.gain": 0.4,
+            "run.noise": False, "run.anti_aliasing": True, "run.stages": 1,
+            "science.psf_every_steps": 3}
+    cfg = small(**over)
+    static = small(**over, **{"atmosphere.wind_scale": 0.0})
+    got = _var_nm2(cfg, cache) - _var_nm2(static, cache)
+    a, tel = cfg.atmosphere, cfg.telescope
+    v = np.array([math.cos(math.radians(30)), math.sin(math.radians(30))]) * 20.0
+    r = np.geomspace(1e-4, 2.0, 3000)
+    th = np.linspace(0, 2 * np.pi, 1441)[:-1]
+    rr, tt = np.meshgrid(r, th, indexing="ij")
+    fx, fy = rr * np.cos(tt), rr * np.sin(tt)
+    inside = atm.control_region(fx, fy, cfg, 1)
+    rej = np.abs(an.integrator_rtf(fx * v[0] + fy * v[1], 250.0, 0.4, 2)) ** 2
+    w = atm.von_karman_psd(rr, a.r0_m, a.L0_m) * (1 - atm.piston_filter(
+        rr, tel.diameter_m, tel.obstruction_m))
+    ref = np.trapezoid(np.trapezoid(np.where(inside, w * rej, 0) * rr, r, axis=0)) \
+        * (th[1] - th[0]) * 1e18
+    assert got == pytest.approx(ref, rel=0.05)
+
+
+# ---- aliasing ----------------------------------------------------------------------------
+
+def test_ideal_sh_aliases_fully_along_an_axis():
+    """Rigaut et al. (1998): for an ideal mean-gradient SH and f along x, every alias
+    (m, 0) comes back with weight exactly 1 (the sinc ratio cancels the gradient ratio)
+    and the (m, n != 0) ones with weight 0."""
+    d = 0.25
+    gx, gy, a = alias_weights("shack-hartmann", np.array([0.3 / d]), np.array([0.0]), d, 3)
+    on_axis = np.isclose(gy[:, 0], 0.0)
+    assert np.allclose(a[on_axis, 0], 1.0, rtol=1e-12)
+    assert np.allclose(a[~on_axis, 0], 0.0, atol=1e-20)
+
+
+def test_measured_lenslet_response_is_the_gradient_at_low_frequency(cache):
+    """The diffractive lenslet's response tends to the mean gradient times the centroid
+    gain: K = 2 pi i g sinc(d gx) sinc(d gy) gain / pixel_scale for |g| <= 0.25 / d."""
+    cfg = small()
+    geo = geometry(cfg, cache)
+    d = cfg.telescope.diameter_m / cfg.stage1.n_subap
+    for g in (0.125 / d, 0.25 / d):
+        kx, _ = geo.sh_response(np.array([g]), np.array([0.0]))
+        ideal = 2 * np.pi * g * np.sinc(d * g) * geo.sh_gain / geo.sh_pixel_rad
+        assert abs(kx[0].imag) == pytest.approx(ideal, rel=0.05)
+        assert abs(kx[0].real) < 1e-6 * abs(kx[0].imag)
+
+
+@pytest.mark.parametrize("shift", [(1, 0), (-1, 0), (1, 1)])
+def test_sh_aliasing_weight_matches_the_diffractive_sensor(shift, cache):
+    """A small sinusoid at g = f + (m, n)/d through the full physical Shack-Hartmann, its
+    slopes fitted by least squares with the in-band response at f: the recovered power is
+    the weight a_mn(f) = |K(f)* . K(g)|^2 / |K(f)|^4 of aliasing.alias_weights_measured
+    (the lenslet response measured once on a 4 x 4 SH; within 10 %: edge lenslets and
+    interpolation).  The geometric model (Rigaut et al.) would give 0.72, 0.57, 0.013."""
+    from caosweep.engine.calibration import _build_wfs
+    from caosweep.optics.pupil import make_pupil
+
+    cfg = small()
+    geo = geometry(cfg, cache)
+    tel = cfg.telescope
+    pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px)
+    sh, lam = _build_wfs(cfg, pupil, 1)
+    d = sh.subap_m
+    f = np.array([0.23 / d, 0.11 / d])
+    g = f + np.array(shift) / d
+    n = pupil.n
+    x = (np.arange(n) - (n - 1) / 2) * pupil.pixel_m
+    xx, yy = np.meshgrid(x, x)
+    amp_m = 0.02 * lam / (2 * np.pi)
+    opd = amp_m * np.cos(2 * np.pi * (g[0] * xx + g[1] * yy))
+    slopes = sh.slopes(sh.frame(opd, 1.0), 1.0)
+    iy, ix = np.nonzero(sh.valid)
+    full = np.isclose(sh.illumination[iy, ix], 1.0)
+    xc = (ix - (sh.n_subap - 1) / 2) * d
+    yc = (iy - (sh.n_subap - 1) / 2) * d
+    ph = 2 * np.pi * (f[0] * xc + f[1] * yc)
+    kx, ky = geo.sh_response(f[:1], f[1:])
+    cols = []
+    for z in (np.exp(1j * ph), -1j * np.exp(1j * ph)):      # cos and sin at f
+        cols.append(np.concatenate([(kx[0] * z).real[full], (ky[0] * z).real[full]]))
+    nv = sh.n_valid
+    y = np.concatenate([slopes[:nv][full], slopes[nv:][full]])
+    coef, *_ = np.linalg.lstsq(np.stack(cols, 1), y, rcond=None)
+    measured = float(np.sum(coef ** 2)) / amp_m ** 2
+    gx, gy, a = alias_weights_measured(geo.sh_response, f[:1], f[1:], d, order=1)
+    k = int(np.argmin(np.hypot(gx[:, 0] - g[0], gy[:, 0] - g[1])))
+    assert measured == pytest.approx(float(a[k, 0]), rel=0.10)
+
+
+def test_pyramid_alias_weight_is_bounded_by_the_pixel_sinc():
+    """For the flat (sign) pyramid response the weight is the pixel-sinc ratio squared
+    times a sign factor in [0, 1] (Verinaud 2004): never above the SH's for the same g
+    direction when f and g share signs."""
+    d = 0.5
+    f = np.array([0.3 / d]), np.array([0.2 / d])
+    gx, gy, a = alias_weights("pyramid", *f, d, order=1)
+    ratio = (np.sinc(d * gx) * np.sinc(d * gy) / (np.sinc(d * f[0]) * np.sinc(d * f[1]))) ** 2
+    assert np.all(a <= ratio + 1e-12)
+    assert np.all(a >= 0)
+
+
+# ---- noise -------------------------------------------------------------------------------
+
+def test_sh_centroid_noise_matches_monte_carlo(rng):
+    """Photon + read noise of the expected-flux centroid on the physical SH frames (flat
+    wavefront, full lenslets) against noise.sh_centroid_variance_px2."""
+    from caosweep.analytic.setup import _sh_constants
+    from caosweep.engine.calibration import _build_wfs
+    from caosweep.optics.pupil import make_pupil
+
+    cfg = small()
+    tel = cfg.telescope
+    pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px)
+    sh, _ = _build_wfs(cfg, pupil, 1)
+    spot, energy, _ = _sh_constants(sh, pupil)
+    full = np.isclose(sh.frame(np.zeros((pupil.n,) * 2), 1.0).sum(axis=(1, 2)), spot.sum())
+    photons, ron = 40.0, 0.5
+    s = np.array([sh.slopes(sh.frame(np.zeros((pupil.n,) * 2), photons, rng, ron), photons)
+                  for _ in range(60)])
+    nv = sh.n_valid
+    sx = s[:, :nv][:, full]
+    got = float(np.var(sx))
+    pred = nz.sh_centroid_variance_px2(spot, photons, ron, "expected-flux", energy)
+    assert got == pytest.approx(pred, rel=0.06)
+
+
+def test_pyramid_signal_noise_matches_monte_carlo(rng):
+    from caosweep.engine.calibration import _build_wfs
+    from caosweep.optics.pupil import make_pupil
+
+    cfg = small()
+    tel = cfg.telescope
+    pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px)
+    pyr, _ = _build_wfs(cfg, pupil, 2)
+    t = float(pyr.images(np.zeros((pupil.n,) * 2)).sum(axis=0)[pyr.valid].mean())
+    photons, ron = 30.0, 0.5
+    s = np.array([pyr.measure(np.zeros((pupil.n,) * 2), photons, rng, ron)
+                  for _ in range(1500)])
+    got = float(np.var(s, axis=0).mean())
+    assert got == pytest.approx(nz.pyramid_signal_variance(photons, ron, t), rel=0.06)
+
+
+def test_noise_gains_closed_forms():
+    """int |N|^2 df / F = g (1 + g) / ((1 - g)(2 + g)) for d = 2 (both stages), and the
+    stage-1 noise through the cascade equals analysis.cascade_psds' term."""
+    loops = Loops(1000.0, 4000.0, 0.4, 0.6, 2, 2)
+    alone, cao, two = noise_gains(loops)
+    assert alone == pytest.approx(0.4 * 1.4 / (0.6 * 2.4), rel=1e-3)
+    assert two == pytest.approx(0.6 * 1.6 / (0.4 * 2.6), rel=1e-3)
+    p = an.CascadeParams(gain1=0.4, gain2=0.6, noise_var1=1.0)
+    c = an.cascade_psds(an.analysis_frequency_grid(1000.0, 4000.0, 3000), p,
+                        lambda f: np.zeros_like(np.asarray(f, float)))
+    assert cao == pytest.approx(c.variance("residual"), rel=2e-3)
+
+
+def test_sh_noise_term_in_the_pipeline(cache):
+    """Stage 1 alone, static screens, no aliasing: the noise term is
+    sigma_c^2 d^2 ng1 int_C1 d^2f / |K(f)|^2 (Rigaut et al. 1998 with the measured lenslet
+    response K; sigma_c the centroid noise) with the piston filter, by polar integration
+    (the piston cell excluded)."""
+    from caosweep.analytic.model import _sh_sigma_px
+
+    base = {"atmosphere.wind_scale": 0.0, "run.anti_aliasing": True, "run.stages": 1,
+            "star.mag_I": 9.0, "stage1.gain": 0.4}
+    cfg = small(**base)
+    got = _var_nm2(cfg, cache) - _var_nm2(small(**base, **{"run.noise": False}), cache)
+    geo = geometry(cfg, cache)
+    sig = _sh_sigma_px(cfg, geo)
+    ng = noise_gains(Loops(1000.0, 4000.0, 0.4, 0.5, 2, 2, stages=1))[0]
+    d = cfg.telescope.diameter_m / cfg.stage1.n_subap
+    df = float(geo.freq_cpm[1])
+    tel = cfg.telescope
+
+    def radial(theta):
+        def f(r):
+            kx, ky = geo.sh_response(np.array([r * math.cos(theta)]),
+                                     np.array([r * math.sin(theta)]))
+            pw = 1 - atm.piston_filter(r, tel.diameter_m, tel.obstruction_m)
+            return pw * r / float(np.abs(kx[0]) ** 2 + np.abs(ky[0]) ** 2)
+        val, _ = integrate.quad(f, df / math.sqrt(math.pi), _region_polar(cfg, 1, theta),
+                                limit=200)
+        return val
+    ref = 8 * integrate.quad(radial, 0, math.pi / 4, limit=100)[0] * sig ** 2 * d ** 2 \
+        * ng * 1e18
+    assert got == pytest.approx(ref, rel=0.06)
+
+
+# ---- the one-mode limit: the Sec. 2 analysis ---------------------------------------------
+
+@pytest.mark.parametrize("f0", [40.0, 940.0, 1700.0])
+def test_line_power_equals_the_sec2_sine_response(f0):
+    """A cosine a cos(2 pi f0 t): residual power sum |c|^2 of analysis.sine_response_lines
+    = (H(f0) + H(-f0)) / 4 with the T2 average (the Sec. 2 convention)."""
+    p = an.CascadeParams(gain1=0.5, gain2=0.5)
+    _, c = an.sine_response_lines(f0, p)
+    loops = Loops(1000.0, 4000.0, 0.5, 0.5, 2, 2)
+    h = turbulence_line_power(np.array([f0, -f0]), loops, t2_average=True)
+    assert h.sum() / 4 == pytest.approx(float(np.sum(np.abs(c) ** 2)), rel=1e-10)
+
+
+def test_mode_variance_equals_the_sec2_analysis():
+    """For the radial-order-3 schematic PSD with noise 4e-4 per stage: int S H_cao df +
+    s1 ng1_cao + s2 ng2 = analysis.analyze().var_residual_cao (the exact LPTV residual),
+    and int S H_stage1 = the stage-2 input variance (inter-sampling lines included)."""
+    psd = an.SchematicZernikePSD()
+    p = an.CascadeParams(gain1=0.5, gain2=0.5, noise_var1=4e-4, noise_var2=4e-4)
+    s = an.analyze(p, an.DoubleIntegratorParams(), psd)
+    loops = Loops(1000.0, 4000.0, 0.5, 0.5, 2, 2)
+
+    def var(with2):
+        def f(x):
+            return psd(x) * turbulence_line_power(np.array([x]), loops, True, with2)[0]
+        edges = [0, psd.cutoff_hz, 10, 100, 1000, 2000, 6000, 20000, 50000]
+        return 2 * sum(integrate.quad(f, a, b, limit=400, epsrel=1e-9)[0]
+                       for a, b in zip(edges[:-1], edges[1:]))
+    _, cao, two = noise_gains(loops)
+    total = var(True) + 4e-4 * cao + 4e-4 * two
+    assert total == pytest.approx(s.var_residual_cao, rel=2e-3)
+    c = an.cascade_psds(an.default_grid(1000.0, 4000.0, psd),
+                        an.CascadeParams(gain1=0.5, gain2=0.5), psd)
+    assert var(False) == pytest.approx(c.variance("stage2_input"), rel=2e-3)
+
+
+def test_tables_interpolate_the_direct_evaluation():
+    loops = Loops(1000.0, 4000.0, 0.45, 0.35, 2, 3)
+    tab = make_tables(loops, 600.0)
+    f = np.random.default_rng(3).uniform(-600, 600, 200)
+    direct = turbulence_line_power(f, loops)
+    assert np.allclose(tab("h_cao", f), direct, rtol=2e-3, atol=1e-6 * direct.max())
+
+
+# ---- image --------------------------------------------------------------------------------
+
+def test_single_sinusoid_gives_two_speckles(cache):
+    """OPD a cos(2 pi f0 x), f0 = 5 cycles per pupil, phase amplitude 0.1 rad: two
+    speckles at +-5 lambda/D of height J1(0.1)^2 (to 0.5 %: the Gaussian model gives
+    exp(-phi^2/2) I1(phi^2/2)), PSF peak J0(0.1)^2, on axis only the second order."""
+    cfg = small()
+    geo = geometry(cfg, cache)
+    df = float(geo.freq_cpm[1])
+    n = geo.n_fft
+    lam = cfg.science.wavelength_m
+    phi = 0.1
+    a = phi * lam / (2 * np.pi)
+    k0 = round(5.0 / cfg.telescope.diameter_m / df)
+    w = np.zeros((n, n))
+    w[0, k0] = w[0, -k0] = a ** 2 / 4 / df ** 2
+    psf, coro, s2 = psfm.images(w, df, lam, geo)
+    h = geo.half_width_px
+    assert s2 == pytest.approx(phi ** 2 / 2, rel=1e-9)
+    iy, ix = np.unravel_index(np.argmax(coro), coro.shape)
+    assert iy == h and abs(ix - h) == k0
+    sep = geo.radius_lambda_d[iy, ix]
+    assert sep == pytest.approx(5.0)
+    assert coro[h, h + k0] == pytest.approx(special.j1(phi) ** 2, rel=5e-3)
+    assert coro[h, h - k0] == pytest.approx(coro[h, h + k0], rel=1e-9)
+    assert psf.max() == pytest.approx(special.j0(phi) ** 2, rel=5e-3)
+    assert coro[h, h] < 1.1 * (phi ** 2 / 4) ** 2      # second order only
+
+
+# ---- the job ------------------------------------------------------------------------------
+
+def test_simulate_returns_the_physical_json_keys(cache):
+    from caosweep.engine.result import JobResult
+
+    cfg1, cfg2 = small(**{"run.stages": 1}), small()
+    r1, r2 = simulate(cfg1, cache), simulate(cfg2, cache)
+    assert isinstance(r2, JobResult) and r2.status == "ok"
+    keys = set(r2.summary())
+    assert {"wfe_nm", "wfe_stage1_nm", "wfe_stage2_nm", "strehl", "contrast",
+            "contrast_mean", "contrast_40mas", "annulus_mean_contrast",
+            "separation_lambda_d"} <= keys
+    assert r2.wfe_stage1_nm == pytest.approx(r1.wfe_nm, rel=1e-12)
+    assert r2.wfe_nm < r1.wfe_nm < r1.wfe_turbulence_nm
+    assert r2.contrast_mean[3] < r1.contrast_mean[3]        # 2 lambda/D
+    assert np.all(r2.contrast > 0) and 0 < r2.strehl < 1
+    assert set(r2.annulus_mean_contrast) == {"A1", "A2", "A3"}
+
+
+def test_unstable_gain_is_reported_diverged(cache):
+    r = simulate(small(**{"stage1.gain": 1.2}), cache)
+    assert r.status == "diverged" and math.isnan(r.wfe_nm)
