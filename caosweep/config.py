@@ -304,7 +304,7 @@ class PhotometryConfig:
 
 
 #: Simulation fidelities (run.fidelity).
-FIDELITIES = ("physical", "fast")
+FIDELITIES = ("physical", "fast", "analytic")
 
 
 @dataclass(frozen=True)
@@ -353,7 +353,8 @@ class RunConfig:
     # the turbulence RMS does not correct: it is stopped and reported "diverged".
     divergence_factor: float = 1.0
     # "physical": the diffractive reference path; "fast": the approximations of [fast]
-    # (docs/FASTPATH.md), only acceptable within the tolerances tests/test_fastpath.py checks.
+    # (docs/FASTPATH.md), only acceptable within the tolerances tests/test_fastpath.py checks;
+    # "analytic": the Fourier-domain model of caosweep.analytic (docs/ANALYTIC.md).
     fidelity: str = "physical"
 
     def __post_init__(self):

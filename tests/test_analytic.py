@@ -383,3 +383,61 @@ def test_simulate_returns_the_physical_json_keys(cache):
 def test_unstable_gain_is_reported_diverged(cache):
     r = simulate(small(**{"stage1.gain": 1.2}), cache)
     assert r.status == "diverged" and math.isnan(r.wfe_nm)
+
+
+# ---- interfaces ---------------------------------------------------------------------------
+
+def test_cli_simulate_fidelity_analytic_json_keys(cache, monkeypatch):
+    """``cao-sweep simulate --fidelity analytic --json`` prints the physical path's keys."""
+    import json
+
+    from conftest import run_cli
+
+    from caosweep.engine.result import JobResult
+
+    monkeypatch.setenv("CAOSWEEP_CACHE", str(cache))
+    sets = [a for k, v in SMALL_SYSTEM.items() for a in ("--set", f"{k}={v}")]
+    code, out, err = run_cli(["simulate", "--fidelity", "analytic", "--mag", "6",
+                              "--duration", "0.3", "--json", *sets])
+    assert code == 0, err
+    doc = json.loads(out)
+    expected = set(JobResult(**{f: None for f in ("status", "message", "diverged_at_s",
+                                                  "stages", "seed", "wfe_turbulence_nm",
+                                                  "wfe_stage1_nm", "wfe_stage2_nm",
+                                                  "wfe_nm",
+                                                  "stage1_photons_per_subap_frame",
+                                                  "stage2_photons_per_subap_frame",
+                                                  "gain1", "gain2", "contrast",
+                                                  "contrast_mean", "contrast_40mas")},
+                             separation_lambda_d=np.zeros(0)).summary())
+    assert set(doc) == expected
+    assert doc["status"] == "ok" and doc["wfe_nm"] > 0 and len(doc["contrast_mean"]) > 10
+    code, _, err = run_cli(["simulate", "--fidelity", "slow", "--json", *sets])
+    assert code != 0 and "run.fidelity" in err
+
+
+def test_sweep_with_analytic_fidelity_and_gain_searches(tmp_path, cache, monkeypatch):
+    """``[sweep] fidelity = "analytic"``: the gain searches and the grid run through the
+    analytic tier; every job is ok and the grid uses the searched optima."""
+    from conftest import small_spec_text
+
+    from caosweep.store import hdf5
+    from caosweep.sweep.executor import SweepRunner
+    from caosweep.sweep.spec import parse_spec_text
+
+    monkeypatch.setenv("CAOSWEEP_CACHE", str(cache))
+    text = small_spec_text(axes="mag = [5.0, 9.0]\nstages = [1, 2]\ngain1_factor = [1.0]\n"
+                                "gain2_factor = [1.0]", duration=0.3,
+                           extra_sweep='fidelity = "analytic"\ngain_search1 = [0.1, 0.3, 0.5]'
+                                       '\ngain_search2 = [0.1, 0.3, 0.5]')
+    spec = parse_spec_text(text, "s.toml")
+    out = tmp_path / "a.h5"
+    SweepRunner(spec, out, n_jobs=1, cache_dir=str(cache)).run()
+    table = hdf5.read_table(out)
+    assert len(table) >= 4 + 6 and set(table["status"]) == {"ok"}
+    grid = table[table["kind"] == "grid"]
+    searched1 = table[table["kind"] == "search1"]
+    for mag in (5.0, 9.0):
+        s = searched1[searched1["mag"] == mag]
+        best = s.loc[s["wfe_nm"].idxmin(), "gain1"]
+        assert set(grid[grid["mag"] == mag]["gain1"]) == {best}

@@ -73,6 +73,8 @@ Seed = Annotated[int, typer.Option("--seed", help="Random seed of the job.")]
 Noise = Annotated[bool, typer.Option("--noise/--no-noise", help="WFS photon+read noise.")]
 Sets = Annotated[list[str], typer.Option("--set", help="Override KEY=VALUE (repeatable).")]
 JsonOut = Annotated[bool, typer.Option("--json", help="Print one JSON object.")]
+Fidelity = Annotated[str, typer.Option("--fidelity", help="physical, fast or analytic "
+                                       "(docs/ANALYTIC.md); default: run.fidelity.")]
 
 
 def register(app: typer.Typer) -> None:
@@ -83,6 +85,7 @@ def register(app: typer.Typer) -> None:
         duration: Duration = None, burn_in: BurnIn = None, seed: Seed = None,
         noise: Noise = None, sets: Sets = None, json_out: JsonOut = False,
         out: str = typer.Option(None, "--out", help="Also write the result to FILE.h5."),
+        fidelity: Fidelity = None,
     ):
         """Run one closed-loop simulation of the CAO system.
 
@@ -93,6 +96,8 @@ def register(app: typer.Typer) -> None:
         cfg = job_config(sets, stages=stages, r0=r0, mag=mag, split=split, dichroic=dichroic,
                          gain1=gain1, gain2=gain2, duration=duration, burn_in=burn_in,
                          seed=seed, noise=noise)
+        if fidelity is not None:
+            cfg = apply_overrides(cfg, {"run.fidelity": fidelity})
         if out:
             from pathlib import Path
 
@@ -101,7 +106,12 @@ def register(app: typer.Typer) -> None:
             check_writable_file(Path(out), "--out")     # before the simulation, not after
         prog = _Progress(cfg.run.duration_s) if (not json_out and cfg.run.duration_s > 0.2) \
             else None
-        res = simulate(cfg, progress=prog)
+        if cfg.run.fidelity == "analytic":           # the analytic tier (issue 18)
+            from caosweep.analytic import simulate as analytic
+
+            res = analytic(cfg)
+        else:
+            res = simulate(cfg, progress=prog)
         if out:
             from caosweep.store.single import write_single_result
 

@@ -120,6 +120,18 @@ def _failed(key: str, exc: Exception) -> dict:
     return hdf5.failed_record(key, f"{type(exc).__name__}: {exc} | {' / '.join(tb[-3:])}")
 
 
+def _simulate(cfg, cache_dir, observer):
+    """One job: the analytic tier (caosweep.analytic, issue 18) when ``run.fidelity`` is
+    "analytic" (no observer: it has no time series), else the closed loop."""
+    if cfg.run.fidelity == "analytic":
+        from caosweep.analytic import simulate as analytic
+
+        return analytic(cfg, cache_dir=cache_dir)
+    from caosweep.engine.loop import simulate
+
+    return simulate(cfg, cache_dir=cache_dir, observer=observer)
+
+
 def run_job(cfg_json: str, key: str, cache_dir: str | None,
             outputs: tuple[str, ...] = ()) -> dict:
     """Worker entry point: run one job from its configuration JSON; never raises.
@@ -132,11 +144,10 @@ def run_job(cfg_json: str, key: str, cache_dir: str | None,
     _set_worker_threads()
     try:
         from caosweep.config import config_from_dict
-        from caosweep.engine.loop import simulate
 
         cfg = config_from_dict(json.loads(cfg_json))
-        observer = _observer(cfg, outputs)
-        res = simulate(cfg, cache_dir=cache_dir, observer=observer)
+        observer = None if cfg.run.fidelity == "analytic" else _observer(cfg, outputs)
+        res = _simulate(cfg, cache_dir, observer)
         return _record(cfg, key, res, observer, cache_dir, outputs)
     except Exception as exc:                          # recorded, the sweep goes on
         return _failed(key, exc)
@@ -148,8 +159,8 @@ def run_batch(cfg_jsons: tuple[str, ...], keys: tuple[str, ...], cache_dir: str 
     run them in lock step (engine.loop.simulate_batch; each job's numbers are those it gives
     alone) and return their records; never raises.  If the batch fails as a whole, each job
     is run alone, so one bad job fails alone."""
-    if len(cfg_jsons) == 1:
-        return [run_job(cfg_jsons[0], keys[0], cache_dir, outputs)]
+    if len(cfg_jsons) == 1 or json.loads(cfg_jsons[0])["run"]["fidelity"] == "analytic":
+        return [run_job(c, k, cache_dir, outputs) for c, k in zip(cfg_jsons, keys)]
     _set_worker_threads()
     try:
         from caosweep.config import config_from_dict
@@ -382,6 +393,12 @@ class SweepRunner:
 
         root = cache_root(self.cache_dir)
         for j in jobs:
+            if j.config.run.fidelity == "analytic":     # its own per-geometry set-up
+                from caosweep.analytic.setup import geometry
+
+                with contextlib.suppress(Exception):    # else the jobs fail one by one
+                    geometry(j.config, cache_dir=self.cache_dir)
+                continue
             for k, name in cache_files(j.config).items():
                 if k in self._calibrated:
                     continue
