@@ -7,7 +7,8 @@ export OPENBLAS_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 
-.PHONY: install test test-all test-slow run report paper paper-quick bench peer lint clean
+.PHONY: install test test-all test-slow run report paper paper-quick bench peer lint clean \
+        validate-analytic
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (set PYTHON=...)"; exit 1; }
@@ -52,6 +53,11 @@ paper-quick: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/run.py
 	$(PY) benchmarks/throughput.py
+
+# The analytic tier against the physical path (docs/ANALYTIC.md): 6 grey cases with 0.4 s
+# physical runs by default (minutes; `--grid full --duration 2` is the issue's grid, hours).
+validate-analytic: $(STAMP)
+	$(PY) benchmarks/analytic_vs_physical.py
 
 # cao-sweep beside a peer code (OOPAO) on the same configuration: stage 1 alone and the CAO at
 # I = 5, r0 = 0.157 m, grey 80/20, gains 0.5/0.5 (docs/VALIDATION.md).  Its own venv, so the

@@ -9,6 +9,7 @@ Measures, at the default sampling (216 px pupil, 36x36 SH, 18x18 pyramid):
   turbulence (4 atmosphere steps per SH frame), and the CAO (4 turbulence steps +
   4 pyramid frames + 1 SH frame + PSFs at 1 kHz),
 - calibration time cold (empty cache) and cached,
+- the analytic tier: its per-geometry set-up and the time per configuration (issue 18),
 - peak resident memory of each measurement (run in its own process).
 
 Run: ``python benchmarks/run.py [--quick]``.  Threads are pinned to one (BLAS, numba).
@@ -137,6 +138,32 @@ def loop(label: str, duration_s: float, cache: str, repeat: int = 3) -> dict:
             "job_wall_s": r.wall_s, "wfe_nm": r.wfe_nm}
 
 
+def analytic(cache: str, repeat: int = 5) -> dict:
+    """The analytic tier (caosweep.analytic, issue 18) at mag 7, grey 80/20: the one-off
+    per-geometry set-up (cold) and the median CPU and wall time per configuration after it,
+    stage 1 alone and the CAO (CPU time: the per-core cost, less sensitive to the load)."""
+    from caosweep.analytic import simulate
+    from caosweep.analytic.setup import geometry
+    from caosweep.config import SystemConfig, apply_overrides
+
+    cfg = apply_overrides(SystemConfig(), {"star.mag_I": 7.0})
+    t0 = time.perf_counter()
+    geometry(cfg, cache_dir=cache)
+    out = {"analytic_setup_cold_s": time.perf_counter() - t0}
+    for stages in (1, 2):
+        c = apply_overrides(cfg, {"run.stages": stages})
+        simulate(c, cache_dir=cache)
+        cpu, wall = [], []
+        for _ in range(repeat):
+            t0, w0 = time.process_time(), time.perf_counter()
+            simulate(c, cache_dir=cache)
+            cpu.append(time.process_time() - t0)
+            wall.append(time.perf_counter() - w0)
+        out[f"analytic_stages{stages}_cpu_s"] = sorted(cpu)[repeat // 2]
+        out[f"analytic_stages{stages}_wall_s"] = sorted(wall)[repeat // 2]
+    return out
+
+
 def calibration(cache: str) -> dict:
     from caosweep.config import SystemConfig
     from caosweep.engine.calibration import calibrate
@@ -187,6 +214,12 @@ def main() -> None:
             print(f"  {label:26s} {ms:6.2f} ms, "
                   f"{r['projected_wall_per_simulated_s']:5.1f} s per simulated second, "
                   f"peak {r['peak_rss_mb']:.0f} MB{extra}")
+        a = _child("analytic", cache)
+        print(f"analytic tier: set-up {a['analytic_setup_cold_s']:.1f} s once per geometry; "
+              f"per configuration stage 1 alone {a['analytic_stages1_cpu_s']:.2f} s CPU "
+              f"({a['analytic_stages1_wall_s']:.2f} s wall), CAO "
+              f"{a['analytic_stages2_cpu_s']:.2f} s CPU ({a['analytic_stages2_wall_s']:.2f} s "
+              f"wall), peak {a['peak_rss_mb']:.0f} MB (issue 18 target < 1 s)")
     print(f"(peak RSS of this driver: "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)")
 

@@ -11,11 +11,13 @@ uses the same counts and the same estimators as the physical path.  Cached as
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from caosweep.atomic import atomic_write
 from caosweep.config import BANDS_M, SystemConfig
 from caosweep.keys import cache_root, content_key
 from caosweep.optics.pupil import make_pupil
@@ -272,10 +274,10 @@ def geometry(cfg: SystemConfig, cache_dir=None, use_cache: bool = True) -> Geome
     else:
         geo = build_geometry(cfg)
         if use_cache:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp.npz")
-            np.savez(tmp, **{n: np.asarray(getattr(geo, n)) for n in names})
-            tmp.replace(path)
+            arrays = {n: np.asarray(getattr(geo, n)) for n in names}
+            with contextlib.suppress(OSError):     # a cache that cannot be written: rebuild
+                path.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write(path, lambda fh: np.savez(fh, **arrays))
     if use_cache:
         _MEMO[key] = geo
     return geo
