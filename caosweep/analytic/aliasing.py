@@ -33,6 +33,10 @@ from __future__ import annotations
 
 import numpy as np
 
+#: A measured response below this fraction of the largest one (in |K|^2) is treated as
+#: zero (the f = 0 cell, where the probe's slopes are only rounding).
+RESPONSE_FLOOR = 1e-8
+
 
 def alias_shifts(order: int) -> np.ndarray:
     """The (m, n) != (0, 0) with ``|m|, |n| <= order``, shape (k, 2)."""
@@ -85,11 +89,11 @@ def alias_weights_measured(response, fx, fy, d_m: float, order: int = 3
     gy = fy[None, :] + s[:, 1:] / d_m
     kx, ky = response(fx, fy)
     qx, qy = response(gx, gy)
-    den = (np.abs(kx) ** 2 + np.abs(ky) ** 2) ** 2
+    k2 = np.abs(kx) ** 2 + np.abs(ky) ** 2
+    ok = k2 > RESPONSE_FLOOR * max(float(k2.max(initial=0.0)), 1e-300)
+    den = np.where(ok, k2, 1.0) ** 2
     num = np.abs(np.conj(kx)[None] * qx + np.conj(ky)[None] * qy) ** 2
-    with np.errstate(invalid="ignore", divide="ignore"):
-        a = np.where(den[None, :] > 0, num / np.where(den > 0, den, 1.0)[None, :], 0.0)
-    return gx, gy, a
+    return gx, gy, np.where(ok[None, :], num / den[None, :], 0.0)
 
 
 def sh_aliasing_psd(fx, fy, d_m: float, psd, order: int = 3) -> np.ndarray:

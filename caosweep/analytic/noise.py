@@ -68,8 +68,8 @@ def sh_noise_psd_measured(d_m: float, sigma_c_px: float, k2) -> np.ndarray:
     lenslet response: ``sigma_c^2 d^2 / (|Kx|^2 + |Ky|^2)`` (``k2`` in px^2 / m^2,
     ``sigma_c`` the centroid noise [px]); 0 where the response vanishes."""
     k2 = np.asarray(k2, float)
-    with np.errstate(divide="ignore"):
-        return np.where(k2 > 0, sigma_c_px ** 2 * d_m ** 2 / np.where(k2 > 0, k2, 1.0), 0.0)
+    ok = k2 > 1e-8 * max(float(k2.max(initial=0.0)), 1e-300)    # aliasing.RESPONSE_FLOOR
+    return np.where(ok, sigma_c_px ** 2 * d_m ** 2 / np.where(ok, k2, 1.0), 0.0)
 
 
 def pyramid_noise_psd(fx, fy, d_m: float, sigma_s: float, sensitivity2,
