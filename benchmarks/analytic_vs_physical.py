@@ -125,6 +125,11 @@ def main(argv=None) -> int:
             store.parent.mkdir(parents=True, exist_ok=True)
             store.write_text(json.dumps(done))
         p = done[key]
+        if a["status"] != "ok" or p["status"] != "ok":
+            n_out += 1
+            print(f"{case_name(case)} | analytic {a['status']} ({a['message']}), physical "
+                  f"{p['status']}: WFE1 {p['wfe_stage1_nm']}, WFE {p['wfe_nm']} nm *")
+            continue
         r1 = _ratio(a["wfe_stage1_nm"], p["wfe_stage1_nm"])
         rw = _ratio(a["wfe_nm"], p["wfe_nm"])
         rc = [_ratio(_at(a, s), _at(p, s)) for s in SEPARATIONS]

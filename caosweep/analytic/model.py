@@ -46,8 +46,12 @@ SUBSAMPLE = 4
 #: pupil's Nyquist frequency, 3 / d at 6 px per lenslet) and the pyramid.
 SH_ALIAS_ORDER = 2
 ALIAS_ORDER = 3
-#: Fixed-point iterations of the pyramid optical gain.
-OG_ITERATIONS = 3
+#: Fixed-point iterations of the pyramid optical gain (damped: geometric mean of the old
+#: and the new value).
+OG_ITERATIONS = 4
+#: Below this optical gain the stage-2 loop is reported "diverged": the noise, amplified
+#: by 1 / OG, and the residual feed each other (no fixed point above it).
+OG_MIN = 0.05
 
 
 @dataclass
@@ -275,7 +279,8 @@ def _fast(terms: dict) -> np.ndarray:
 
 
 def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
-    """The residual PSDs of ``cfg`` (module docstring); None if a loop is unstable."""
+    """The residual PSDs of ``cfg`` (module docstring); None if a loop is unstable or the
+    pyramid's optical gain collapses below :data:`OG_MIN`."""
     loops = _loops(cfg, 1.0)
     if not loops.stable():
         return None
@@ -317,7 +322,10 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
             terms["fitting"] = s1.fitting
             w_full = _embed(full_turb, terms["turbulence"].sum(0) + _fast(terms), h)
             sig2 = _variance(w_full, piston_w, g.df) * (2 * np.pi / lam2) ** 2
-            og = math.exp(-sig2) if cfg.stage2.wfs == "pyramid" else 1.0
+            if cfg.stage2.wfs == "pyramid":        # damped fixed point of OG = exp(-sig2)
+                og = math.sqrt(og * math.exp(-min(sig2, 700.0)))
+                if og < OG_MIN:
+                    return None
     return Residual(w_stage1=w1_full, w_final=w_full, terms1=terms1, terms=terms,
                     optical_gain=og, df_cpm=g.df, piston_weight=piston_w, half_width_px=h,
                     w_turbulence=full_turb)
@@ -335,8 +343,8 @@ def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> 
     two = cfg.run.stages == 2
     res = residual(cfg, geo)
     if res is None:
-        return _failed_result(cfg, "diverged", "integrator loop unstable (analytic)",
-                              ph1, ph2, t0)
+        return _failed_result(cfg, "diverged", "integrator loop unstable or pyramid optical "
+                              f"gain below {OG_MIN:g} (analytic)", ph1, ph2, t0)
     a, tel, sci = cfg.atmosphere, cfg.telescope, cfg.science
     psf, coro, _ = psfm.images(res.w_final, res.df_cpm, sci.wavelength_m, geo)
     exposure = cfg.run.duration_s - cfg.run.burn_in_s
