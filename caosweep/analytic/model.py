@@ -48,7 +48,9 @@ SH_ALIAS_ORDER = 2
 ALIAS_ORDER = 3
 #: Fixed-point iterations of the pyramid optical gain (damped: geometric mean of the old
 #: and the new value).
-OG_ITERATIONS = 4
+OG_ITERATIONS = 12
+#: Convergence of the optical gain's fixed point.
+OG_TOL = 2e-3
 #: Below this optical gain the stage-2 loop is reported "diverged": the noise, amplified
 #: by 1 / OG, and the residual feed each other (no fixed point above it).
 OG_MIN = 0.05
@@ -307,6 +309,9 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
     og, terms, w_full = 1.0, terms1, w1_full
     if cfg.run.stages == 2:
         lam2 = BANDS_M[cfg.beam.band(2)][0]
+        if cfg.stage2.wfs == "pyramid":   # start from the stage-1 residual's coherent energy
+            og = max(math.exp(-min(_variance(w1_full, piston_w, g.df)
+                                   * (2 * np.pi / lam2) ** 2, 700.0)), OG_MIN)
         n_psd2 = np.zeros_like(g.sx)
         if noise_on and cfg.stage2.wfs == "pyramid":
             var_s = nz.pyramid_signal_variance(photons_per_subap_frame(cfg, 2),
@@ -323,9 +328,12 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
             w_full = _embed(full_turb, terms["turbulence"].sum(0) + _fast(terms), h)
             sig2 = _variance(w_full, piston_w, g.df) * (2 * np.pi / lam2) ** 2
             if cfg.stage2.wfs == "pyramid":        # damped fixed point of OG = exp(-sig2)
-                og = math.sqrt(og * math.exp(-min(sig2, 700.0)))
-                if og < OG_MIN:
+                new = math.sqrt(og * math.exp(-min(sig2, 700.0)))
+                if new < OG_MIN:
                     return None
+                done, og = abs(new - og) < OG_TOL, new
+                if done:
+                    break
     return Residual(w_stage1=w1_full, w_final=w_full, terms1=terms1, terms=terms,
                     optical_gain=og, df_cpm=g.df, piston_weight=piston_w, half_width_px=h,
                     w_turbulence=full_turb)
