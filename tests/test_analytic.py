@@ -98,7 +98,8 @@ def test_fitting_term_follows_the_d_over_r0_law(cache):
 def test_servo_lag_of_one_frozen_layer(cache):
     """One layer (20 m/s), stage 1 alone single-rate at 250 Hz, g = 0.4, d = 2, no noise
     or aliasing: servo-lag = int_C1 W(f) |R(f . v)|^2 (1 - piston) d^2f (budget.md), by
-    polar integration with analysis.integrator_rtf."""
+    polar integration with analysis.integrator_rtf at the effective gain 0.4 x the SH
+    centroid gain around the residual."""
     over = {"atmosphere.fractional_r0": [1.0], "atmosphere.altitude_m": [0.0],
             "atmosphere.wind_speed_mps": [20.0], "atmosphere.wind_direction_deg": [30.0],
             "stage1.rate_hz": 250.0, "stage2.rate_hz": 250.0, "stage1.gain": 0.4,
@@ -107,6 +108,8 @@ def test_servo_lag_of_one_frozen_layer(cache):
     cfg = small(**over)
     static = small(**over, **{"atmosphere.wind_scale": 0.0})
     got = _var_nm2(cfg, cache) - _var_nm2(static, cache)
+    og1 = residual(cfg, geometry(cfg, cache)).sh_optical_gain   # effective gain 0.4 og1
+    assert 0.0 < og1 <= 1.0
     a, tel = cfg.atmosphere, cfg.telescope
     v = np.array([math.cos(math.radians(30)), math.sin(math.radians(30))]) * 20.0
     r = np.geomspace(1e-4, 2.0, 3000)
@@ -114,7 +117,7 @@ def test_servo_lag_of_one_frozen_layer(cache):
     rr, tt = np.meshgrid(r, th, indexing="ij")
     fx, fy = rr * np.cos(tt), rr * np.sin(tt)
     inside = atm.control_region(fx, fy, cfg, 1)
-    rej = np.abs(an.integrator_rtf(fx * v[0] + fy * v[1], 250.0, 0.4, 2)) ** 2
+    rej = np.abs(an.integrator_rtf(fx * v[0] + fy * v[1], 250.0, 0.4 * og1, 2)) ** 2
     w = atm.von_karman_psd(rr, a.r0_m, a.L0_m) * (1 - atm.piston_filter(
         rr, tel.diameter_m, tel.obstruction_m))
     ref = np.trapezoid(np.trapezoid(np.where(inside, w * rej, 0) * rr, r, axis=0)) \
@@ -146,6 +149,15 @@ def test_measured_lenslet_response_is_the_gradient_at_low_frequency(cache):
         ideal = 2 * np.pi * g * np.sinc(d * g) * geo.sh_gain / geo.sh_pixel_rad
         assert abs(kx[0].imag) == pytest.approx(ideal, rel=0.05)
         assert abs(kx[0].real) < 1e-6 * abs(kx[0].imag)
+
+
+def test_sh_centroid_gain_table(cache):
+    """The SH centroid gain around a residual, relative to the flat spot's: 1 for no
+    residual and falling with the within-lenslet variance (spot broadening)."""
+    geo = geometry(small(), cache)
+    assert geo.sh_og[0] == pytest.approx(1.0, abs=0.01)
+    assert np.all(np.diff(geo.sh_og) < 0.005) and geo.sh_og[-1] < 0.95
+    assert geo.sh_optical_gain(0.0) == pytest.approx(geo.sh_og[0])
 
 
 @pytest.mark.parametrize("shift", [(1, 0), (-1, 0), (1, 1)])
@@ -259,8 +271,9 @@ def test_noise_gains_closed_forms():
 def test_sh_noise_term_in_the_pipeline(cache):
     """Stage 1 alone, static screens, no aliasing: the noise term is
     sigma_c^2 d^2 ng1 int_C1 d^2f / |K(f)|^2 (Rigaut et al. 1998 with the measured lenslet
-    response K; sigma_c the centroid noise) with the piston filter, by polar integration
-    (the piston cell excluded)."""
+    response K; sigma_c the centroid noise over the SH centroid gain og1 around the residual,
+    ng1 at the gain 0.4 og1) with the piston filter, by polar integration (the piston cell
+    excluded)."""
     from caosweep.analytic.model import _sh_sigma_px
 
     base = {"atmosphere.wind_scale": 0.0, "run.anti_aliasing": True, "run.stages": 1,
@@ -268,8 +281,9 @@ def test_sh_noise_term_in_the_pipeline(cache):
     cfg = small(**base)
     got = _var_nm2(cfg, cache) - _var_nm2(small(**base, **{"run.noise": False}), cache)
     geo = geometry(cfg, cache)
-    sig = _sh_sigma_px(cfg, geo)
-    ng = noise_gains(Loops(1000.0, 4000.0, 0.4, 0.5, 2, 2, stages=1))[0]
+    og1 = residual(cfg, geo).sh_optical_gain
+    sig = _sh_sigma_px(cfg, geo) / og1
+    ng = noise_gains(Loops(1000.0, 4000.0, 0.4 * og1, 0.5, 2, 2, stages=1))[0]
     d = cfg.telescope.diameter_m / cfg.stage1.n_subap
     df = float(geo.freq_cpm[1])
     tel = cfg.telescope

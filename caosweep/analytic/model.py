@@ -14,7 +14,11 @@ inside the corrected field, cell centres elsewhere) the residual OPD PSD is
   turbulence beyond stage 1's region) through ``|N2(g . v_l)|^2`` and the pyramid noise
   ``W_n2(f) / OG^2`` times stage 2's noise gain.
 
-The pyramid's optical gain OG multiplies the stage-2 loop gain (unless
+The SH centroid gain falls when the residual broadens the spots: its ratio to the flat
+spot's, ``og1`` (measured once per geometry on the physical SH, :func:`setup.sh_gain_table`,
+against the residual's within-lenslet variance), multiplies the stage-1 loop gain and
+divides the SH noise (the reconstructor is calibrated on the flat spot); fixed point on the
+stage-1 residual.  The pyramid's optical gain OG multiplies the stage-2 loop gain (unless
 ``stage2.optical_gain_compensation``); it is taken as the coherent energy
 ``exp(-sigma^2)`` of the final residual at the pyramid wavelength (the unmodulated pyramid
 is a knife edge on the PSF core; a model, docs/ANALYTIC.md), found by fixed-point
@@ -33,7 +37,7 @@ from caosweep.analytic import atmosphere as atm
 from caosweep.analytic import noise as nz
 from caosweep.analytic import psf as psfm
 from caosweep.analytic.aliasing import alias_weights, alias_weights_measured
-from caosweep.analytic.setup import Geometry, geometry
+from caosweep.analytic.setup import Geometry, geometry, lenslet_variance_m2
 from caosweep.analytic.temporal import Loops, Tables, make_tables, noise_gains
 from caosweep.config import BANDS_M, SystemConfig
 from caosweep.engine.result import JobResult
@@ -46,6 +50,8 @@ SUBSAMPLE = 4
 #: pupil's Nyquist frequency, 3 / d at 6 px per lenslet) and the pyramid.
 SH_ALIAS_ORDER = 2
 ALIAS_ORDER = 3
+#: Fixed-point iterations of the SH centroid gain around the stage-1 residual.
+SH_OG_ITERATIONS = 4
 #: Fixed-point iterations of the pyramid optical gain (damped: geometric mean of the old
 #: and the new value).
 OG_ITERATIONS = 12
@@ -79,10 +85,12 @@ def _grid(geo: Geometry) -> _Grid:
                  sy=fy[..., None] + oy.ravel())
 
 
-def _loops(cfg: SystemConfig, og: float) -> Loops:
+def _loops(cfg: SystemConfig, og: float, og1: float = 1.0) -> Loops:
+    """The loops with the effective gains: stage 1 times the SH centroid gain ``og1``,
+    stage 2 times the pyramid optical gain ``og`` (unless compensated)."""
     s1, s2 = cfg.stage1, cfg.stage2
     g2 = s2.gain if s2.optical_gain_compensation else s2.gain * og
-    return Loops(f1_hz=s1.rate_hz, f2_hz=s2.rate_hz, gain1=s1.gain, gain2=g2,
+    return Loops(f1_hz=s1.rate_hz, f2_hz=s2.rate_hz, gain1=s1.gain * og1, gain2=g2,
                  delay1=s1.delay_frames, delay2=s2.delay_frames, stages=cfg.run.stages)
 
 
@@ -241,7 +249,9 @@ class Residual:
     residual on the science FFT grid (FFT order); terms1, terms : the crop arrays of each
     term (``turbulence`` per layer (L, m, m), ``fitting``, ``aliasing1``, ``noise1``,
     ``aliasing2``, ``noise2``), for stage 1 and the final residual; optical_gain : the
-    pyramid OG used; df_cpm : grid pitch; piston_weight : ``1 - piston_filter``;
+    pyramid OG used; sh_optical_gain : the SH centroid gain around the stage-1 residual
+    relative to the flat spot's (multiplies the stage-1 loop gain; the noise divided by
+    its square); df_cpm : grid pitch; piston_weight : ``1 - piston_filter``;
     w_turbulence : the turbulence PSD on the full grid.
     """
 
@@ -250,6 +260,7 @@ class Residual:
     terms1: dict
     terms: dict
     optical_gain: float
+    sh_optical_gain: float
     df_cpm: float
     piston_weight: np.ndarray
     half_width_px: int
@@ -296,16 +307,29 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
     d2 = tel.diameter_m / cfg.stage2.n_subap
     n_psd1 = sh_noise_psd(cfg, geo, g.sx, g.sy) \
         if noise_on and cfg.stage1.wfs == "shack-hartmann" else np.zeros_like(g.sx)
-    tab = make_tables(loops, f_max)
-    s1 = _stage1(cfg, geo, g, tab, vel, wl, n_psd1)
-    terms1 = {"turbulence": s1.res1_layers, "fitting": s1.fitting, "aliasing1": s1.alias1,
-              "noise1": s1.noise1 * noise_gains(loops)[0]}
     full_turb = atm.von_karman_psd(np.hypot(*np.meshgrid(geo.freq_cpm, geo.freq_cpm)),
                                    a.r0_m, a.L0_m)
     fy, fx = np.meshgrid(geo.freq_cpm, geo.freq_cpm, indexing="ij")
     piston_w = 1.0 - atm.piston_filter(np.hypot(fx, fy), tel.diameter_m, tel.obstruction_m)
     h = geo.half_width_px
-    w1_full = _embed(full_turb, terms1["turbulence"].sum(0) + _fast(terms1), h)
+    og1 = 1.0
+    sh = cfg.stage1.wfs == "shack-hartmann"
+    for _ in range(SH_OG_ITERATIONS if sh else 1):   # fixed point of the SH centroid gain
+        loops = _loops(cfg, 1.0, og1)
+        if not loops.stable():
+            return None
+        tab = make_tables(loops, f_max)
+        s1 = _stage1(cfg, geo, g, tab, vel, wl, n_psd1 / og1 ** 2)
+        terms1 = {"turbulence": s1.res1_layers, "fitting": s1.fitting,
+                  "aliasing1": s1.alias1, "noise1": s1.noise1 * noise_gains(loops)[0]}
+        w1_full = _embed(full_turb, terms1["turbulence"].sum(0) + _fast(terms1), h)
+        if not sh:
+            break
+        new = geo.sh_optical_gain(lenslet_variance_m2(
+            w1_full, geo.freq_cpm, tel.diameter_m / cfg.stage1.n_subap, g.df))
+        done, og1 = abs(new - og1) < OG_TOL, new
+        if done:
+            break
     og, terms, w_full = 1.0, terms1, w1_full
     if cfg.run.stages == 2:
         lam2 = BANDS_M[cfg.beam.band(2)][0]
@@ -319,7 +343,7 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
             n_psd2 = nz.pyramid_noise_psd(g.sx, g.sy, d2, math.sqrt(var_s),
                                           geo.pyramid_sensitivity2(g.sx, g.sy), lam2)
         for _ in range(OG_ITERATIONS if cfg.stage2.wfs == "pyramid" else 1):
-            loops = _loops(cfg, og)
+            loops = _loops(cfg, og, og1)
             if not loops.stable():
                 return None
             tab = make_tables(loops, f_max)
@@ -335,8 +359,8 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
                 if done:
                     break
     return Residual(w_stage1=w1_full, w_final=w_full, terms1=terms1, terms=terms,
-                    optical_gain=og, df_cpm=g.df, piston_weight=piston_w, half_width_px=h,
-                    w_turbulence=full_turb)
+                    optical_gain=og, sh_optical_gain=og1, df_cpm=g.df,
+                    piston_weight=piston_w, half_width_px=h, w_turbulence=full_turb)
 
 
 def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> JobResult:

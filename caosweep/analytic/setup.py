@@ -24,12 +24,16 @@ from caosweep.optics.pupil import make_pupil
 from caosweep.optics.science import make_science_camera
 
 #: Bump when the set-up changes, to invalidate old caches.
-SETUP_VERSION = 2
+SETUP_VERSION = 3
 #: Step of the grid of spatial frequencies on which the SH lenslet response is measured
 #: [cycles per lenslet].
 SH_PROBE_STEP = 0.125
 #: Amplitude of the SH probe sinusoids [rad at the WFS wavelength].
 SH_PROBE_RAD = 0.02
+#: Scales of the reference residual for the SH centroid gain table (variance factors).
+SH_GAIN_SCALES = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)
+#: Screens per scale of that table.
+SH_GAIN_SCREENS = 4
 #: Spatial frequencies [cycles per pupil] at which the pyramid sensitivity is measured.
 PYRAMID_PROBE_CPP = (1.0, 2.0, 3.0, 4.5, 6.0, 7.5, 8.5)
 #: Amplitude of the probe sinusoids [rad at the WFS wavelength] (small-phase regime).
@@ -50,7 +54,9 @@ class Geometry:
     pyr_probe_cpm : probe frequencies [cycles/m]; pyr_s2_axis, pyr_s2_diag : |S|^2
     (signal^2 / rad^2, Sx and Sy summed) for probes along x and along the diagonal;
     sh_k_cpm : (k,) probe axis [cycles/m]; sh_kx, sh_ky : (k, k) complex lenslet
-    response [px / m] on (fy, fx) (:meth:`sh_response`).
+    response [px / m] on (fy, fx) (:meth:`sh_response`); sh_og_var_m2, sh_og : the SH
+    centroid gain around a residual, relative to the flat spot's, against the residual's
+    within-lenslet variance (:meth:`sh_optical_gain`).
     """
 
     n_fft: int
@@ -72,7 +78,15 @@ class Geometry:
     sh_k_cpm: np.ndarray
     sh_kx: np.ndarray
     sh_ky: np.ndarray
+    sh_og_var_m2: np.ndarray
+    sh_og: np.ndarray
     key: str = ""
+
+    def sh_optical_gain(self, lenslet_var_m2: float) -> float:
+        """SH centroid gain relative to the flat spot's for a residual of within-lenslet
+        OPD variance ``lenslet_var_m2`` [m^2] (:func:`lenslet_variance_m2`), interpolated
+        in the table measured by :func:`sh_gain_table`."""
+        return float(np.interp(lenslet_var_m2, self.sh_og_var_m2, self.sh_og))
 
     def sh_response(self, fx, fy) -> tuple[np.ndarray, np.ndarray]:
         """The measured lenslet response ``(Kx, Ky)`` [px per m of OPD amplitude] at
@@ -184,6 +198,51 @@ def sh_lenslet_response(cfg: SystemConfig) -> tuple[np.ndarray, np.ndarray, np.n
     return axis, kx, ky
 
 
+def lenslet_variance_m2(w_full: np.ndarray, freq_cpm: np.ndarray, d_m: float,
+                        df_cpm: float) -> float:
+    """Within-lenslet OPD variance of a residual PSD on the FFT grid [m^2]: ``sum W (1 -
+    sinc^2(d fx) sinc^2(d fy)) df^2`` (what does not average out over a lenslet: it
+    broadens the spots)."""
+    box = np.sinc(d_m * freq_cpm) ** 2
+    return float(np.sum(w_full * (1.0 - box[:, None] * box[None, :])) * df_cpm ** 2)
+
+
+def sh_gain_table(cfg: SystemConfig, sh, pupil, freq_cpm, df_cpm, gain_flat: float,
+                  rng_seed: int = 11) -> tuple[np.ndarray, np.ndarray]:
+    """The SH centroid gain around a residual (a small tilt's differential slope over the
+    full lenslets, divided by the flat spot's gain) for residual screens of the reference
+    shape ``W_ref`` (von Karman, r0 = 0.157 m, L0 = 25 m, outside the SH band; 0.1 of it
+    inside) scaled by :data:`SH_GAIN_SCALES`; :data:`SH_GAIN_SCREENS` random screens per
+    scale.  Returns (within-lenslet variance [m^2], relative gain), increasing variance."""
+    from caosweep.analytic.atmosphere import von_karman_psd
+
+    d = cfg.telescope.diameter_m / cfg.stage1.n_subap
+    fy, fx = np.meshgrid(freq_cpm, freq_cpm, indexing="ij")
+    w_ref = von_karman_psd(np.hypot(fx, fy), 0.157, 25.0)
+    inband = (np.abs(fx) < 0.5 / d) & (np.abs(fy) < 0.5 / d)
+    w_ref = np.where(inband, 0.1 * w_ref, w_ref)
+    w_ref[0, 0] = 0.0
+    nf, n = freq_cpm.size, pupil.n
+    x = (np.arange(n) - (n - 1) / 2) * pupil.pixel_m
+    tilt = 0.1 * sh.pixel_scale_rad
+    ramp = np.broadcast_to(x[None, :] * tilt, (n, n))
+    full = np.isclose(sh.illumination[np.nonzero(sh.valid)], 1.0)
+    rng = np.random.default_rng(rng_seed)
+    var, gain = [], []
+    for alpha in SH_GAIN_SCALES:
+        amp = np.sqrt(alpha * w_ref) * df_cpm
+        vals = []
+        for _ in range(SH_GAIN_SCREENS if alpha > 0 else 1):
+            c = (rng.standard_normal((nf, nf)) + 1j * rng.standard_normal((nf, nf))) * amp
+            opd = np.real(np.fft.ifft2(c))[:n, :n] * nf * nf
+            sp = sh.slopes(sh.frame(opd + ramp, 1.0), 1.0)
+            sm = sh.slopes(sh.frame(opd - ramp, 1.0), 1.0)
+            vals.append(np.mean(((sp - sm)[:sh.n_valid] / 2)[full]) / sh.tilt_to_pixels(tilt))
+        var.append(lenslet_variance_m2(alpha * w_ref, freq_cpm, d, df_cpm))
+        gain.append(float(np.mean(vals)) / gain_flat)
+    return np.array(var), np.array(gain)
+
+
 def _pyramid_constants(pyr, pupil) -> tuple[float, np.ndarray, np.ndarray]:
     ims = pyr.images(np.zeros((pupil.n, pupil.n)))
     t = float(ims.sum(axis=0)[pyr.valid].mean())
@@ -234,12 +293,16 @@ def build_geometry(cfg: SystemConfig) -> Geometry:
         sh, _ = _build_wfs(cfg, pupil, 1)
         spot, energy, gain = _sh_constants(sh, pupil)
         axis, kx, ky = sh_lenslet_response(cfg)
+        og_var, og = sh_gain_table(cfg, sh, pupil, np.fft.fftfreq(nf, pupil.pixel_m),
+                                   1.0 / (nf * pupil.pixel_m), gain)
         arrays.update(sh_spot=spot, sh_energy=energy, sh_gain=gain,
-                      sh_pixel_rad=sh.pixel_scale_rad, sh_k_cpm=axis, sh_kx=kx, sh_ky=ky)
+                      sh_pixel_rad=sh.pixel_scale_rad, sh_k_cpm=axis, sh_kx=kx, sh_ky=ky,
+                      sh_og_var_m2=og_var, sh_og=og)
     else:
         arrays.update(sh_spot=np.zeros((1, 1)), sh_energy=np.nan, sh_gain=np.nan,
                       sh_pixel_rad=np.nan, sh_k_cpm=np.array([-1.0, 1.0]),
-                      sh_kx=np.zeros((2, 2), complex), sh_ky=np.zeros((2, 2), complex))
+                      sh_kx=np.zeros((2, 2), complex), sh_ky=np.zeros((2, 2), complex),
+                      sh_og_var_m2=np.array([0.0, 1.0]), sh_og=np.ones(2))
     if cfg.stage2.wfs == "pyramid":
         pyr, _ = _build_wfs(cfg, pupil, 2)
         t, probes, s2a, s2d = _pyramid_constants(pyr, pupil)
