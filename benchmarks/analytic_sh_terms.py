@@ -144,8 +144,9 @@ def main(argv=None) -> int:
         gains.append(np.mean(((sp - sm)[:sh.n_valid] / 2)[full]) / sh.tilt_to_pixels(tilt))
     print(f"SH centroid gain: flat spot {geo.sh_gain:.3f}, around the analytic stage-1 "
           f"residual ({np.sqrt(res.variance_m2(w1)) * 1e9:.0f} nm): {np.mean(gains):.3f} "
-          f"+- {np.std(gains) / np.sqrt(len(gains)):.3f} -> noise variance x"
-          f"{(geo.sh_gain / np.mean(gains)) ** 2:.2f} in closed loop")
+          f"+- {np.std(gains) / np.sqrt(len(gains)):.3f} -> phase noise per measurement x"
+          f"{(geo.sh_gain / np.mean(gains)) ** 2:.2f} (the loop gain falls by the same "
+          f"ratio, which lowers the noise gain)")
     return 0
 
 
