@@ -394,7 +394,7 @@ class PhotometryConfig:
 
 
 #: Simulation fidelities (run.fidelity).
-FIDELITIES = ("physical", "fast")
+FIDELITIES = ("physical", "fast", "analytic")
 
 
 @dataclass(frozen=True)
@@ -441,7 +441,8 @@ class RunConfig:
     # the turbulence RMS does not correct: it is stopped and reported "diverged".
     divergence_factor: float = 1.0
     # "physical": the diffractive reference path; "fast": the approximations of [fast]
-    # (docs/FASTPATH.md), only acceptable within the tolerances tests/test_fastpath.py checks.
+    # (docs/FASTPATH.md), only acceptable within the tolerances tests/test_fastpath.py checks;
+    # "analytic": the Fourier-domain model of caosweep.analytic (docs/ANALYTIC.md).
     # A sweep chooses it in its spec ([sweep] fidelity, or run --fidelity); expansion sets it
     # here for every job.  One job: --set run.fidelity=fast.
     fidelity: str = "physical"

@@ -44,7 +44,7 @@ class JobOutputs:
 
 
 def _observer(cfg: SystemConfig, outputs: tuple[str, ...]):
-    if "speckle" not in outputs:
+    if "speckle" not in outputs or cfg.run.fidelity == "analytic":   # no time series
         return None
     from caosweep.engine.speckle import make_speckle_observer
 
@@ -56,9 +56,22 @@ def _results(cfgs: list[SystemConfig], observers: list, cache_dir) -> list[JobRe
 
     This is the one dispatch on the fidelity: "physical" and "fast" are both the closed
     loop, run in lock step (:func:`caosweep.engine.loop.simulate_batch`, looked up on its
-    module at each call).  A fidelity computed by another model takes its jobs of the
-    batch here and returns their results in the batch's order."""
-    return loop.simulate_batch(cfgs, cache_dir=cache_dir, observers=observers)
+    module at each call); "analytic" jobs are the Fourier-domain model
+    (:func:`caosweep.analytic.simulate`, issue 18: no time series, so no observer), one by
+    one.  Results come back in the batch's order."""
+    results: list[JobResult | None] = [None] * len(cfgs)
+    loop_jobs = [i for i, c in enumerate(cfgs) if c.run.fidelity != "analytic"]
+    for i, c in enumerate(cfgs):
+        if c.run.fidelity == "analytic":
+            from caosweep.analytic import simulate as analytic_simulate
+
+            results[i] = analytic_simulate(c, cache_dir=cache_dir)
+    if loop_jobs:
+        batch = loop.simulate_batch([cfgs[i] for i in loop_jobs], cache_dir=cache_dir,
+                                    observers=[observers[i] for i in loop_jobs])
+        for i, r in zip(loop_jobs, batch):
+            results[i] = r
+    return results
 
 
 def _with_outputs(cfg: SystemConfig, result: JobResult, observer, outputs: tuple[str, ...],

@@ -365,6 +365,12 @@ class SweepRunner:
 
         root = cache_root(self.cache_dir)
         for j in jobs:
+            if j.config.run.fidelity == "analytic":     # its own per-geometry set-up
+                from caosweep.analytic.setup import geometry
+
+                with contextlib.suppress(Exception):    # else the jobs fail one by one
+                    geometry(j.config, cache_dir=self.cache_dir)
+                continue
             for k, name in cache_files(j.config).items():
                 if k in self._calibrated:
                     continue
