@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     # ---- noise
     acc, var = 0.0, 0.0
     for _ in range(args.samples):
-        s = sh.measure(zero, photons, rng, cfg.stage1.ron_e)
+        s = sh.measure(zero[sh.pupil_mask], photons, rng, cfg.stage1.ron_e)
         img, rms = image(s1.dm.surface_m(s1.commands(s1.reconstruct(s))))
         acc, var = acc + img, var + rms ** 2
     phys = curve(acc / args.samples)

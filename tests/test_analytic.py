@@ -252,7 +252,7 @@ def test_pyramid_signal_noise_matches_monte_carlo(rng):
     pyr, _ = _build_wfs(cfg, pupil, 2)
     t = float(pyr.images(np.zeros((pupil.n,) * 2)).sum(axis=0)[pyr.valid].mean())
     photons, ron = 30.0, 0.5
-    s = np.array([pyr.measure(np.zeros((pupil.n,) * 2), photons, rng, ron)
+    s = np.array([pyr.measure(np.zeros(pupil.n_valid), photons, rng, ron)
                   for _ in range(1500)])
     got = float(np.var(s, axis=0).mean())
     assert got == pytest.approx(nz.pyramid_signal_variance(photons, ron, t), rel=0.06)
