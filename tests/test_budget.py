@@ -147,11 +147,14 @@ def test_spatial_filter_cuts_the_aliasing_term(cache_dir, small_cfg):
     for small phases the stopped field is 1 + i LP(phi) with LP the box |fx|, |fy| <
     1/(2 d), d = pitch: exactly the perfect anti-aliasing filter of the budget (Poyneer &
     Macintosh 2004), so theory predicts the aliasing term to vanish to first order in the
-    phase.  What is left comes from the phase not being small (about 0.8 rad RMS at the
-    WFS wavelength here; second-order field terms fold high frequencies back in -- a
-    guess, not isolated).  Required: the aliasing variance falls by at least 2x (measured
+    phase.  Required: the aliasing variance falls by at least 2x (measured
     62.5 -> 41.9 nm, 2.2x, in 0.12 s; noise off, r0 = 0.3 m) with the CoG centroid; the
-    expected-flux centroid keeps only 1.5x (docs/physics/budget.md says why)."""
+    expected-flux centroid keeps only 1.5x.  Why not more, measured (docs/physics/budget.md,
+    "Spatially filtered SH"): the stop filters the field, and the product of the in-band
+    residual and the out-of-band phase lands inside the stop (second order: with the phase
+    x 0.3 the ratio is 11.5x); and the budget's reference has a floor (band-limited
+    turbulence, nothing to alias: 28.5 / 14.6 nm).  On high-pass turbulence the stop removes
+    the aliasing (``test_spatial_filter_suppresses_high_pass_aliasing``)."""
     base = apply_overrides(small_cfg, {"run.noise": False, "atmosphere.r0_m": 0.3,
                                        "stage1.sh_centroid": "cog",
                                        "run.duration_s": 0.12, "run.burn_in_s": 0.04})
@@ -160,3 +163,36 @@ def test_spatial_filter_cuts_the_aliasing_term(cache_dir, small_cfg):
                       cache_dir=cache_dir, stages=(1,)).sections["stage1"]
     assert stop["aliasing"].wfe_nm ** 2 < plain["aliasing"].wfe_nm ** 2 / 2
     assert stop["fitting"].wfe_nm == plain["fitting"].wfe_nm       # same turbulence
+
+
+def test_spatial_filter_suppresses_high_pass_aliasing(small_cfg, monkeypatch, tmp_path):
+    """The field stop against theory where theory applies: turbulence holding only the
+    frequencies that alias (each layer's power at |fx|, |fy| < 1/(2d) removed), so the
+    in-band phase that mixes with it in the stopped field (second order) is only the
+    loop's small residual.  First-order theory for an infinite pupil: the stop passes none
+    of it.  What leaks is the band within ~1/D above the cutoff, which the finite pupil
+    spreads into the stop (open loop: 9x; 44x with that band removed from the screen;
+    docs/physics/budget.md).  Required: the aliasing variance falls >= 10x (measured
+    54.0 -> 8.3 nm, 42x; noise off, r0 = 0.3 m, CoG, 0.12 s)."""
+    import caosweep.optics.atmosphere as atmosphere
+
+    fc = 1 / (2 * small_cfg.telescope.diameter_m / (small_cfg.stage1.n_act - 1))
+    original = atmosphere.fft_phase_screen
+
+    def high_pass(n_px, pixel_m, r0_m, L0_m, rng, subharmonics=True):
+        s = original(n_px, pixel_m, r0_m, L0_m, rng, subharmonics=subharmonics)
+        f = np.abs(np.fft.fftfreq(n_px, pixel_m))
+        low = (f[None, :] < fc) & (f[:, None] < fc)
+        return np.fft.ifft2(np.where(low, 0, np.fft.fft2(s))).real
+
+    monkeypatch.setattr(atmosphere, "fft_phase_screen", high_pass)
+    base = apply_overrides(small_cfg, {"run.noise": False, "atmosphere.r0_m": 0.3,
+                                       "stage1.sh_centroid": "cog",
+                                       "run.divergence_factor": 100.0,
+                                       "run.duration_s": 0.12, "run.burn_in_s": 0.04})
+    # a fresh cache: the screens cache does not know about the filter
+    plain = run_budget(base, cache_dir=tmp_path, stages=(1,)).sections["stage1"]
+    stop = run_budget(apply_overrides(base, {"stage1.spatial_filter_lambda_d": 1.0}),
+                      cache_dir=tmp_path, stages=(1,)).sections["stage1"]
+    assert stop["aliasing"].wfe_nm ** 2 < plain["aliasing"].wfe_nm ** 2 / 10, (
+        plain["aliasing"].wfe_nm, stop["aliasing"].wfe_nm)

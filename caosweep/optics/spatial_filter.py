@@ -28,6 +28,11 @@ focal-plane angle ``theta = lambda f``; a square stop of full width ``w lambda/d
   ``A exp(2 pi i opd / lambda)`` (FFT, mask, inverse FFT) and removes the light outside
   the hole: the flux loss is part of the model (a fraction ~0.1-0.2 at ``w = 1`` for a
   flat wavefront, 4 % on the 72-px test pupil with d = D/12; more with turbulence).
+  Measured at ``w = 1`` (docs/physics/budget.md, small system, closed loop): it removes
+  98 % of the aliasing variance of turbulence that holds only out-of-band frequencies,
+  but only 55 % on full turbulence at 0.8 rad RMS, because it filters the field and the
+  product of in-band and out-of-band phase falls inside it (second order in the phase);
+  the band within ~1/D above the cutoff leaks through the finite pupil.
 """
 
 from __future__ import annotations
