@@ -54,20 +54,55 @@ def test_budget_terms_and_json_shape(default_budget):
 def test_fitting_term_follows_the_fitting_law(default_budget):
     """sigma^2 = a (d/r0)^(5/3) rad^2 at 550 nm (r0's wavelength), a = 0.23-0.28 for an
     ideal DM of pitch d (Hudgin 1977; Rigaut et al. 1998).  Here d = 8/12 m, 6 pupil px per
-    pitch.  Accepted: a in [0.12, 0.30] (measured 0.148 for this seed).  The low side is wide
-    for two measured, isolated reasons (docs/physics/budget.md): the pupil sampling cuts the
-    spectrum at 6 x the DM cutoff (static FFT screens fitted by this DM: a = 0.20 over 6 seeds),
-    and the bilinear sub-pixel shifts of the moving screens smooth them (the same fits along a
-    0.2-s run: a = 0.17, -12 %), and one realisation of the screens (+-10 % between seeds).  The
-    CAO's two DMs fit at least as well as DM1 and DM2 adds little (coarser pitch): CAO fitting
-    within 0.85-1.0 of stage 1's."""
+    pitch.  The chain from the law to this system, each step a measured, isolated run
+    (docs/physics/budget.md, "The fitting coefficient"): the von Karman power outside the
+    square |fx|, |fy| < 1/(2d) gives a = 0.231; the FFT grid at 6 px per pitch stops at
+    6 x that cutoff, 0.220; the Gaussian DM (coupling 0.2) fitting static screens in the
+    pupil, 0.20-0.22 (``test_fitting_of_static_screens_by_the_dm``); the bilinear sub-pixel
+    shifts of the moving screens smooth them, 0.171 (mean of seeds 0-7 along 0.04-0.12 s,
+    seed-to-seed SD 0.012).  Accepted: a within 3 SD of that mean, [0.135, 0.207]
+    (measured 0.148 for this seed, seed 1, the lowest of the eight).  The CAO's two DMs fit
+    at least as well as DM1 and DM2 adds little (coarser pitch): CAO fitting within
+    0.85-1.0 of stage 1's."""
     cfg, b = default_budget
     d = cfg.telescope.diameter_m / (cfg.stage1.n_act - 1)
     fit1 = b.sections["stage1"]["fitting"].wfe_nm * 1e-9 / OPD_PER_RAD_M
     a = fit1 ** 2 / (d / cfg.atmosphere.r0_m) ** (5 / 3)
-    assert 0.12 < a < 0.30, a
+    assert 0.171 - 3 * 0.012 < a < 0.171 + 3 * 0.012, a
     ratio = b.sections["cao"]["fitting"].wfe_nm / b.sections["stage1"]["fitting"].wfe_nm
     assert 0.85 < ratio <= 1.0 + 1e-9
+
+
+def test_fitting_of_static_screens_by_the_dm():
+    """The fitting law's ideal DM against this DM, without the moving screens' bilinear
+    interpolation: the power of a von Karman spectrum outside the square
+    |fx|, |fy| < 1/(2d) (the ideal DM's residual) integrated to 6 x the cutoff (the
+    Nyquist frequency of 6 px per pitch) is a = 0.220 (0.231 to infinity); the least-squares
+    fit by DM1's Gaussian influence functions (coupling 0.2) of static periodic screens at
+    integer offsets, inside the small system's pupil, must give a within 15 % of it
+    (measured 0.218 +- 0.006 over these 8 screens; coupling 0.1 gives 0.261, 0.4 gives
+    0.205: the influence functions' shape moves a by up to 20 %).
+    """
+    from caosweep.engine.budget import DMFit
+    from caosweep.optics.atmosphere import _fft_grid_power, fft_phase_screen
+    from caosweep.optics.dm import make_dm
+    from caosweep.optics.pupil import make_pupil
+
+    D, r0, L0, n_act, ppp = 8.0, 0.157, 25.0, 13, 6
+    d = D / (n_act - 1)
+    law = (d / r0) ** (5 / 3)
+    n_px = (n_act - 1) * ppp
+    px = d / ppp
+    f = np.abs(np.fft.fftfreq(1024, px))
+    out = (f[None, :] >= 1 / (2 * d)) | (f[:, None] >= 1 / (2 * d))
+    a_grid = _fft_grid_power(1024, px, r0, L0)[out].sum() / law
+    assert a_grid == pytest.approx(0.220, abs=0.003)
+    pupil = make_pupil(D, 1.16, n_px)
+    fit = DMFit([make_dm(pupil, n_act, coupling=0.2)])
+    a = [np.var(fit.residual(fft_phase_screen(4 * n_px, px, r0, L0, np.random.default_rng(s),
+                                              subharmonics=False)[:n_px, :n_px][pupil.mask]))
+         / law for s in range(8)]
+    assert np.mean(a) == pytest.approx(a_grid, rel=0.15), np.mean(a)
 
 
 def test_noise_free_run_has_no_noise_term(cache_dir, small_cfg):
