@@ -59,6 +59,7 @@ from caosweep.engine.calibration import (
 )
 from caosweep.engine.result import JobResult
 from caosweep.engine.screens import cached_atmosphere
+from caosweep.engine.stats import SegmentedExposure
 from caosweep.keys import cache_root, content_key
 from caosweep.optics.atmosphere import pupil_runs
 from caosweep.optics.kernels import MatVec32, add_std, add_std_accumulate, pupil_std
@@ -303,6 +304,7 @@ class _Job:
         self.gauss_e = cfg.fast.gaussian_photon_noise_above_e if self.fast else 0.0
         self.psf_sum = None
         self.coro_sum = None
+        self.segments = SegmentedExposure.for_job(cfg, self.cam, burn_steps, n_steps)
         self.n_psf = 0
         self.wfe_1 = np.zeros(n_steps)
         self.wfe_2 = np.full(n_steps, np.nan)
@@ -364,6 +366,7 @@ class _Job:
             else:
                 self.psf_sum += psf
                 self.coro_sum += coro
+            self.segments.add(k, psf, coro)
             self.n_psf += 1
         return True
 
@@ -453,4 +456,5 @@ class _Job:
             optical_gain_compensation=self.og_used is not None,
             stage2_optical_gains=self.og_used,
             calibration_key=self.cal.key, calibration_wall_s=self.t_cal,
-            loop_wall_s=loop_wall, wall_s=wall)
+            loop_wall_s=loop_wall, wall_s=wall,
+            **self.segments.errors((wfe_2 if two else wfe_1)[sl], self.status == "ok"))

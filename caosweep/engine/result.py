@@ -48,6 +48,11 @@ class JobResult:
     wfe_step_series_nm: np.ndarray | None = None  # (steps, 3) when requested
     optical_gain_compensation: bool = False   # stage-2 reconstructor diag(1/OG) R used
     stage2_optical_gains: np.ndarray | None = None  # (n_modes,) the OG used, if so
+    # statistical errors (engine.stats: jackknife over n_segments segments of segment_s)
+    wfe_nm_stderr: float = float("nan")          # standard error of wfe_nm [nm]
+    contrast_stderr: np.ndarray | None = None    # standard error of contrast, same shape
+    segment_s: float = float("nan")
+    n_segments: int = 0
     calibration_key: str = ""
     calibration_wall_s: float = 0.0
     loop_wall_s: float = 0.0
@@ -74,6 +79,10 @@ class JobResult:
             "contrast_mean": [] if self.contrast_mean is None
             else [float(v) for v in self.contrast_mean],
             "contrast_40mas": f(self.contrast_40mas),
+            "wfe_nm_stderr": f(self.wfe_nm_stderr),
+            "contrast_stderr": [] if self.contrast_stderr is None
+            else [float(v) for v in self.contrast_stderr],
+            "segment_s": f(self.segment_s), "n_segments": self.n_segments,
             "annulus_mean_contrast": self.annulus_mean_contrast,
             "strehl": f(self.strehl), "n_psf": self.n_psf,
             "stage1_frames": self.stage1_frames,

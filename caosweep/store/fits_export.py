@@ -42,7 +42,8 @@ MISSING_MESSAGE = ("FITS export needs astropy, the optional extra 'fits': "
 
 #: Columns of index.csv besides the file name.
 INDEX_COLUMNS = ("index", "key", "kind", "status", "mag", "r0", "beam", "split", "gain1",
-                 "gain2", "stages", "seed", "wfe_nm", "contrast_40mas", "strehl")
+                 "gain2", "stages", "seed", "wfe_nm", "wfe_nm_stderr", "contrast_40mas",
+                 "strehl")
 
 
 def available() -> bool:
@@ -276,6 +277,9 @@ def export_fits(path, directory, overwrite: bool = True) -> FitsExport:
                 if sep_m is not None:
                     cols.append(fits.Column("SEP_MAS", "D", unit="mas", array=sep_m))
                 cols.append(fits.Column("CONTRAST", "D", array=r["contrast"][i]))
+                if "contrast_stderr" in r:
+                    cols.append(fits.Column("CONTRAST_STDERR", "D",
+                                            array=r["contrast_stderr"][i]))
                 if "contrast_mean" in r:
                     cols.append(fits.Column("CONTRAST_MEAN", "D", array=r["contrast_mean"][i]))
                 hdus.append(fits.BinTableHDU.from_columns(cols, name="CONTRAST"))

@@ -14,6 +14,10 @@ Layout (schema version ``SCHEMA_VERSION``; listing in docs/ARCHITECTURE.md)::
                             message, scalar metrics (wfe_nm, ...), all resizable
     /results/separation_lambda_d, /results/separation_mas    (n_sep,) contrast abscissae
     /results/contrast, /results/contrast_mean                (n_rows, n_sep)
+    /results/contrast_stderr, /results/wfe_nm_stderr         standard errors of contrast and
+                                                             wfe_nm (engine.stats: jackknife
+                                                             over n_segments of segment_s);
+                                                             absent/NaN in older files
     /results/psf, /results/coronagraphic_psf                 (n_rows, ny, nx), one chunk per
                                                              job, gzip-compressed
     /results/wfe_series_nm                                   (n_rows, n_frames, 3)
@@ -53,13 +57,14 @@ T = TypeVar("T")
 
 #: Scalar result columns and their units, in the order they are written.
 RESULT_SCALARS = {
-    "wfe_nm": "nm", "wfe_stage1_nm": "nm", "wfe_stage2_nm": "nm",
+    "wfe_nm": "nm", "wfe_nm_stderr": "nm", "wfe_stage1_nm": "nm", "wfe_stage2_nm": "nm",
     "wfe_turbulence_nm": "nm",
     "stage1_photons_per_subap_frame": "photons", "stage2_photons_per_subap_frame": "photons",
     "optical_gain_compensation": "", "optical_gain_mean": "",
     "contrast_40mas": "", "contrast_A1": "", "contrast_A2": "",
     "contrast_A3": "", "strehl": "", "diverged_at_s": "s", "stage1_frames": "",
-    "n_psf": "", "calibration_wall_s": "s", "loop_wall_s": "s", "wall_s": "s",
+    "n_psf": "", "segment_s": "s", "n_segments": "", "calibration_wall_s": "s",
+    "loop_wall_s": "s", "wall_s": "s",
 }
 #: Units of the job parameters (the /grid/<axis> values and the /jobs columns); "" is
 #: dimensionless (gains, fractions, indices, counts) or not a quantity (keys, labels).
@@ -69,13 +74,15 @@ PARAMETER_UNITS = {
     "key": "", "kind": "",
 }
 #: Units of the per-job array datasets under /results.
-ARRAY_UNITS = {"contrast": "", "contrast_mean": "", "psf": "", "coronagraphic_psf": "",
+ARRAY_UNITS = {"contrast": "", "contrast_stderr": "", "contrast_mean": "", "psf": "",
+               "coronagraphic_psf": "",
                "wfe_series_nm": "nm", "budget_wfe_nm": "nm", "budget_wfe_difference_nm": "nm",
                "budget_contrast": "", "budget_annulus_contrast": "",
                "budget_decorrelation_time_s": "s", "budget_runs_wfe_nm": "nm"}
 #: Dimension labels of the per-job array datasets ("row" = the /results row); the
 #: separation dimension of the curves also has /results/separation_* as dimension scales.
-ARRAY_DIMS = {"contrast": ("row", "separation"), "contrast_mean": ("row", "separation"),
+ARRAY_DIMS = {"contrast": ("row", "separation"), "contrast_stderr": ("row", "separation"),
+              "contrast_mean": ("row", "separation"),
               "psf": ("row", "y", "x"), "coronagraphic_psf": ("row", "y", "x"),
               "wfe_series_nm": ("row", "frame", "turbulence|stage1|stage2"),
               "budget_wfe_nm": ("row", "term"), "budget_wfe_difference_nm": ("row", "term"),
@@ -97,8 +104,9 @@ BUDGET_ARRAYS = ("budget_wfe_nm", "budget_wfe_difference_nm", "budget_contrast",
                  "budget_runs_wfe_nm")
 
 #: Per-job array datasets under /results (one row per job; NaN rows where absent).
-#: All but the first five are optional outputs requested by a sweep's ``outputs``.
-ROW_ARRAYS = ("contrast", "contrast_mean", "psf", "coronagraphic_psf", "wfe_series_nm",
+#: All but the first six are optional outputs requested by a sweep's ``outputs``.
+ROW_ARRAYS = ("contrast", "contrast_stderr", "contrast_mean", "psf", "coronagraphic_psf",
+              "wfe_series_nm",
               "optical_gains", "speckle_corr", "decorrelation_time_s", *BUDGET_ARRAYS)
 #: Vectors written once under /results by the first record holding them (the abscissae of
 #: optional outputs): name -> (units, attributes).
@@ -209,8 +217,9 @@ def record_from_result(key: str, result) -> dict:
         rec[name] = math.nan if v is None else float(v)
     rec["separation_lambda_d"] = np.asarray(result.separation_lambda_d, float)
     rec["lambda_over_d_mas"] = float(result.lambda_over_d_mas)
-    for name in ("contrast", "contrast_mean", "psf", "coronagraphic_psf", "wfe_series_nm"):
-        v = getattr(result, name)
+    for name in ("contrast", "contrast_stderr", "contrast_mean", "psf", "coronagraphic_psf",
+                 "wfe_series_nm"):
+        v = getattr(result, name, None)
         rec[name] = None if v is None else np.asarray(v, float)
     if s.get("stage2_optical_gain_mean") is not None:
         rec["optical_gain_mean"] = float(s["stage2_optical_gain_mean"])
@@ -305,7 +314,7 @@ def _ensure_array_dataset(r: h5py.Group, name: str, shape: tuple, compress: bool
 
 def _attach_separation_scales(r: h5py.Group) -> None:
     """Make /results/separation_* dimension scales of the curves' separation dimension."""
-    for curve in ("contrast", "contrast_mean"):
+    for curve in ("contrast", "contrast_stderr", "contrast_mean"):
         if curve not in r:
             continue
         for name in ("separation_lambda_d", "separation_mas"):

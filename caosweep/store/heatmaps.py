@@ -51,6 +51,7 @@ STATUS_CODES = {"missing": -1, "ok": 0, "diverged": 1, "failed": 2}
 #: Scalar metrics: name -> (units, long name); each is the /results column of that name.
 METRICS: dict[str, tuple[str, str]] = {
     "wfe_nm": ("nm", "residual WFE after the last active stage (RMS)"),
+    "wfe_nm_stderr": ("nm", "standard error of wfe_nm (jackknife over segments)"),
     "wfe_stage1_nm": ("nm", "residual WFE after stage 1 (RMS)"),
     "wfe_stage2_nm": ("nm", "residual WFE after stage 2 (RMS)"),
     "wfe_turbulence_nm": ("nm", "uncorrected turbulence WFE (RMS)"),
@@ -71,7 +72,8 @@ OPTIMA = {"gain1_opt": ("gain1_opt", "individual optimum stage-1 gain of the flu
 
 #: Curves with a trailing separation dimension: name -> long name.
 CURVES = {"contrast": "raw contrast (annulus standard deviation / PSF peak)",
-          "contrast_mean": "mean coronagraphic intensity in the annulus / PSF peak"}
+          "contrast_mean": "mean coronagraphic intensity in the annulus / PSF peak",
+          "contrast_stderr": "standard error of contrast (jackknife over segments)"}
 
 
 @dataclass(frozen=True)

@@ -54,7 +54,7 @@ PARAMETERS = ("mag", "r0", "beam", "split", "gain1", "gain2", "gain1_factor", "g
               "stages", "seed")
 
 #: Per-job curves along the separation dimension.
-CURVES = ("contrast", "contrast_mean")
+CURVES = ("contrast", "contrast_stderr", "contrast_mean")
 
 #: Per-job images (``images=True``).
 IMAGES = ("psf", "coronagraphic_psf")
