@@ -465,18 +465,24 @@ def has_tables(path: Path) -> bool:
     return read_consistent(path, groups)
 
 
-def write_optima(path: Path, columns: dict[str, list]) -> None:
+def write_optima(path: Path, columns: dict[str, list],
+                 evaluations: dict[str, list] | None = None) -> None:
     """Replace /optima by ``columns`` (mag, r0, beam, split, gain1_opt, gain2_opt: one
-    entry per flux point; ``beam`` as strings)."""
+    entry per flux point; ``beam`` as strings; the bounded search adds rate2_opt,
+    wfe_stage1_opt_nm, wfe_opt_nm, stage2_off, n_eval1, n_eval2) and, if given, the group
+    /optima/evaluations by ``evaluations`` (one entry per evaluated point:
+    sweep.gainsearch)."""
     with open_write(path) as f:
         if "optima" in f:
             del f["optima"]
         g = f.create_group("optima")
-        for name, values in columns.items():
-            if name == "beam":
-                g.create_dataset(name, data=values, dtype=_STR)
-            else:
-                g.create_dataset(name, data=values)
+        for group, cols in ((g, columns), (g.create_group("evaluations")
+                                           if evaluations else None, evaluations or {})):
+            for name, values in cols.items():
+                if name in ("beam", "key"):
+                    group.create_dataset(name, data=[str(v) for v in values], dtype=_STR)
+                else:
+                    group.create_dataset(name, data=values)
 
 
 def read_jobs(path: Path) -> pd.DataFrame:

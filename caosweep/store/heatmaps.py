@@ -68,7 +68,8 @@ METRICS: dict[str, tuple[str, str]] = {
 
 #: Optimum gains from /optima: heatmap name -> (/optima column, long name).
 OPTIMA = {"gain1_opt": ("gain1_opt", "individual optimum stage-1 gain of the flux point"),
-          "gain2_opt": ("gain2_opt", "individual optimum stage-2 gain of the flux point")}
+          "gain2_opt": ("gain2_opt", "individual optimum stage-2 gain of the flux point"),
+          "rate2_opt": ("rate2_opt", "stage-2 frame rate [Hz] of the optimum (rate_search2)")}
 
 #: Curves with a trailing separation dimension: name -> long name.
 CURVES = {"contrast": "raw contrast (annulus standard deviation / PSF peak)",
@@ -180,10 +181,12 @@ def build_heatmaps(axes: dict, jobs: dict, results: dict, curves: dict | None = 
                                                jobs["split"][j]), -1) for j in rows], np.int64)
         hit = where >= 0
         for name, (col, _) in OPTIMA.items():
+            if col not in optima:                 # rate2_opt: bounded / rate searches only
+                continue
             out = np.full(size, np.nan)
             out[cells[hit]] = np.asarray(optima[col], float)[where[hit]]
             maps[name] = out.reshape(shape)
-            units[name] = "1"
+            units[name] = "Hz" if name == "rate2_opt" else "1"
     for name, values in (curves or {}).items():
         values = np.asarray(values, float)
         if values.ndim != 2 or values.shape[0] != len(res_status) or values.shape[1] == 0:
@@ -214,6 +217,8 @@ def _signature(f: h5py.File) -> str:
         h.update(str(strings(r["key"])[-1]).encode())
     if "optima" in f:
         for name in sorted(f["optima"]):
+            if not isinstance(f["optima"][name], h5py.Dataset):
+                continue
             h.update(np.ascontiguousarray(strings(f["optima"][name])).astype(str).tobytes())
     return h.hexdigest()
 
@@ -234,7 +239,8 @@ def _compute(f: h5py.File) -> HeatmapSet:
     curves = {name: r[name][()] for name in CURVES if name in r}
     optima = None
     if "optima" in f:
-        optima = {c: strings(f["optima"][c]) for c in f["optima"]}
+        optima = {c: strings(f["optima"][c]) for c in f["optima"]
+                  if isinstance(f["optima"][c], h5py.Dataset)}
     sep_l = r["separation_lambda_d"][()] if "separation_lambda_d" in r else None
     sep_m = r["separation_mas"][()] if "separation_mas" in r else None
     return build_heatmaps(axes, jobs, results, curves, optima, sep_l, sep_m)
@@ -474,7 +480,18 @@ def read_optima(path: Path) -> pd.DataFrame | None:
     with open_read(path) as f:
         if "optima" not in f:
             return None
-        return pd.DataFrame({c: strings(f["optima"][c]) for c in f["optima"]})
+        return pd.DataFrame({c: strings(f["optima"][c]) for c in f["optima"]
+                             if isinstance(f["optima"][c], h5py.Dataset)})
+
+
+def read_optima_evaluations(path: Path) -> pd.DataFrame | None:
+    """The points a bounded gain search evaluated (/optima/evaluations, one row per
+    point in order; sweep.gainsearch), or None when the file has none."""
+    with open_read(path) as f:
+        if "optima" not in f or "evaluations" not in f["optima"]:
+            return None
+        g = f["optima"]["evaluations"]
+        return pd.DataFrame({c: strings(g[c]) for c in g})
 
 
 def read_group(path: Path, name: str) -> dict[str, tuple[np.ndarray, dict]]:

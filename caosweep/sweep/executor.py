@@ -58,6 +58,7 @@ from caosweep.sweep.expand import (
     search1_jobs,
     search2_jobs,
 )
+from caosweep.sweep.gainsearch import estimate_jobs, run_gain_searches, uses_rounds
 from caosweep.sweep.spec import SpecError, SweepSpec
 
 #: Room kept free beyond the expected growth of the .h5 by one write [bytes].
@@ -78,7 +79,7 @@ def spec_fingerprint(spec: SweepSpec) -> str:
     doc = {"system": spec.system, "axes": spec.axes, "duration_s": spec.duration_s,
            "burn_in_s": spec.burn_in_s, "seed": spec.seed, "outputs": list(spec.outputs),
            "gain_search1": list(spec.gain_search1), "gain_search2": list(spec.gain_search2),
-           "fidelity": spec.fidelity}
+           "fidelity": spec.fidelity, **spec.search_options()}
     return text_hash(json.dumps(doc, sort_keys=True, default=str))
 
 
@@ -237,6 +238,8 @@ def jobs_table(jobs: list[Job]) -> dict[str, list]:
     for ax in ("mag", "r0", "split", "beam", "gain1", "gain2", "gain1_factor", "gain2_factor",
                "stages"):
         cols[f"i_{ax}"] = [j.axis_index.get(ax, -1) for j in jobs]
+    if any(j.params.get("rate2") is not None for j in jobs):     # rate_search2 only
+        cols["rate2"] = [float(j.config.stage2.rate_hz) for j in jobs]
     return cols
 
 
@@ -439,7 +442,7 @@ class SweepRunner:
 
     def planned_jobs(self) -> list[Job]:
         """Jobs known without running anything (for --dry-run and the first /jobs table)."""
-        jobs = search1_jobs(self.spec, n_grid_jobs(self.spec))
+        jobs = [] if uses_rounds(self.spec) else search1_jobs(self.spec, n_grid_jobs(self.spec))
         if not self.spec.uses_factors:
             jobs = grid_jobs(self.spec) + jobs
         return self._filter(jobs)
@@ -500,6 +503,16 @@ class SweepRunner:
         if not spec.uses_factors:
             self._execute(known, finished, prog)
             self._run_budget([j for j in known if j.kind == "grid"], known, finished, prog)
+            return prog
+        if uses_rounds(spec):                   # bounded or rate searches: sweep.gainsearch
+            prog.total = estimate_jobs(spec) + n_grid + n_budget_jobs(spec)
+            found = run_gain_searches(self, spec, n_grid, finished, prog)
+            with self._writing():
+                hdf5.write_optima(self.out, found.optima, found.evaluations)
+            grid = self._filter(grid_jobs(spec, found.opt1, found.opt2, found.rate2))
+            self._rewrite_jobs(grid + found.jobs)
+            self._execute(grid, finished, prog)
+            self._run_budget(grid, grid + found.jobs, finished, prog)
             return prog
         self._execute(s1, finished, prog)
         opt1 = self.optimum("search1", "wfe_stage1_nm", s1)

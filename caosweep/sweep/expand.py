@@ -17,6 +17,10 @@
   with that stage-1 gain over ``gain_search2`` and keeps the gain of lowest final WFE (the
   paper's Sec. 3.1 individual optimisation).  The grid jobs then use ``factor x optimum``.
   Search jobs are jobs of the same sweep and are stored with ``kind`` = search1/search2.
+- **Bounded search** (``sweep.gain_optimizer = "bounded"``, sweep.gainsearch): the same two
+  phases, each a golden-section search (sweep.optimize) per flux point instead of a grid;
+  with ``rate_search2`` the stage-2 search runs at each rate and the CAO grid jobs use the
+  rate (and gain) of lowest WFE (job parameter ``rate2``).
 - **Error budget** (``sweep.outputs = ["budget"]``): after the grid, one budget job per flux
   point and section (:func:`budget_jobs`; ``kind`` = "budget"), with the gains of the best
   finished grid job there.  Its key (:func:`budget_key`) differs from that of the simulation
@@ -90,6 +94,8 @@ def make_job(spec: SweepSpec, index: int, kind: str, params: dict, axis_index: d
          "stage1.gain": params["gain1"], "stage2.gain": params["gain2"],
          "run.stages": params["stages"], "run.duration_s": duration,
          "run.burn_in_s": burn_in, "run.seed": seed}
+    if params.get("rate2") is not None:           # rate_search2 (sweep.gainsearch)
+        o["stage2.rate_hz"] = params["rate2"]
     try:
         cfg = apply_overrides(spec.base, o)
     except ConfigError as exc:
@@ -164,9 +170,11 @@ def search2_jobs(spec: SweepSpec, start: int, opt1: dict[tuple, float]) -> list[
     return jobs
 
 
-def grid_jobs(spec: SweepSpec, opt1: dict | None = None, opt2: dict | None = None) -> list[Job]:
+def grid_jobs(spec: SweepSpec, opt1: dict | None = None, opt2: dict | None = None,
+              rate2: dict | None = None) -> list[Job]:
     """The grid jobs (phase 3).  With gain factors, ``opt1`` / ``opt2`` give the optimum
-    gain per flux point; the jobs' gains are factor x optimum (rounded to 1e-6)."""
+    gain per flux point; the jobs' gains are factor x optimum (rounded to 1e-6).  ``rate2``
+    (rate_search2): the chosen stage-2 rate per flux point, used by the CAO jobs."""
     jobs = []
     for i, (values, idx) in enumerate(grid_points(spec)):
         p = _base_params(spec, values)
@@ -181,6 +189,8 @@ def grid_jobs(spec: SweepSpec, opt1: dict | None = None, opt2: dict | None = Non
             if opt2 is None:
                 raise KeyError("stage-2 optima not known yet")
             p["gain2"] = round(values["gain2_factor"] * opt2.get(fp, min(spec.gain_search2)), 6)
+        if rate2 and p["stages"] == 2 and fp in rate2:
+            p["rate2"] = rate2[fp]
         jobs.append(make_job(spec, i, "grid", p, idx))
     return jobs
 

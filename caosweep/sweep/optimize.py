@@ -125,6 +125,31 @@ class GoldenSection:
     def bracket(self) -> tuple[float, float]:
         return self._a, self._b
 
+    def asks(self) -> list[float]:
+        """The gains to evaluate now (one at a time: each depends on the last value)."""
+        x = self.ask()
+        return [] if x is None else [x]
+
+
+@dataclass
+class GridSearch:
+    """The same interface over a fixed list of gains (``sweep.gain_search1/2``): all of
+    them at once, the best is the lowest value."""
+
+    gains: tuple[float, ...]
+    points: list[tuple[float, float]] = field(default_factory=list)
+    extra: list[tuple[float, float]] = field(default_factory=list)
+
+    def asks(self) -> list[float]:
+        told = {x for x, _ in self.points}
+        return [float(g) for g in self.gains if g not in told]
+
+    def tell(self, x: float, value: float) -> None:
+        self.points.append((float(x), float(value) if math.isfinite(value) else math.inf))
+
+    tell_extra = GoldenSection.tell_extra
+    best = GoldenSection.best
+
 
 def minimize_scalar(f: Callable[[float], float], lo: float, hi: float,
                     xtol: float = 0.05) -> GoldenSection:

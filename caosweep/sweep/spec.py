@@ -9,7 +9,11 @@ keys are documented in docs/SWEEPS.md; summary:
               for the individual optimum, used with gain factors), outputs (list of extra
               per-job outputs: "speckle", "optical_gains"; and "budget", the error budget
               once per flux point, docs/SWEEPS.md), fidelity ("physical" or
-              "fast", docs/FASTPATH.md)
+              "fast", docs/FASTPATH.md); gain_optimizer ("grid": the gain_search lists,
+              default; "bounded": golden-section search on [0, gain_max1/2] to gain_xtol,
+              sweep.optimize), gain_max1 / gain_max2 (> 0, <= 2; default 1.0), gain_xtol
+              (default 0.05), rate_search2 (stage-2 frame rates [Hz] searched per flux
+              point, e.g. [4000, 2000, 1000]; default: the configured rate only)
     [system]  configuration overrides: dotted keys or nested tables (stage2.rate_hz = 1000)
     [axes]    mag, r0, split (grey fraction to stage 1), beam ("dichroic" or grey fractions),
               gain1, gain2, gain1_factor, gain2_factor, stages (1 or 2)
@@ -30,7 +34,9 @@ from caosweep.config import FIDELITIES, ConfigError, SystemConfig, apply_overrid
 AXES_ORDER = ("mag", "r0", "split", "beam", "gain1", "gain2", "gain1_factor", "gain2_factor",
               "stages")
 SWEEP_KEYS = {"name", "seed", "duration_s", "burn_in_s", "description", "gain_search1",
-              "gain_search2", "outputs", "fidelity"}
+              "gain_search2", "outputs", "fidelity", "gain_optimizer", "gain_max1",
+              "gain_max2", "gain_xtol", "rate_search2"}
+GAIN_OPTIMIZERS = ("grid", "bounded")
 OUTPUTS = {"speckle", "optical_gains", "budget"}
 DEFAULT_GAIN_SEARCH1 = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 DEFAULT_GAIN_SEARCH2 = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
@@ -58,6 +64,26 @@ class SweepSpec:
     outputs: tuple[str, ...] = ()
     fidelity: str = "physical"
     base: SystemConfig = field(default_factory=SystemConfig)
+    gain_optimizer: str = "grid"
+    gain_max1: float = 1.0
+    gain_max2: float = 1.0
+    gain_xtol: float = 0.05
+    rate_search2: tuple[float, ...] = ()       # empty: the configured stage-2 rate only
+
+    @property
+    def searches_rates(self) -> bool:
+        return bool(self.rate_search2)
+
+    def search_options(self) -> dict:
+        """The gain-search keys that differ from their defaults (for the fingerprint:
+        specs without them keep their fingerprint)."""
+        out = {}
+        for k, d in (("gain_optimizer", "grid"), ("gain_max1", 1.0), ("gain_max2", 1.0),
+                     ("gain_xtol", 0.05), ("rate_search2", ())):
+            v = getattr(self, k)
+            if v != d:
+                out[k] = list(v) if isinstance(v, tuple) else v
+        return out
 
     @property
     def uses_factors(self) -> bool:
@@ -138,6 +164,7 @@ def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C90
     if not isinstance(outputs, list) or any(o not in OUTPUTS for o in outputs):
         raise SpecError(f"{where}: sweep.outputs: must be a list of {sorted(OUTPUTS)}, "
                         f"got {outputs!r}")
+    search = _search_keys(where, sw)
     fidelity = sw.get("fidelity", "physical")
     if fidelity not in FIDELITIES:
         raise SpecError(f"{where}: sweep.fidelity: must be one of "
@@ -205,7 +232,40 @@ def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C90
     return SweepSpec(path=where, text=text, name=name, seed=seed, duration_s=float(duration),
                      burn_in_s=float(burn), description=desc, system=system, axes=axes,
                      gain_search1=gs1, gain_search2=gs2, outputs=tuple(outputs),
-                     fidelity=fidelity, base=base)
+                     fidelity=fidelity, base=base, **_checked_rates(where, search, base))
+
+
+def _search_keys(where: str, sw: dict) -> dict:
+    """The gain-optimiser keys of [sweep] (validated; rates checked later on the base)."""
+    out: dict[str, Any] = {}
+    opt = sw.get("gain_optimizer", "grid")
+    if opt not in GAIN_OPTIMIZERS:
+        raise SpecError(f"{where}: sweep.gain_optimizer: must be one of "
+                        f"{', '.join(repr(o) for o in GAIN_OPTIMIZERS)}, got {opt!r}")
+    out["gain_optimizer"] = opt
+    for k in ("gain_max1", "gain_max2"):
+        v = sw.get(k, 1.0)
+        if not _is_num(v) or not 0 < v <= 2:
+            raise SpecError(f"{where}: sweep.{k}: must be a number in (0, 2], got {v!r}")
+        out[k] = float(v)
+    v = sw.get("gain_xtol", 0.05)
+    if not _is_num(v) or not 0.001 <= v <= 0.5:
+        raise SpecError(f"{where}: sweep.gain_xtol: must be a number in [0.001, 0.5], "
+                        f"got {v!r}")
+    out["gain_xtol"] = float(v)
+    out["rate_search2"] = tuple(_num_list(where, "sweep.rate_search2", sw["rate_search2"],
+                                          0, 1e5, True)) if "rate_search2" in sw else ()
+    return out
+
+
+def _checked_rates(where: str, search: dict, base: SystemConfig) -> dict:
+    """``search`` with each rate of rate_search2 checked as a stage-2 rate of ``base``."""
+    for r in search["rate_search2"]:
+        try:
+            apply_overrides(base, {"stage2.rate_hz": r})
+        except ConfigError as exc:
+            raise SpecError(f"{where}: sweep.rate_search2: {r:g} Hz: {exc}") from None
+    return search
 
 
 def load_spec(path: str | Path) -> SweepSpec:

@@ -1,0 +1,199 @@
+"""The gain searches of a sweep as rounds of jobs (``gain_optimizer = "bounded"`` or
+``rate_search2``); the grid-only search without rates stays in sweep.executor.
+
+Per flux point (magnitude, r0, beam, split; sweep.expand.search_points):
+
+1. stage 1 alone (``gain1_factor`` an axis): the stage-1 gain minimising ``wfe_stage1_nm``,
+   golden section on ``[0, gain_max1]`` (sweep.optimize) or the list ``gain_search1``;
+2. the CAO (``gain2_factor`` an axis), with that stage-1 gain, at each stage-2 rate of
+   ``rate_search2`` (default: the configured rate): the stage-2 gain minimising ``wfe_nm``,
+   golden section on ``[0, gain_max2]`` or ``gain_search2``.  Gain 0 is "stage 2 off": the
+   DM2 stays flat and the final WFE is the stage-1 WFE of the same CAO loop, which every CAO
+   job reports (``wfe_stage1_nm``: stage 1 never sees stage 2), so it is known without a
+   job and competes with the searched gains.  The rate and gain of lowest WFE win (the
+   first rate listed on a tie).
+
+Each round sends one job per search still running (a golden section asks one gain at a time;
+a grid all its gains at once), waits for them, and tells each search its value (a diverged
+or failed job: +inf).  Jobs share the sweep's seed (common random numbers), so the searches
+are deterministic: a resumed sweep replays them and finds their jobs finished.  The result
+goes to ``/optima`` (one row per flux point) and ``/optima/evaluations`` (one row per
+evaluated point, in order, with the derived gain-0 points, key "").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from caosweep.store import hdf5
+from caosweep.sweep.expand import Job, make_job, search_points
+from caosweep.sweep.optimize import GoldenSection, GridSearch, n_evaluations
+from caosweep.sweep.spec import SweepSpec
+
+
+def uses_rounds(spec: SweepSpec) -> bool:
+    """True if the spec's searches run here (bounded optimiser or several rates)."""
+    return spec.uses_factors and (spec.gain_optimizer == "bounded"
+                                  or bool(spec.rate_search2))
+
+
+def rates(spec: SweepSpec) -> tuple:
+    """The stage-2 rates searched (None: the configured rate, no job parameter)."""
+    return tuple(spec.rate_search2) or (None,)
+
+
+def estimate_jobs(spec: SweepSpec) -> int:
+    """About how many search jobs :func:`run_gain_searches` runs (progress estimate)."""
+    n_fp = len(search_points(spec))
+
+    def per(stage: int) -> int:
+        if spec.gain_optimizer == "bounded":
+            return n_evaluations(0.0, getattr(spec, f"gain_max{stage}"), spec.gain_xtol)
+        return len(getattr(spec, f"gain_search{stage}"))
+
+    n = n_fp * per(1) if "gain1_factor" in spec.axes else 0
+    if "gain2_factor" in spec.axes:
+        n += n_fp * per(2) * len(rates(spec))
+    return n
+
+
+@dataclass
+class SearchOutcome:
+    """What the searches found: per flux point the gains (and rate) and the jobs run."""
+
+    jobs: list[Job] = field(default_factory=list)
+    opt1: dict = field(default_factory=dict)
+    opt2: dict = field(default_factory=dict)
+    rate2: dict = field(default_factory=dict)
+    optima: dict = field(default_factory=dict)          # /optima columns
+    evaluations: dict = field(default_factory=dict)     # /optima/evaluations columns
+
+
+def _optimizer(spec: SweepSpec, stage: int):
+    if spec.gain_optimizer == "bounded":
+        return GoldenSection(0.0, getattr(spec, f"gain_max{stage}"), spec.gain_xtol)
+    return GridSearch(tuple(getattr(spec, f"gain_search{stage}")))
+
+
+def _value(row, metric: str) -> float:
+    if row is None or row["status"] != "ok":
+        return math.inf
+    v = float(row[metric])
+    return v if math.isfinite(v) else math.inf
+
+
+class _Rounds:
+    """Runs the rounds of searches through a SweepRunner (its _execute / _rewrite_jobs)."""
+
+    def __init__(self, runner, spec: SweepSpec, start: int, finished: set, prog):
+        self.runner, self.spec, self.start = runner, spec, start
+        self.finished, self.prog = finished, prog
+        self.jobs: list[Job] = []
+        self.rows: list[dict] = []             # evaluations, in order
+
+    def run(self, searches: dict, kind: str, metric: str, stage: int) -> dict:
+        """``searches``: name -> (optimizer, params of a gain, flux point, rate).  Returns
+        name -> the rows of the ok jobs (for the derived gain-0 point)."""
+        ok_rows: dict = {}
+        while True:
+            batch = []
+            for name, (opt, params, _fp, _rate) in searches.items():
+                for g in opt.asks():
+                    j = make_job(self.spec, self.start + len(self.jobs), kind, params(g), {})
+                    self.jobs.append(j)
+                    batch.append((name, g, j))
+            if not batch:
+                return ok_rows
+            self.runner._rewrite_jobs(self.jobs)
+            self.runner._execute([b[2] for b in batch], self.finished, self.prog)
+            table = hdf5.read_table(self.runner.out).drop_duplicates("key", keep="last")
+            by_key = {k: r for k, r in zip(table["key"], table.to_dict("records"))}
+            for name, g, j in batch:
+                opt, _, fp, rate = searches[name]
+                row = by_key.get(j.key)
+                v = _value(row, metric)
+                opt.tell(g, v)
+                if row is not None and row["status"] == "ok":
+                    ok_rows.setdefault(name, row)
+                self._eval(fp, stage, rate, g, v, row, j.key)
+
+    def _eval(self, fp, stage, rate, gain, value, row, key) -> None:
+        se = float(row["wfe_nm_stderr"]) if row is not None and "wfe_nm_stderr" in row \
+            and stage == 2 else math.nan
+        self.rows.append({"mag": fp[0], "r0": fp[1], "beam": fp[2], "split": fp[3],
+                          "stage": stage, "rate2_hz": math.nan if rate is None else rate,
+                          "gain": gain, "wfe_nm": value if math.isfinite(value) else math.nan,
+                          "wfe_nm_stderr": se, "key": key, "order": len(self.rows)})
+
+
+def run_gain_searches(runner, spec: SweepSpec, start: int, finished: set,
+                      prog) -> SearchOutcome:
+    """Run the searches of the module docstring (jobs indexed from ``start``)."""
+    rounds = _Rounds(runner, spec, start, finished, prog)
+    points = search_points(spec)
+    base_rate = spec.base.stage2.rate_hz
+    out = SearchOutcome()
+    s1: dict = {}
+    if "gain1_factor" in spec.axes:
+        s1 = {fp: (_optimizer(spec, 1),
+                   lambda g, p=p: dict(p, gain1=g, stages=1, gain1_factor=math.nan,
+                                       gain2_factor=math.nan), fp, None)
+              for fp, p in points}
+        rounds.run(s1, "search1", "wfe_stage1_nm", 1)
+        for fp, (opt, *_) in s1.items():
+            g, _ = opt.best()
+            if math.isfinite(g):
+                out.opt1[fp] = g
+    s2: dict = {}
+    if "gain2_factor" in spec.axes:
+        for fp, p in points:
+            g1 = out.opt1.get(fp, p["gain1"])
+            for rate in rates(spec):
+                s2[(fp, rate)] = (_optimizer(spec, 2),
+                                  lambda g, p=p, g1=g1, rate=rate: dict(
+                                      p, gain1=g1, gain2=g, stages=2, rate2=rate,
+                                      gain1_factor=math.nan, gain2_factor=math.nan),
+                                  fp, rate)
+        ok_rows = rounds.run(s2, "search2", "wfe_nm", 2)
+        for name, (opt, _, fp, rate) in s2.items():
+            row = ok_rows.get(name)
+            if row is not None:                 # gain 0 = stage 2 off (module docstring)
+                opt.tell_extra(0.0, float(row["wfe_stage1_nm"]))
+                rounds._eval(fp, 2, rate, 0.0, float(row["wfe_stage1_nm"]), None, "")
+        for fp, _ in points:
+            cands = [(opt.best(), rate) for (f, rate), (opt, *_) in s2.items() if f == fp]
+            cands = [c for c in cands if math.isfinite(c[0][1])]
+            if cands:
+                (g, _), rate = min(cands, key=lambda c: c[0][1])
+                out.opt2[fp] = g
+                out.rate2[fp] = base_rate if rate is None else rate
+    out.jobs = rounds.jobs
+    out.optima = _optima_columns(points, s1, s2, out)
+    out.evaluations = {k: [r[k] for r in rounds.rows] for k in
+                       ("mag", "r0", "beam", "split", "stage", "rate2_hz", "gain", "wfe_nm",
+                        "wfe_nm_stderr", "key", "order")} if rounds.rows else {}
+    return out
+
+
+def _optima_columns(points, s1: dict, s2: dict, out: SearchOutcome) -> dict:
+    cols: dict[str, list] = {k: [] for k in (
+        "mag", "r0", "beam", "split", "gain1_opt", "gain2_opt", "rate2_opt",
+        "wfe_stage1_opt_nm", "wfe_opt_nm", "stage2_off", "n_eval1", "n_eval2")}
+    for fp, _ in points:
+        for k, v in zip(("mag", "r0", "beam", "split"), fp):
+            cols[k].append(v)
+        cols["gain1_opt"].append(out.opt1.get(fp, math.nan))
+        cols["gain2_opt"].append(out.opt2.get(fp, math.nan))
+        cols["rate2_opt"].append(out.rate2.get(fp, math.nan))
+        cols["wfe_stage1_opt_nm"].append(s1[fp][0].best()[1] if fp in s1 else math.nan)
+        best2 = [opt.best()[1] for (f, _), (opt, *_) in s2.items() if f == fp]
+        best2 = [b for b in best2 if math.isfinite(b)]
+        cols["wfe_opt_nm"].append(min(best2) if best2 else math.nan)
+        cols["stage2_off"].append(int(out.opt2.get(fp, math.nan) == 0.0))
+        cols["n_eval1"].append(len(s1[fp][0].points) if fp in s1 else 0)
+        cols["n_eval2"].append(sum(len(opt.points) for (f, _), (opt, *_) in s2.items()
+                                   if f == fp))
+    return {k: (np.asarray(v) if k != "beam" else v) for k, v in cols.items()}

@@ -1,0 +1,100 @@
+"""sweep.gainsearch: bounded gain searches and the stage-2 rate choice inside a sweep."""
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+from caosweep.store.hdf5 import read_table
+from caosweep.store.heatmaps import read_heatmaps, read_optima, read_optima_evaluations
+from caosweep.sweep.executor import SweepRunner, spec_fingerprint
+from caosweep.sweep.optimize import n_evaluations
+from caosweep.sweep.spec import SpecError, parse_spec_text
+from tests.conftest import small_spec_text
+
+
+@pytest.fixture(scope="module")
+def env_cache(tmp_path_factory):
+    d = tmp_path_factory.mktemp("gainsearch-cache")
+    old = os.environ.get("CAOSWEEP_CACHE")
+    os.environ["CAOSWEEP_CACHE"] = str(d)
+    yield d
+    if old is None:
+        os.environ.pop("CAOSWEEP_CACHE", None)
+    else:
+        os.environ["CAOSWEEP_CACHE"] = old
+
+
+def test_spec_keys_and_errors():
+    s = parse_spec_text(small_spec_text(extra_sweep='gain_optimizer = "bounded"\n'
+                                                    'gain_max2 = 0.8\nrate_search2 = [4000, 2000]'))
+    assert s.gain_optimizer == "bounded" and s.gain_max2 == 0.8
+    assert s.rate_search2 == (4000.0, 2000.0)
+    plain = parse_spec_text(small_spec_text())
+    assert plain.search_options() == {}            # old specs keep their fingerprint
+    assert spec_fingerprint(plain) != spec_fingerprint(s)
+    for bad, key in (('gain_optimizer = "nelder"', "sweep.gain_optimizer"),
+                     ("gain_max1 = 0", "sweep.gain_max1"), ("gain_xtol = 1.0", "sweep.gain_xtol"),
+                     ("rate_search2 = [2500]", "sweep.rate_search2")):
+        with pytest.raises(SpecError, match=key):
+            parse_spec_text(small_spec_text(extra_sweep=bad), "s.toml")
+
+
+def test_bounded_search_with_rates(tmp_path, env_cache):
+    spec = parse_spec_text(small_spec_text(
+        axes="mag = [6.0]\ngain1_factor = [1.0]\ngain2_factor = [1.0]\nstages = [1, 2]",
+        duration=0.04,
+        extra_sweep='gain_optimizer = "bounded"\ngain_xtol = 0.2\nrate_search2 = [4000, 2000]'),
+        str(tmp_path / "s.toml"))
+    out = tmp_path / "r.h5"
+    SweepRunner(spec, out, n_jobs=1).run()
+    t = read_table(out)
+    n1 = n_evaluations(0, 1, 0.2)
+    assert (t["kind"] == "search1").sum() == n1
+    assert (t["kind"] == "search2").sum() == 2 * n1          # one search per rate
+    opt = read_optima(out)
+    assert len(opt) == 1
+    row = opt.iloc[0]
+    assert row["rate2_opt"] in (4000.0, 2000.0)
+    assert row["n_eval1"] == n1 and row["n_eval2"] == 2 * n1
+    ev = read_optima_evaluations(out)
+    # every searched point plus the derived "stage 2 off" point per rate
+    assert len(ev) == 3 * n1 + 2
+    off = ev[(ev["stage"] == 2) & (ev["gain"] == 0.0)]
+    assert len(off) == 2 and (off["key"] == "").all()
+    s2 = ev[ev["stage"] == 2]
+    assert row["wfe_opt_nm"] == pytest.approx(s2["wfe_nm"].min())
+    # the grid CAO job runs at the chosen rate and gain; the stage-1 one at the base rate
+    grid = t[t["kind"] == "grid"]
+    cao = grid[grid["stages"] == 2].iloc[0]
+    assert cao["gain2"] == pytest.approx(row["gain2_opt"])
+    assert cao["rate2"] == row["rate2_opt"]
+    assert grid[grid["stages"] == 1].iloc[0]["rate2"] == 4000.0
+    if row["gain2_opt"] > 0:
+        assert cao["wfe_nm"] == pytest.approx(row["wfe_opt_nm"])
+    hm = read_heatmaps(out)
+    assert "rate2_opt" in hm.maps and "wfe_nm_stderr" in hm.maps
+    # resumed: the searches replay on the finished jobs and run nothing new
+    n_rows = len(t)
+    prog = SweepRunner(spec, out, n_jobs=1).run()
+    assert prog.skipped == prog.done and len(read_table(out)) == n_rows
+
+
+@pytest.mark.parametrize("mag", [3.0, 7.0, 10.0, 12.0])
+def test_optimised_cao_never_worse_than_stage1_alone(tmp_path, env_cache, mag):
+    """At the same split, the CAO with its searched gains is at or below stage 1 alone
+    within the stated error (gain 0 = stage 2 off is one of the candidates)."""
+    spec = parse_spec_text(small_spec_text(
+        axes=f"mag = [{mag}]\ngain1_factor = [1.0]\ngain2_factor = [1.0]\nstages = [1, 2]",
+        duration=0.06, extra_sweep='gain_optimizer = "bounded"\ngain_xtol = 0.15'),
+        str(tmp_path / "s.toml"))
+    out = tmp_path / "r.h5"
+    SweepRunner(spec, out, n_jobs=1).run()
+    t = read_table(out)
+    grid = t[t["kind"] == "grid"].set_index("stages")
+    w1, w2 = float(grid.loc[1, "wfe_nm"]), float(grid.loc[2, "wfe_nm"])
+    se = float(np.nan_to_num(grid.loc[2, "wfe_nm_stderr"])) + \
+        float(np.nan_to_num(grid.loc[1, "wfe_nm_stderr"]))
+    assert math.isfinite(w1) and math.isfinite(w2)
+    assert w2 <= w1 + 2 * se
