@@ -129,6 +129,7 @@ def test_a_job_reports_its_errors_and_the_store_keeps_them(tmp_path, monkeypatch
     assert 0 < r.wfe_nm_stderr < 0.2 * r.wfe_nm
     assert r.contrast_stderr.shape == r.contrast.shape
     assert np.all(np.isfinite(r.contrast_stderr)) and np.all(r.contrast_stderr > 0)
+    assert 0 < r.contrast_40mas_stderr < r.contrast_40mas
     # the store: a column beside wfe_nm, an array beside contrast
     rec = hdf5.record_from_result("k1", r)
     assert rec["wfe_nm_stderr"] == r.wfe_nm_stderr

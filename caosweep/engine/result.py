@@ -51,6 +51,7 @@ class JobResult:
     # statistical errors (engine.stats: jackknife over n_segments segments of segment_s)
     wfe_nm_stderr: float = float("nan")          # standard error of wfe_nm [nm]
     contrast_stderr: np.ndarray | None = None    # standard error of contrast, same shape
+    contrast_40mas_stderr: float = float("nan")  # standard error of contrast_40mas
     segment_s: float = float("nan")
     n_segments: int = 0
     calibration_key: str = ""
@@ -80,6 +81,7 @@ class JobResult:
             else [float(v) for v in self.contrast_mean],
             "contrast_40mas": f(self.contrast_40mas),
             "wfe_nm_stderr": f(self.wfe_nm_stderr),
+            "contrast_40mas_stderr": f(self.contrast_40mas_stderr),
             "contrast_stderr": [] if self.contrast_stderr is None
             else [float(v) for v in self.contrast_stderr],
             "segment_s": f(self.segment_s), "n_segments": self.n_segments,

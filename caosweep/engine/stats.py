@@ -124,18 +124,27 @@ class SegmentedExposure:
         self.psf: list = [None] * self.n_segments
         self.coro: list = [None] * self.n_segments
         self.count = np.zeros(self.n_segments)
+        self.separation: list = []              # [separations] once computed (for_job)
+        self.sep_40_lambda_d = math.nan
 
     @classmethod
     def for_job(cls, cfg, cam, burn_steps: int, n_steps: int) -> SegmentedExposure:
         """The accumulator of a job of configuration ``cfg`` with the science camera
         ``cam`` (optics.science): its contrast is the job's (optics.science.contrast_curve
         with the configured annulus width and field)."""
-        def contrast(psf_long, coro_long):
-            return contrast_curve(coro_long, psf_long.max(), cam.radius_lambda_d,
-                                  width_lambda_d=cfg.science.annulus_width_lambda_d,
-                                  r_max_lambda_d=cfg.science.field_lambda_d)[1]
+        sep: list = []
 
-        return cls(burn_steps, n_steps, cfg.step_s, contrast)
+        def contrast(psf_long, coro_long):
+            s, c, _ = contrast_curve(coro_long, psf_long.max(), cam.radius_lambda_d,
+                                     width_lambda_d=cfg.science.annulus_width_lambda_d,
+                                     r_max_lambda_d=cfg.science.field_lambda_d)
+            sep[:] = [s]
+            return c
+
+        acc = cls(burn_steps, n_steps, cfg.step_s, contrast)
+        acc.separation = sep
+        acc.sep_40_lambda_d = cfg.science.contrast_separation_mas / cam.lambda_over_d_mas
+        return acc
 
     def add(self, k: int, psf: np.ndarray, coro: np.ndarray) -> None:
         """Add the science frame of step ``k`` (>= the burn-in) to its segment."""
@@ -165,10 +174,17 @@ class SegmentedExposure:
     def errors(self, wfe_m: np.ndarray, ok: bool) -> dict:
         """The JobResult fields of the errors: ``wfe_nm_stderr`` from the per-step final
         RMS series ``wfe_m`` [m] after the burn-in, ``contrast_stderr``, ``segment_s`` and
-        ``n_segments`` (NaN / None when the job did not finish ``ok``)."""
+        ``n_segments``, and ``contrast_40mas_stderr`` (the contrast error interpolated at
+        the job's contrast separation, as the job's ``contrast_40mas``); NaN / None when the
+        job did not finish ``ok``."""
         if not ok:
             return {"wfe_nm_stderr": math.nan, "contrast_stderr": None,
-                    "segment_s": self.segment_s, "n_segments": 0}
+                    "contrast_40mas_stderr": math.nan, "segment_s": self.segment_s,
+                    "n_segments": 0}
+        c_se = self.contrast_stderr()
+        c40 = math.nan
+        if c_se is not None and self.separation and math.isfinite(self.sep_40_lambda_d):
+            c40 = float(np.interp(self.sep_40_lambda_d, self.separation[0], c_se))
         return {"wfe_nm_stderr": wfe_stderr_nm(wfe_m, self.seg_steps),
-                "contrast_stderr": self.contrast_stderr(), "segment_s": self.segment_s,
-                "n_segments": self.n_segments}
+                "contrast_stderr": c_se, "contrast_40mas_stderr": c40,
+                "segment_s": self.segment_s, "n_segments": self.n_segments}

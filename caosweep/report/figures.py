@@ -34,6 +34,12 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Rectangle
 
 from caosweep.report.data import PROXIMA_MAG_I, SweepData
+from caosweep.report.errorbars import (
+    degenerate_gain_grid,
+    draw_band,
+    draw_errorbars,
+    stderr_map,
+)
 from caosweep.report.select import best_index, gather, gather_objects, nearest_index, reduced_status
 from caosweep.store.hdf5 import read_vector
 from caosweep.store.heatmaps import read_group, read_rows
@@ -497,9 +503,12 @@ def _vs_mag(data: SweepData, out_dir: Path, notes: list[str], metric: str, name:
                 ax.plot(mags, y, ls=v.linestyle, color=v.color, marker=marker, ms=7,
                         mfc="none" if marker != "x" else v.color, mew=1.6,
                         label=f"{v.label}, {vlabel}")
-                for m, val in zip(mags, y):
+                se = stderr_map(data, v.metric)            # report.errorbars
+                e = gather(se, idx) if se is not None else np.full(len(mags), np.nan)
+                draw_errorbars(ax, mags, y, e, v.color)
+                for m, val, err in zip(mags, y, e):
                     rows.append({"panel": plabel, "beam": vlabel, "system": v.label,
-                                 "mag": m, metric: val})
+                                 "mag": m, metric: val, f"{metric}_stderr": err})
         if not any(np.isfinite(r[metric]) for r in rows if r["panel"] == plabel):
             ax.text(0.5, 0.5, "no finished job yet", transform=ax.transAxes, ha="center",
                     va="center", color="0.4", style="italic")
@@ -522,7 +531,8 @@ def _vs_mag(data: SweepData, out_dir: Path, notes: list[str], metric: str, name:
         notes.append(f"{paper}: the sweep has no stage-1-alone (stages = 1) jobs: CAO only.")
     cap = (f"{what} against the I magnitude for stage 1 alone (solid blue) and the CAO "
            f"(dashed orange); circles = grey beam splitting, crosses = dichroic; one panel "
-           f"per r0." + (f" Each point is the {note}." if note else ""))
+           f"per r0; bars: one standard error (docs/STATISTICS.md)."
+           + (f" Each point is the {note}." if note else ""))
     return [FigureOut(name, f"{what} vs magnitude", cap, paper, png, csv)]
 
 
@@ -612,9 +622,13 @@ def fig_contrast_psf(data: SweepData, out_dir: Path, notes: list[str]) -> list[F
             v = s["view"]
             y = gather(curves, s["index"])
             ax.semilogy(sep_l, y, color=v.color, ls=v.linestyle, lw=1.8, label=v.label)
-            for a, b, cval in zip(sep_l, sep_m if sep_m is not None else sep_l * np.nan, y):
+            se = stderr_map(data, "contrast")              # report.errorbars
+            e = gather(se, s["index"]) if se is not None else np.full(len(sep_l), np.nan)
+            draw_band(ax, sep_l, y, e, v.color)
+            for a, b, cval, err in zip(sep_l, sep_m if sep_m is not None else sep_l * np.nan,
+                                       y, e):
                 rows.append({"system": v.label, "separation_lambda_d": a,
-                             "separation_mas": b, "contrast": cval})
+                             "separation_mas": b, "contrast": cval, "contrast_stderr": err})
         if math.isfinite(scale):
             ax.axvline(sep_c / scale, color="0.4", ls=":", lw=1)
             ax.text(sep_c / scale, 0.02, f" {sep_c:g} mas", transform=ax.get_xaxis_transform(),
@@ -656,7 +670,8 @@ def fig_contrast_psf(data: SweepData, out_dir: Path, notes: list[str]) -> list[F
         name = f"contrast_psf_{n + 1}"
         png, csv = _save(fig, out_dir, name, pd.DataFrame(rows))
         cap = (f"Left: raw contrast against separation (lambda/D below, mas above; dotted "
-               f"line at {sep_c:g} mas) for {', '.join(s['view'].label for s in systems)}. "
+               f"line at {sep_c:g} mas; bands: one standard error) for "
+               f"{', '.join(s['view'].label for s in systems)}. "
                f"Right: long-exposure perfect-coronagraph PSFs, log scale, in units of the "
                f"non-coronagraphic PSF peak (dotted circle: {sep_c:g} mas). {cfg}.")
         if "stage1" not in c["systems"] and has_stage1:
@@ -970,8 +985,8 @@ FIGURES: tuple[tuple[str, FigureFunc, Callable[[SweepData], str]], ...] = (
      lambda d: "" if d.has_axis("split") and d.has_axis("mag")
      else "needs the axes split and mag"),
     ("OptiGainCheck", fig_gains,
-     lambda d: "" if gain_axes(d) else "needs the axes gain1 and gain2 (or gain1_factor and "
-                                       "gain2_factor)"),
+     lambda d: degenerate_gain_grid(d) if gain_axes(d)
+     else "needs the axes gain1 and gain2 (or gain1_factor and gain2_factor)"),
     ("RMS_STG1_STG2", fig_wfe_vs_mag,
      lambda d: "" if d.has_axis("mag") else "needs the axis mag"),
     ("contrast_and_psf", fig_contrast_psf,

@@ -23,6 +23,7 @@ th { background: #f1f1f1; } td.l, th.l { text-align: left; }
 pre { background: #f6f6f6; padding: 8px; overflow-x: auto; font-size: 0.85em; }
 dl { display: grid; grid-template-columns: max-content auto; gap: 2px 14px; }
 dt { font-weight: 600; } dd { margin: 0; font-family: monospace; }
+td.ns { color: #999; background: #f4f4f4; }
 """
 
 
@@ -30,15 +31,24 @@ def _e(text) -> str:
     return html.escape(str(text), quote=True)
 
 
+#: Columns greyed in a summary row whose CAO - stage-1 difference is not significant.
+GREYED_IF_NOT_SIGNIFICANT = ("wfe_cao_nm", "wfe_stage1_nm", "wfe_improvement",
+                             "wfe_difference")
+
+
 def html_table(df: pd.DataFrame, titles: dict | None = None) -> str:
-    """``df`` as an HTML table (header tooltips from ``titles``)."""
+    """``df`` as an HTML table (header tooltips from ``titles``); in a summary table the
+    WFE cells of a row whose ``wfe_difference`` is "not significant" are greyed."""
     titles = titles or {}
     head = "".join(f'<th title="{_e(titles.get(c, ""))}">{_e(c)}</th>' for c in df.columns)
     body = []
     for _, row in df.iterrows():
         cells = []
-        for v in row:
+        grey = row.get("wfe_difference", "") == "not significant"
+        for c, v in row.items():
             cls = ' class="l"' if isinstance(v, str) else ""
+            if grey and c in GREYED_IF_NOT_SIGNIFICANT:
+                cls = ' class="ns"'
             cells.append(f"<td{cls}>{_e(format_cell(v))}</td>")
         body.append("<tr>" + "".join(cells) + "</tr>")
     return f"<table><tr>{head}</tr>{''.join(body)}</table>"
@@ -118,7 +128,8 @@ def render_index(title: str, source: str, counts: pd.DataFrame, figures: list,
         parts.append("<p class='note'>No figure could be drawn yet (see the notes).</p>")
     parts.append("<h2 id='summary'>Best configuration per (r0, magnitude)</h2>")
     parts.append("<p>The CAO job of lowest WFE over every other axis; hover a column "
-                 "heading for its meaning.</p>")
+                 "heading for its meaning. Greyed WFE cells: the CAO and stage-1 WFE differ "
+                 "by less than two combined standard errors (not significant).</p>")
     parts.append(html_table(summary, SUMMARY_COLUMNS))
     if len(failures):
         parts.append("<h2>Failed and diverged jobs</h2>")

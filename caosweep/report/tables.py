@@ -6,12 +6,14 @@ Pure functions of :class:`~caosweep.report.data.SweepData` returning pandas Data
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pandas as pd
 
 from caosweep.report.data import SweepData
+from caosweep.report.errorbars import Z_SIGNIFICANT, significant
 from caosweep.report.figures import split_label, stage_views
 from caosweep.report.select import best_index, gather
 
@@ -21,13 +23,21 @@ SUMMARY_COLUMNS = {
     "mag_I": "guide star I magnitude",
     "beam": "beam splitting of the best CAO job (grey split = stage 1 / stage 2 light)",
     "gain1": "stage-1 integrator gain of the best CAO job",
-    "gain2": "stage-2 integrator gain of the best CAO job",
+    "gain2": "stage-2 integrator gain of the best CAO job (0: stage 2 off, the CAO is then "
+             "stage 1 with the CAO's light split)",
+    "rate2_hz": "stage-2 frame rate of the best CAO job [Hz]",
     "wfe_cao_nm": "residual WFE of the best CAO job [nm RMS]",
+    "wfe_cao_stderr_nm": "standard error of wfe_cao_nm [nm] (docs/STATISTICS.md)",
     "contrast_40mas_cao": "raw contrast at 40 mas of that job",
     "wfe_stage1_nm": "best residual WFE of stage 1 alone [nm RMS]",
+    "wfe_stage1_stderr_nm": "standard error of wfe_stage1_nm [nm] (NaN: the stage-1 residual "
+                            "inside the CAO runs, or an older file)",
     "contrast_40mas_stage1": "raw contrast at 40 mas of that stage-1-alone job",
     "wfe_improvement": "stage-1-alone WFE / CAO WFE",
     "contrast_improvement": "stage-1-alone contrast / CAO contrast at 40 mas",
+    "wfe_difference": f"CAO vs stage 1 alone: better / worse if the WFE difference exceeds "
+                      f"{Z_SIGNIFICANT:g} combined standard errors, else not significant "
+                      f"(greyed in the report); n/a without errors",
     "jobs_ok": "finished ok / grid jobs at this (r0, magnitude)",
 }
 
@@ -77,6 +87,7 @@ def best_table(data: SweepData) -> pd.DataFrame:
         r["beam"] = _beam_text(job)
         r["gain1"] = float(job["gain1"]) if job is not None else math.nan
         r["gain2"] = float(job["gain2"]) if job is not None else math.nan
+        r["rate2_hz"] = _rate2(data, job)
         r["wfe_cao_nm"] = float(gather(data.metric("wfe_nm"), i_cao[cell])) \
             if i_cao is not None else math.nan
         r["contrast_40mas_cao"] = float(gather(c40, i_cao[cell])) \
@@ -84,6 +95,15 @@ def best_table(data: SweepData) -> pd.DataFrame:
         r["wfe_stage1_nm"] = float(gather(data.metric(st1.metric), i_st1[cell])) \
             if i_st1 is not None else math.nan
         own_stage1 = st1 is not None and st1.metric == "wfe_nm"
+        se = data.metric("wfe_nm_stderr")
+        r["wfe_cao_stderr_nm"] = float(gather(se, i_cao[cell])) \
+            if i_cao is not None and se is not None else math.nan
+        r["wfe_stage1_stderr_nm"] = float(gather(se, i_st1[cell])) \
+            if own_stage1 and se is not None else math.nan
+        sig = significant(r["wfe_cao_nm"], r["wfe_cao_stderr_nm"], r["wfe_stage1_nm"],
+                          r["wfe_stage1_stderr_nm"])
+        r["wfe_difference"] = "n/a" if sig is None else "not significant" if not sig \
+            else "better" if r["wfe_cao_nm"] < r["wfe_stage1_nm"] else "worse"
         r["contrast_40mas_stage1"] = float(gather(c40, i_st1[cell])) \
             if own_stage1 and c40 is not None else math.nan
         with np.errstate(all="ignore"):
@@ -93,6 +113,19 @@ def best_table(data: SweepData) -> pd.DataFrame:
         r["jobs_ok"] = f"{int(ok[sel].sum())}/{int(total[sel].sum())}"
         rows.append(r)
     return pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))
+
+
+def _rate2(data: SweepData, job) -> float:
+    """The stage-2 rate of a job: its /jobs column ``rate2`` (rate_search2), else the
+    sweep's configured rate."""
+    if job is None:
+        return math.nan
+    if "rate2" in job and math.isfinite(float(job["rate2"])):
+        return float(job["rate2"])
+    try:
+        return float(json.loads(data.attrs.get("base_config_json", "{}"))["stage2"]["rate_hz"])
+    except (KeyError, TypeError, ValueError):
+        return math.nan
 
 
 def status_counts(data: SweepData) -> pd.DataFrame:

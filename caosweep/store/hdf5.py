@@ -61,7 +61,7 @@ RESULT_SCALARS = {
     "wfe_turbulence_nm": "nm",
     "stage1_photons_per_subap_frame": "photons", "stage2_photons_per_subap_frame": "photons",
     "optical_gain_compensation": "", "optical_gain_mean": "",
-    "contrast_40mas": "", "contrast_A1": "", "contrast_A2": "",
+    "contrast_40mas": "", "contrast_40mas_stderr": "", "contrast_A1": "", "contrast_A2": "",
     "contrast_A3": "", "strehl": "", "diverged_at_s": "s", "stage1_frames": "",
     "n_psf": "", "segment_s": "s", "n_segments": "", "calibration_wall_s": "s",
     "loop_wall_s": "s", "wall_s": "s",

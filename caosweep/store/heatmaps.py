@@ -60,6 +60,7 @@ METRICS: dict[str, tuple[str, str]] = {
     "stage2_photons_per_subap_frame": ("photons/subaperture/frame",
                                        "stage-2 WFS photons per subaperture per frame"),
     "contrast_40mas": ("1", "raw contrast at 40 mas"),
+    "contrast_40mas_stderr": ("1", "standard error of contrast_40mas (jackknife)"),
     "contrast_A1": ("1", "mean raw contrast in annulus A1 (2-5 lambda/D)"),
     "contrast_A2": ("1", "mean raw contrast in annulus A2 (5-8 lambda/D)"),
     "contrast_A3": ("1", "mean raw contrast in annulus A3 (12-15 lambda/D)"),
