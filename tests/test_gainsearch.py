@@ -98,3 +98,23 @@ def test_optimised_cao_never_worse_than_stage1_alone(tmp_path, env_cache, mag):
         float(np.nan_to_num(grid.loc[1, "wfe_nm_stderr"]))
     assert math.isfinite(w1) and math.isfinite(w2)
     assert w2 <= w1 + 2 * se
+
+
+def test_joint_optimum_by_coordinate_descent(tmp_path, env_cache):
+    spec = parse_spec_text(small_spec_text(
+        axes="mag = [6.0]\ngain1_factor = [1.0]\ngain2_factor = [1.0]\nstages = [2]",
+        duration=0.04,
+        extra_sweep='gain_optimizer = "bounded"\ngain_xtol = 0.3\njoint_gains = true'),
+        str(tmp_path / "s.toml"))
+    out = tmp_path / "j.h5"
+    SweepRunner(spec, out, n_jobs=1).run()
+    n = n_evaluations(0, 1, 0.3)
+    t = read_table(out)
+    assert (t["kind"] == "joint").sum() == 2 * n
+    row = read_optima(out).iloc[0]
+    ev = read_optima_evaluations(out)
+    joint = ev[ev["search"] == "joint"]
+    assert len(joint) == 2 * n
+    # the joint optimum is the best CAO point seen, never worse than the individual one
+    assert row["wfe_joint_nm"] <= row["wfe_opt_nm"]
+    assert row["wfe_joint_nm"] == pytest.approx(min(joint["wfe_nm"].min(), row["wfe_opt_nm"]))

@@ -479,7 +479,7 @@ def write_optima(path: Path, columns: dict[str, list],
         for group, cols in ((g, columns), (g.create_group("evaluations")
                                            if evaluations else None, evaluations or {})):
             for name, values in cols.items():
-                if name in ("beam", "key"):
+                if name in ("beam", "key", "search"):
                     group.create_dataset(name, data=[str(v) for v in values], dtype=_STR)
                 else:
                     group.create_dataset(name, data=values)

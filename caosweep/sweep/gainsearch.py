@@ -13,6 +13,13 @@ Per flux point (magnitude, r0, beam, split; sweep.expand.search_points):
    job and competes with the searched gains.  The rate and gain of lowest WFE win (the
    first rate listed on a tie).
 
+3. optionally (``joint_gains = true``, with both factor axes), the joint optimum by one
+   pass of coordinate descent from the individual optimum: the stage-1 gain minimising the
+   CAO's ``wfe_nm`` (stage-2 gain and rate fixed), then the stage-2 gain with that stage-1
+   gain, each by the same search (kind "joint").  The paper's Fig. "OptiGainCheck" compares
+   the two optima; the grid stays on the individual optimum (its factors are relative to
+   it) and /optima gains gain1_joint, gain2_joint, wfe_joint_nm.
+
 Each round sends one job per search still running (a golden section asks one gain at a time;
 a grid all its gains at once), waits for them, and tells each search its value (a diverged
 or failed job: +inf).  Jobs share the sweep's seed (common random numbers), so the searches
@@ -37,7 +44,7 @@ from caosweep.sweep.spec import SweepSpec
 def uses_rounds(spec: SweepSpec) -> bool:
     """True if the spec's searches run here (bounded optimiser or several rates)."""
     return spec.uses_factors and (spec.gain_optimizer == "bounded"
-                                  or bool(spec.rate_search2))
+                                  or bool(spec.rate_search2) or spec.joint_gains)
 
 
 def rates(spec: SweepSpec) -> tuple:
@@ -57,6 +64,8 @@ def estimate_jobs(spec: SweepSpec) -> int:
     n = n_fp * per(1) if "gain1_factor" in spec.axes else 0
     if "gain2_factor" in spec.axes:
         n += n_fp * per(2) * len(rates(spec))
+    if spec.joint_gains:
+        n += n_fp * (per(1) + per(2))
     return n
 
 
@@ -68,6 +77,7 @@ class SearchOutcome:
     opt1: dict = field(default_factory=dict)
     opt2: dict = field(default_factory=dict)
     rate2: dict = field(default_factory=dict)
+    wfe2: dict = field(default_factory=dict)            # CAO WFE at the optimum [nm]
     optima: dict = field(default_factory=dict)          # /optima columns
     evaluations: dict = field(default_factory=dict)     # /optima/evaluations columns
 
@@ -118,13 +128,14 @@ class _Rounds:
                 opt.tell(g, v)
                 if row is not None and row["status"] == "ok":
                     ok_rows.setdefault(name, row)
-                self._eval(fp, stage, rate, g, v, row, j.key)
+                self._eval(kind, fp, stage, rate, g, v, row, j.key, metric)
 
-    def _eval(self, fp, stage, rate, gain, value, row, key) -> None:
+    def _eval(self, kind, fp, stage, rate, gain, value, row, key, metric) -> None:
         se = float(row["wfe_nm_stderr"]) if row is not None and "wfe_nm_stderr" in row \
-            and stage == 2 else math.nan
+            and metric == "wfe_nm" else math.nan
         self.rows.append({"mag": fp[0], "r0": fp[1], "beam": fp[2], "split": fp[3],
-                          "stage": stage, "rate2_hz": math.nan if rate is None else rate,
+                          "search": kind, "stage": stage,
+                          "rate2_hz": math.nan if rate is None else rate,
                           "gain": gain, "wfe_nm": value if math.isfinite(value) else math.nan,
                           "wfe_nm_stderr": se, "key": key, "order": len(self.rows)})
 
@@ -162,20 +173,56 @@ def run_gain_searches(runner, spec: SweepSpec, start: int, finished: set,
             row = ok_rows.get(name)
             if row is not None:                 # gain 0 = stage 2 off (module docstring)
                 opt.tell_extra(0.0, float(row["wfe_stage1_nm"]))
-                rounds._eval(fp, 2, rate, 0.0, float(row["wfe_stage1_nm"]), None, "")
+                rounds._eval("search2", fp, 2, rate, 0.0, float(row["wfe_stage1_nm"]), None,
+                             "", "wfe_stage1_nm")
         for fp, _ in points:
             cands = [(opt.best(), rate) for (f, rate), (opt, *_) in s2.items() if f == fp]
             cands = [c for c in cands if math.isfinite(c[0][1])]
             if cands:
-                (g, _), rate = min(cands, key=lambda c: c[0][1])
+                (g, f), rate = min(cands, key=lambda c: c[0][1])
                 out.opt2[fp] = g
+                out.wfe2[fp] = f
                 out.rate2[fp] = base_rate if rate is None else rate
+    joint = _joint(spec, rounds, points, out) if spec.joint_gains and out.opt2 else {}
     out.jobs = rounds.jobs
     out.optima = _optima_columns(points, s1, s2, out)
+    if spec.joint_gains:
+        for k, i in (("gain1_joint", 0), ("gain2_joint", 1), ("wfe_joint_nm", 2)):
+            out.optima[k] = np.array([joint.get(fp, (math.nan,) * 3)[i] for fp, _ in points])
     out.evaluations = {k: [r[k] for r in rounds.rows] for k in
-                       ("mag", "r0", "beam", "split", "stage", "rate2_hz", "gain", "wfe_nm",
-                        "wfe_nm_stderr", "key", "order")} if rounds.rows else {}
+                       ("mag", "r0", "beam", "split", "search", "stage", "rate2_hz", "gain",
+                        "wfe_nm", "wfe_nm_stderr", "key", "order")} if rounds.rows else {}
     return out
+
+
+def _joint(spec: SweepSpec, rounds: _Rounds, points, out: SearchOutcome) -> dict:
+    """Coordinate descent from the individual optimum (module docstring, 3): flux point
+    -> (gain1, gain2, wfe_nm) of the joint optimum (the individual one unless a point
+    of lower WFE is found)."""
+    result = {}
+    todo = [(fp, p) for fp, p in points if fp in out.opt2]
+    cur = {fp: (out.opt1.get(fp, p["gain1"]), out.opt2[fp]) for fp, p in todo}
+    best_f = {fp: out.wfe2.get(fp, math.inf) for fp, _ in todo}   # accept improvements only
+    for stage in (1, 2):
+        searches = {}
+        for fp, p in todo:
+            g1, g2 = cur[fp]
+
+            def params(g, p=p, g1=g1, g2=g2, fp=fp, stage=stage):
+                return dict(p, gain1=g if stage == 1 else g1, gain2=g if stage == 2 else g2,
+                            stages=2, rate2=out.rate2.get(fp), gain1_factor=math.nan,
+                            gain2_factor=math.nan)
+
+            searches[fp] = (_optimizer(spec, stage), params, fp, out.rate2.get(fp))
+        rounds.run(searches, "joint", "wfe_nm", stage)
+        for fp, (opt, *_) in searches.items():
+            g, f = opt.best()
+            if math.isfinite(f) and f < best_f[fp]:
+                best_f[fp] = f
+                cur[fp] = (g, cur[fp][1]) if stage == 1 else (cur[fp][0], g)
+    for fp, _ in todo:
+        result[fp] = (*cur[fp], best_f[fp] if math.isfinite(best_f[fp]) else math.nan)
+    return result
 
 
 def _optima_columns(points, s1: dict, s2: dict, out: SearchOutcome) -> dict:

@@ -13,7 +13,8 @@ keys are documented in docs/SWEEPS.md; summary:
               default; "bounded": golden-section search on [0, gain_max1/2] to gain_xtol,
               sweep.optimize), gain_max1 / gain_max2 (> 0, <= 2; default 1.0), gain_xtol
               (default 0.05), rate_search2 (stage-2 frame rates [Hz] searched per flux
-              point, e.g. [4000, 2000, 1000]; default: the configured rate only)
+              point, e.g. [4000, 2000, 1000]; default: the configured rate only),
+              joint_gains (bool: also the joint optimum, coordinate descent; default false)
     [system]  configuration overrides: dotted keys or nested tables (stage2.rate_hz = 1000)
     [axes]    mag, r0, split (grey fraction to stage 1), beam ("dichroic" or grey fractions),
               gain1, gain2, gain1_factor, gain2_factor, stages (1 or 2)
@@ -35,7 +36,7 @@ AXES_ORDER = ("mag", "r0", "split", "beam", "gain1", "gain2", "gain1_factor", "g
               "stages")
 SWEEP_KEYS = {"name", "seed", "duration_s", "burn_in_s", "description", "gain_search1",
               "gain_search2", "outputs", "fidelity", "gain_optimizer", "gain_max1",
-              "gain_max2", "gain_xtol", "rate_search2"}
+              "gain_max2", "gain_xtol", "rate_search2", "joint_gains"}
 GAIN_OPTIMIZERS = ("grid", "bounded")
 OUTPUTS = {"speckle", "optical_gains", "budget"}
 DEFAULT_GAIN_SEARCH1 = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
@@ -69,6 +70,7 @@ class SweepSpec:
     gain_max2: float = 1.0
     gain_xtol: float = 0.05
     rate_search2: tuple[float, ...] = ()       # empty: the configured stage-2 rate only
+    joint_gains: bool = False
 
     @property
     def searches_rates(self) -> bool:
@@ -79,7 +81,7 @@ class SweepSpec:
         specs without them keep their fingerprint)."""
         out = {}
         for k, d in (("gain_optimizer", "grid"), ("gain_max1", 1.0), ("gain_max2", 1.0),
-                     ("gain_xtol", 0.05), ("rate_search2", ())):
+                     ("gain_xtol", 0.05), ("rate_search2", ()), ("joint_gains", False)):
             v = getattr(self, k)
             if v != d:
                 out[k] = list(v) if isinstance(v, tuple) else v
@@ -255,6 +257,10 @@ def _search_keys(where: str, sw: dict) -> dict:
     out["gain_xtol"] = float(v)
     out["rate_search2"] = tuple(_num_list(where, "sweep.rate_search2", sw["rate_search2"],
                                           0, 1e5, True)) if "rate_search2" in sw else ()
+    joint = sw.get("joint_gains", False)
+    if not isinstance(joint, bool):
+        raise SpecError(f"{where}: sweep.joint_gains: must be true or false, got {joint!r}")
+    out["joint_gains"] = joint
     return out
 
 
