@@ -275,13 +275,23 @@ def _dry_run(runner, out_path: Path) -> None:
                  done=j.key in done) for j in jobs]
     df = pd.DataFrame(rows)
     spec = runner.spec
-    typer.echo(f"sweep {spec.name!r}: {len(df)} jobs known now, {int(df['done'].sum())} already "
+    n_done = int(df["done"].sum()) if len(df) else 0
+    typer.echo(f"sweep {spec.name!r}: {len(df)} jobs known now, {n_done} already "
                f"done -> {out_path}")
-    if spec.uses_factors:
+    from caosweep.sweep.gainsearch import estimate_jobs, uses_rounds
+
+    if uses_rounds(spec):
+        typer.echo(f"gain searches ({spec.gain_optimizer}"
+                   + (", rate_search2" if spec.rate_search2 else "")
+                   + (", joint_gains" if spec.joint_gains else "")
+                   + f"): about {estimate_jobs(spec)} search jobs, asked in rounds as the "
+                   f"searches go, then the grid")
+    elif spec.uses_factors:
         typer.echo("gain factors: the stage-2 search and the grid jobs are listed once the "
                    "individual optima are known (after the stage-1 search below)")
     if "budget" in spec.outputs:
         typer.echo("outputs budget: the budget jobs (one per flux point and section) are "
                    "known once the grid has finished")
-    with pd.option_context("display.max_rows", 500, "display.width", 160):
-        typer.echo(df.to_string(index=False))
+    if len(df):
+        with pd.option_context("display.max_rows", 500, "display.width", 160):
+            typer.echo(df.to_string(index=False))
