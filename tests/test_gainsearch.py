@@ -59,10 +59,13 @@ def test_bounded_search_with_rates(tmp_path, env_cache):
     assert row["rate2_opt"] in (4000.0, 2000.0)
     assert row["n_eval1"] == n1 and row["n_eval2"] == 2 * n1
     ev = read_optima_evaluations(out)
-    # every searched point plus the derived "stage 2 off" point per rate
-    assert len(ev) == 3 * n1 + 2
+    # every searched point plus the derived "stage 2 off" point at the configured rate
+    assert len(ev) == 3 * n1 + 1
     off = ev[(ev["stage"] == 2) & (ev["gain"] == 0.0)]
-    assert len(off) == 2 and (off["key"] == "").all()
+    assert len(off) == 1 and (off["key"] == "").all() and off["rate2_hz"].iloc[0] == 4000
+    st1 = read_table(out)
+    st1 = st1[(st1["kind"] == "search1") & (st1["gain1"] == row["gain1_opt"])]
+    assert off["wfe_nm"].iloc[0] == pytest.approx(float(st1["wfe_stage1_nm"].iloc[0]))
     s2 = ev[ev["stage"] == 2]
     assert row["wfe_opt_nm"] == pytest.approx(s2["wfe_nm"].min())
     # the grid CAO job runs at the chosen rate and gain; the stage-1 one at the base rate

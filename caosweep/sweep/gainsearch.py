@@ -10,8 +10,9 @@ Per flux point (magnitude, r0, beam, split; sweep.expand.search_points):
    golden section on ``[0, gain_max2]`` or ``gain_search2``.  Gain 0 is "stage 2 off": the
    DM2 stays flat and the final WFE is the stage-1 WFE of the same CAO loop, which every CAO
    job reports (``wfe_stage1_nm``: stage 1 never sees stage 2), so it is known without a
-   job and competes with the searched gains.  The rate and gain of lowest WFE win (the
-   first rate listed on a tie).
+   job and competes with the searched gains (at the configured rate only, see
+   :func:`_off_rate`).  The rate and gain of lowest WFE win (the first rate listed on a
+   tie).
 
 3. optionally (``joint_gains = true``, with both factor axes), the joint optimum by one
    pass of coordinate descent from the individual optimum: the stage-1 gain minimising the
@@ -169,9 +170,10 @@ def run_gain_searches(runner, spec: SweepSpec, start: int, finished: set,
                                       gain1_factor=math.nan, gain2_factor=math.nan),
                                   fp, rate)
         ok_rows = rounds.run(s2, "search2", "wfe_nm", 2)
+        off_rate = _off_rate(rates(spec), base_rate)
         for name, (opt, _, fp, rate) in s2.items():
             row = ok_rows.get(name)
-            if row is not None:                 # gain 0 = stage 2 off (module docstring)
+            if row is not None and rate == off_rate:     # gain 0 = stage 2 off (docstring)
                 opt.tell_extra(0.0, float(row["wfe_stage1_nm"]))
                 rounds._eval("search2", fp, 2, rate, 0.0, float(row["wfe_stage1_nm"]), None,
                              "", "wfe_stage1_nm")
@@ -193,6 +195,16 @@ def run_gain_searches(runner, spec: SweepSpec, start: int, finished: set,
                        ("mag", "r0", "beam", "split", "search", "stage", "rate2_hz", "gain",
                         "wfe_nm", "wfe_nm_stderr", "key", "order")} if rounds.rows else {}
     return out
+
+
+def _off_rate(searched: tuple, base_rate: float):
+    """The rate whose gain-0 point stands for "stage 2 off": the configured one (then the
+    loop is exactly the stage-1-alone job's), else the first searched.  At the other rates
+    gain 0 would differ only by the stage-1 sampling of the turbulence, not a choice."""
+    for r in searched:
+        if r is None or r == base_rate:
+            return r
+    return searched[0]
 
 
 def _joint(spec: SweepSpec, rounds: _Rounds, points, out: SearchOutcome) -> dict:
