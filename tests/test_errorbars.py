@@ -72,3 +72,29 @@ def test_files_without_errors_still_report(tmp_path):
     rep = build_report(path, tmp_path / "rep")
     assert list(rep.summary["wfe_difference"]) == ["n/a", "n/a"]
     assert pd.read_csv(rep.out_dir / "wfe_vs_mag.csv")["wfe_nm_stderr"].isna().all()
+
+
+def test_paired_errors_of_jobs_on_the_same_turbulence(tmp_path):
+    """With the jobs' WFE series stored, the summary's difference error is the paired one:
+    the turbulence common to the CAO and stage-1 jobs cancels, and a difference that the
+    per-job errors call not significant is significant."""
+    path = tmp_path / "p.h5"
+    make_sweep(path, spec_text(AXES))
+    _with_errors(path, 200.0)
+    rng = np.random.default_rng(1)
+    n_frames = 400                                   # 0.4 s at 1 kHz, burn-in 0.05 s
+    common = np.cumsum(rng.normal(0, 2.0, n_frames))  # slow common fluctuation [nm]
+    with h5py.File(path, "a") as f:
+        r = f["results"]
+        wfe = r["wfe_nm"][()]
+        series = np.zeros((len(wfe), n_frames, 3))
+        for i, w in enumerate(wfe):
+            x = w + common + rng.normal(0, 0.5, n_frames)
+            series[i, :, 1] = series[i, :, 2] = x
+        del r["wfe_series_nm"]
+        r.create_dataset("wfe_series_nm", data=series, maxshape=(None, n_frames, 3))
+        r["segment_s"][...] = 0.05
+    rep = build_report(path, tmp_path / "rep")
+    s = rep.summary
+    assert (s["wfe_difference_stderr_nm"] < 5.0).all()     # paired, not hypot(200, 200)
+    assert list(s["wfe_difference"]) == ["better", "better"]

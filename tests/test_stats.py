@@ -9,6 +9,7 @@ from caosweep.engine.stats import (
     SegmentedExposure,
     batch_means_stderr,
     jackknife_stderr,
+    paired_wfe_difference_stderr_nm,
     segment_steps,
     wfe_stderr_nm,
 )
@@ -140,3 +141,21 @@ def test_a_job_reports_its_errors_and_the_store_keeps_them(tmp_path, monkeypatch
     assert float(t["wfe_nm_stderr"].iloc[0]) == pytest.approx(r.wfe_nm_stderr)
     keys, arr = hdf5.read_array(path, "contrast_stderr")
     assert np.allclose(arr[0], r.contrast_stderr)
+
+
+def test_paired_difference_cancels_the_common_part():
+    # two series sharing a slow common fluctuation (the turbulence) plus small own noise:
+    # the paired error of the WFE difference is far below the combined per-job errors
+    rng = np.random.default_rng(9)
+    common = ar1(4000, 0.995, 10.0, rng)
+    a = 100 + common + rng.normal(0, 1, 4000)
+    b = 90 + 0.9 * common + rng.normal(0, 1, 4000)
+    paired = paired_wfe_difference_stderr_nm(a, b, 200)
+    combined = math.hypot(wfe_stderr_nm(a * 1e-9, 200), wfe_stderr_nm(b * 1e-9, 200))
+    assert 0 < paired < 0.3 * combined
+    # independent series: the paired error is the combined one (within its scatter)
+    c, d = 100 + ar1(4000, 0.5, 5, rng), 100 + ar1(4000, 0.5, 5, rng)
+    p2 = paired_wfe_difference_stderr_nm(c, d, 200)
+    c2 = math.hypot(wfe_stderr_nm(c * 1e-9, 200), wfe_stderr_nm(d * 1e-9, 200))
+    assert 0.5 < p2 / c2 < 1.5
+    assert math.isnan(paired_wfe_difference_stderr_nm(a, b[:-1], 200))

@@ -104,6 +104,26 @@ def wfe_stderr_nm(wfe_m: np.ndarray, seg_steps: int) -> float:
     return float(jackknife_stderr(sums, counts, lambda m: np.sqrt(m) * 1e9))
 
 
+def paired_wfe_difference_stderr_nm(a_nm: np.ndarray, b_nm: np.ndarray,
+                                    seg_len: int) -> float:
+    """Jackknife standard error [nm] of ``WFE(a) - WFE(b)`` for two jobs on the same
+    turbulence (common random numbers), from their RMS series ``a_nm``, ``b_nm`` [nm] (same
+    sampling, after the burn-in; e.g. the stored per-frame ``wfe_series_nm``) over segments
+    of ``seg_len`` samples: the segments are paired, so the turbulence common to both
+    cancels.  WFE = sqrt(mean(series^2)).  NaN with fewer than 2 segments or unequal
+    lengths."""
+    a, b = np.asarray(a_nm, float) ** 2, np.asarray(b_nm, float) ** 2
+    n = a.size
+    seg_len = max(int(seg_len), 1)
+    nb = n // seg_len
+    if b.size != n or nb < 2 or not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        return math.nan
+    edges = [i * seg_len for i in range(nb)] + [n]
+    sums = np.array([[a[i:j].sum(), b[i:j].sum()] for i, j in zip(edges[:-1], edges[1:])])
+    return float(jackknife_stderr(sums, np.diff(edges),
+                                  lambda m: np.sqrt(m[0]) - np.sqrt(m[1])))
+
+
 class SegmentedExposure:
     """Per-segment long exposures of a job (PSF and coronagraphic image sums) and the
     jackknife errors of its WFE and contrast curve.

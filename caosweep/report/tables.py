@@ -12,10 +12,12 @@ import math
 import numpy as np
 import pandas as pd
 
+from caosweep.engine.stats import paired_wfe_difference_stderr_nm
 from caosweep.report.data import SweepData
 from caosweep.report.errorbars import Z_SIGNIFICANT, significant
 from caosweep.report.figures import split_label, stage_views
 from caosweep.report.select import best_index, gather
+from caosweep.store.heatmaps import read_rows
 
 #: Columns of the summary table, with their meaning (docs/REPORT.md lists them too).
 SUMMARY_COLUMNS = {
@@ -35,8 +37,11 @@ SUMMARY_COLUMNS = {
     "contrast_40mas_stage1": "raw contrast at 40 mas of that stage-1-alone job",
     "wfe_improvement": "stage-1-alone WFE / CAO WFE",
     "contrast_improvement": "stage-1-alone contrast / CAO contrast at 40 mas",
+    "wfe_difference_stderr_nm": "standard error of wfe_cao_nm - wfe_stage1_nm [nm]: paired "
+                                "over the two jobs' common segments (same turbulence) when "
+                                "their WFE series are stored, else sqrt(se_cao^2 + se_1^2)",
     "wfe_difference": f"CAO vs stage 1 alone: better / worse if the WFE difference exceeds "
-                      f"{Z_SIGNIFICANT:g} combined standard errors, else not significant "
+                      f"{Z_SIGNIFICANT:g} x wfe_difference_stderr_nm, else not significant "
                       f"(greyed in the report); n/a without errors",
     "jobs_ok": "finished ok / grid jobs at this (r0, magnitude)",
 }
@@ -100,8 +105,16 @@ def best_table(data: SweepData) -> pd.DataFrame:
             if i_cao is not None and se is not None else math.nan
         r["wfe_stage1_stderr_nm"] = float(gather(se, i_st1[cell])) \
             if own_stage1 and se is not None else math.nan
-        sig = significant(r["wfe_cao_nm"], r["wfe_cao_stderr_nm"], r["wfe_stage1_nm"],
-                          r["wfe_stage1_stderr_nm"])
+        job1 = None
+        if own_stage1 and i_st1 is not None and (i_st1[cell] >= 0).all():
+            row_1 = int(data.cell_row[tuple(i_st1[cell])])
+            job1 = data.table.iloc[row_1] if row_1 >= 0 else None
+        paired = _paired_stderr(data, job, job1)
+        se_d = paired if math.isfinite(paired) else math.hypot(r["wfe_cao_stderr_nm"],
+                                                               r["wfe_stage1_stderr_nm"])
+        r["wfe_difference_stderr_nm"] = se_d
+        sig = significant(r["wfe_cao_nm"], se_d / math.sqrt(2), r["wfe_stage1_nm"],
+                          se_d / math.sqrt(2))
         r["wfe_difference"] = "n/a" if sig is None else "not significant" if not sig \
             else "better" if r["wfe_cao_nm"] < r["wfe_stage1_nm"] else "worse"
         r["contrast_40mas_stage1"] = float(gather(c40, i_st1[cell])) \
@@ -113,6 +126,24 @@ def best_table(data: SweepData) -> pd.DataFrame:
         r["jobs_ok"] = f"{int(ok[sel].sum())}/{int(total[sel].sum())}"
         rows.append(r)
     return pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))
+
+
+def _paired_stderr(data: SweepData, cao, st1) -> float:
+    """Paired error of WFE(cao) - WFE(stage 1 alone) from the two jobs' stored per-frame
+    series (engine.stats.paired_wfe_difference_stderr_nm), segments of the CAO job's
+    ``segment_s``; NaN when a job, its series or its segment length is missing."""
+    if cao is None or st1 is None or "segment_s" not in cao:
+        return math.nan
+    seg_s = float(cao["segment_s"])
+    rate1 = data.stage1_rate_hz
+    burn = int(round(data.burn_in_s * rate1)) if math.isfinite(data.burn_in_s) else -1
+    if not math.isfinite(seg_s) or burn < 0:
+        return math.nan
+    rows = read_rows(data.path, "wfe_series_nm", [cao["key"], st1["key"]])
+    if len(rows) < 2:
+        return math.nan
+    a, b = rows[cao["key"]][burn:, 2], rows[st1["key"]][burn:, 1]
+    return paired_wfe_difference_stderr_nm(a, b, int(round(seg_s * rate1)))
 
 
 def _rate2(data: SweepData, job) -> float:
