@@ -56,9 +56,8 @@ from caosweep.sweep.expand import (
     n_budget_jobs,
     n_grid_jobs,
     search1_jobs,
-    search2_jobs,
 )
-from caosweep.sweep.gainsearch import estimate_jobs, run_gain_searches, uses_rounds
+from caosweep.sweep.gainsearch import estimate_jobs, run_gain_searches
 from caosweep.sweep.spec import SpecError, SweepSpec
 
 #: Room kept free beyond the expected growth of the .h5 by one write [bytes].
@@ -442,7 +441,10 @@ class SweepRunner:
 
     def planned_jobs(self) -> list[Job]:
         """Jobs known without running anything (for --dry-run and the first /jobs table)."""
-        jobs = [] if uses_rounds(self.spec) else search1_jobs(self.spec, n_grid_jobs(self.spec))
+        # the stage-1 grid search is known in advance (the first round of sweep.gainsearch
+        # asks exactly these jobs); a bounded search asks its jobs as it goes
+        jobs = search1_jobs(self.spec, n_grid_jobs(self.spec)) \
+            if self.spec.gain_optimizer == "grid" else []
         if not self.spec.uses_factors:
             jobs = grid_jobs(self.spec) + jobs
         return self._filter(jobs)
@@ -491,40 +493,22 @@ class SweepRunner:
         spec = self.spec
         self.check_compatible()
         n_grid = n_grid_jobs(spec)
-        s1 = search1_jobs(spec, n_grid)
         known = self.planned_jobs()
         finished = self.prepare(known)
-        total_est = len(known) + (len(spec.gain_search2) * len({flux_point(j.params)
-                                                                for j in s1})
-                                  if "gain2_factor" in spec.axes else 0)
-        total_est += n_grid if spec.uses_factors else 0
-        total_est += n_budget_jobs(spec)
-        prog = SweepProgress(total=total_est)
+        prog = SweepProgress(total=len(known) + n_budget_jobs(spec))
         if not spec.uses_factors:
             self._execute(known, finished, prog)
             self._run_budget([j for j in known if j.kind == "grid"], known, finished, prog)
             return prog
-        if uses_rounds(spec):                   # bounded or rate searches: sweep.gainsearch
-            prog.total = estimate_jobs(spec) + n_grid + n_budget_jobs(spec)
-            found = run_gain_searches(self, spec, n_grid, finished, prog)
-            with self._writing():
-                hdf5.write_optima(self.out, found.optima, found.evaluations)
-            grid = self._filter(grid_jobs(spec, found.opt1, found.opt2, found.rate2))
-            self._rewrite_jobs(grid + found.jobs)
-            self._execute(grid, finished, prog)
-            self._run_budget(grid, grid + found.jobs, finished, prog)
-            return prog
-        self._execute(s1, finished, prog)
-        opt1 = self.optimum("search1", "wfe_stage1_nm", s1)
-        s2 = search2_jobs(spec, n_grid + len(s1), opt1)
-        self._rewrite_jobs(s1 + s2)
-        self._execute(s2, finished, prog)
-        opt2 = self.optimum("search2", "wfe_nm", s2)
-        grid = self._filter(grid_jobs(spec, opt1 if s1 else None, opt2 if s2 else None))
-        self._rewrite_jobs(grid + s1 + s2)
-        self._write_optima(opt1, opt2)
+        # gain searches (sweep.gainsearch), then the grid at factor x optimum
+        prog.total = estimate_jobs(spec) + n_grid + n_budget_jobs(spec)
+        found = run_gain_searches(self, spec, n_grid, finished, prog)
+        with self._writing():
+            hdf5.write_optima(self.out, found.optima, found.evaluations)
+        grid = self._filter(grid_jobs(spec, found.opt1, found.opt2, found.rate2))
+        self._rewrite_jobs(grid + found.jobs)
         self._execute(grid, finished, prog)
-        self._run_budget(grid, grid + s1 + s2, finished, prog)
+        self._run_budget(grid, grid + found.jobs, finished, prog)
         return prog
 
     def _run_budget(self, grid: list[Job], others: list[Job], finished: set[str],

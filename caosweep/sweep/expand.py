@@ -46,7 +46,7 @@ class Job:
     """One simulation of a sweep."""
 
     index: int
-    kind: str                          # "grid", "search1", "search2" or "budget"
+    kind: str                          # "grid", "search1", "search2", "joint" or "budget"
     params: dict                       # mag, r0, beam, split, gain1, gain2, stages, factors
     axis_index: dict                   # axis name -> index on the axis (grid jobs)
     seed: int

@@ -1,5 +1,7 @@
-"""The gain searches of a sweep as rounds of jobs (``gain_optimizer = "bounded"`` or
-``rate_search2``); the grid-only search without rates stays in sweep.executor.
+"""The gain searches of a sweep (gain factor axes) as rounds of jobs: the grid lists
+``gain_search1/2`` (one round per stage: the jobs of previous versions, same keys and
+indices), the bounded search (``gain_optimizer = "bounded"``), ``rate_search2`` and
+``joint_gains``.
 
 Per flux point (magnitude, r0, beam, split; sweep.expand.search_points):
 
@@ -43,9 +45,8 @@ from caosweep.sweep.spec import SweepSpec
 
 
 def uses_rounds(spec: SweepSpec) -> bool:
-    """True if the spec's searches run here (bounded optimiser or several rates)."""
-    return spec.uses_factors and (spec.gain_optimizer == "bounded"
-                                  or bool(spec.rate_search2) or spec.joint_gains)
+    """True if the spec has gain searches (gain factor axes): they all run here."""
+    return spec.uses_factors
 
 
 def rates(spec: SweepSpec) -> tuple:
