@@ -185,10 +185,11 @@ def run_gain_searches(runner, spec: SweepSpec, start: int, finished: set,
                 (g, f), rate = min(cands, key=lambda c: c[0][1])
                 out.opt2[fp] = g
                 out.wfe2[fp] = f
-                out.rate2[fp] = base_rate if rate is None else rate
+                if spec.rate_search2:            # the CAO grid jobs' rate (job parameter)
+                    out.rate2[fp] = rate
     joint = _joint(spec, rounds, points, out) if spec.joint_gains and out.opt2 else {}
     out.jobs = rounds.jobs
-    out.optima = _optima_columns(points, s1, s2, out)
+    out.optima = _optima_columns(points, s1, s2, out, base_rate)
     if spec.joint_gains:
         for k, i in (("gain1_joint", 0), ("gain2_joint", 1), ("wfe_joint_nm", 2)):
             out.optima[k] = np.array([joint.get(fp, (math.nan,) * 3)[i] for fp, _ in points])
@@ -238,7 +239,7 @@ def _joint(spec: SweepSpec, rounds: _Rounds, points, out: SearchOutcome) -> dict
     return result
 
 
-def _optima_columns(points, s1: dict, s2: dict, out: SearchOutcome) -> dict:
+def _optima_columns(points, s1: dict, s2: dict, out: SearchOutcome, base_rate: float) -> dict:
     cols: dict[str, list] = {k: [] for k in (
         "mag", "r0", "beam", "split", "gain1_opt", "gain2_opt", "rate2_opt",
         "wfe_stage1_opt_nm", "wfe_opt_nm", "stage2_off", "n_eval1", "n_eval2")}
@@ -247,7 +248,7 @@ def _optima_columns(points, s1: dict, s2: dict, out: SearchOutcome) -> dict:
             cols[k].append(v)
         cols["gain1_opt"].append(out.opt1.get(fp, math.nan))
         cols["gain2_opt"].append(out.opt2.get(fp, math.nan))
-        cols["rate2_opt"].append(out.rate2.get(fp, math.nan))
+        cols["rate2_opt"].append(out.rate2.get(fp, base_rate) if fp in out.opt2 else math.nan)
         cols["wfe_stage1_opt_nm"].append(s1[fp][0].best()[1] if fp in s1 else math.nan)
         best2 = [opt.best()[1] for (f, _), (opt, *_) in s2.items() if f == fp]
         best2 = [b for b in best2 if math.isfinite(b)]
