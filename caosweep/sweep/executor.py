@@ -20,6 +20,9 @@ are sent to a worker together, up to ``batch_size`` at a time (``--batch``), and
 step (engine.loop.simulate_batch): the atmosphere is computed once per step for the batch,
 and each job's numbers are exactly those it gives alone, whatever its batch.
 
+With gain factor axes, the gain searches come first (sweep.gainsearch: rounds of search
+jobs through :meth:`SweepRunner._execute`, then /optima), then the grid at factor x optimum.
+
 The optional output "budget" (``sweep.outputs``) is a last phase: once the grid is done,
 one error budget (engine.budget, six loops for both sections) per flux point and section,
 with the gains of the best finished grid job there (sweep.expand.budget_jobs), each budget
@@ -51,7 +54,6 @@ from caosweep.sweep.backends import job_pool
 from caosweep.sweep.expand import (
     Job,
     budget_jobs,
-    flux_point,
     grid_jobs,
     n_budget_jobs,
     n_grid_jobs,
@@ -423,21 +425,6 @@ class SweepRunner:
             prog.failed += rec["status"] == "failed"
             prog.diverged += rec["status"] == "diverged"
             self.on_event("job", {"record": rec, "progress": prog})
-
-    def optimum(self, kind: str, metric: str, jobs: list[Job]) -> dict[tuple, float]:
-        """Best gain per flux point among finished ``kind`` search jobs."""
-        table = hdf5.read_table(self.out)
-        best: dict[tuple, tuple[float, float]] = {}
-        by_key = {j.key: j for j in jobs}
-        for _, row in table.iterrows():
-            j = by_key.get(row["key"])
-            if j is None or row["status"] != "ok" or not np.isfinite(row[metric]):
-                continue
-            fp = flux_point(j.params)
-            g = j.params["gain1" if kind == "search1" else "gain2"]
-            if fp not in best or row[metric] < best[fp][0]:
-                best[fp] = (row[metric], g)
-        return {fp: g for fp, (_, g) in best.items()}
 
     def planned_jobs(self) -> list[Job]:
         """Jobs known without running anything (for --dry-run and the first /jobs table)."""
