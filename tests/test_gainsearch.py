@@ -78,6 +78,11 @@ def test_bounded_search_with_rates(tmp_path, env_cache):
         assert cao["wfe_nm"] == pytest.approx(row["wfe_opt_nm"])
     hm = read_heatmaps(out)
     assert "rate2_opt" in hm.maps and "wfe_nm_stderr" in hm.maps
+    # the report draws every evaluated point
+    from caosweep.report import build_report
+
+    rep = build_report(out, tmp_path / "rep")
+    assert "gain_searches" in {f.name for f in rep.figures}
     # resumed: the searches replay on the finished jobs and run nothing new
     n_rows = len(t)
     prog = SweepRunner(spec, out, n_jobs=1).run()

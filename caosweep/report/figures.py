@@ -40,6 +40,7 @@ from caosweep.report.errorbars import (
     draw_errorbars,
     stderr_map,
 )
+from caosweep.report.searches import fig_gain_searches, has_evaluations
 from caosweep.report.select import best_index, gather, gather_objects, nearest_index, reduced_status
 from caosweep.store.hdf5 import read_vector
 from caosweep.store.heatmaps import read_group, read_rows
@@ -987,6 +988,7 @@ FIGURES: tuple[tuple[str, FigureFunc, Callable[[SweepData], str]], ...] = (
     ("OptiGainCheck", fig_gains,
      lambda d: degenerate_gain_grid(d) if gain_axes(d)
      else "needs the axes gain1 and gain2 (or gain1_factor and gain2_factor)"),
+    ("gain searches", fig_gain_searches, has_evaluations),      # report.searches
     ("RMS_STG1_STG2", fig_wfe_vs_mag,
      lambda d: "" if d.has_axis("mag") else "needs the axis mag"),
     ("contrast_and_psf", fig_contrast_psf,
