@@ -32,6 +32,7 @@ from caosweep.engine.long_exposure import ScienceAccumulator
 from caosweep.engine.result import JobResult, WfeSeries, job_result
 from caosweep.engine.screens import cached_atmosphere
 from caosweep.engine.stage import make_stage1, make_stage2
+from caosweep.engine.stats import SegmentedExposure
 from caosweep.keys import cache_root
 from caosweep.optics.atmosphere import pupil_runs
 from caosweep.optics.kernels import pupil_std
@@ -165,7 +166,9 @@ def build_job(cfg: SystemConfig, calibration: Calibration | None, cache_dir, obs
                                  sci.field_lambda_d)
     every = cfg.fast.psf_every_steps if run.fidelity == "fast" else sci.psf_every_steps
     return JobLoop(cfg, make_stage1(cfg, cal, rng1), stage2,
-                   ScienceAccumulator(camera, every, burn_steps, observer),
+                   ScienceAccumulator(camera, every, burn_steps, observer,
+                                      SegmentedExposure.for_job(cfg, camera, burn_steps,
+                                                                n_steps)),
                    DivergenceMonitor(cfg.rate_ratio, cfg.step_s, run.divergence_factor,
                                      turbulence),
                    WfeSeries.empty(n_steps), burn_steps, observer,

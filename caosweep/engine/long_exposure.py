@@ -23,10 +23,11 @@ class ScienceAccumulator:
     one), images the residual with ``camera`` (plain and perfect-coronagraph PSFs), calls
     ``science_frame(k, psf, coro)`` and adds the images to the sums.  The camera takes
     the pupil grid: the residual vector is placed on this accumulator's grid (zeros
-    outside the pupil)."""
+    outside the pupil).  ``segments`` (an engine.stats.SegmentedExposure, optional) also
+    receives every image, for the statistical errors of :meth:`errors`."""
 
     def __init__(self, camera: ScienceCamera, every_steps: int, burn_steps: int,
-                 observer=None):
+                 observer=None, segments=None):
         self.camera = camera
         self.every_steps = int(every_steps)
         self.burn_steps = int(burn_steps)
@@ -37,6 +38,7 @@ class ScienceAccumulator:
         self.psf_sum: np.ndarray | None = None
         self.coro_sum: np.ndarray | None = None
         self.n_psf = 0
+        self.segments = segments
 
     def step(self, k: int, residual_m: np.ndarray, turbulence_m: np.ndarray) -> None:
         """Step ``k`` with the final residual and the turbulence over the pupil pixels [m]."""
@@ -53,7 +55,16 @@ class ScienceAccumulator:
         else:
             self.psf_sum += psf
             self.coro_sum += coro
+        if self.segments is not None:
+            self.segments.add(k, psf, coro)
         self.n_psf += 1
+
+    def errors(self, wfe_m: np.ndarray, ok: bool) -> dict:
+        """The JobResult fields of the statistical errors (engine.stats.SegmentedExposure
+        .errors: ``wfe_nm_stderr`` from the final per-step WFE ``wfe_m`` [m] after the
+        burn-in, ``contrast_stderr``, ``contrast_40mas_stderr``, ``segment_s``,
+        ``n_segments``); empty without segments (the JobResult's NaN defaults)."""
+        return {} if self.segments is None else self.segments.errors(wfe_m, ok)
 
     def summary(self, science: ScienceConfig, ok: bool) -> dict:
         """The science fields of a :class:`caosweep.engine.result.JobResult`: the long

@@ -52,6 +52,12 @@ class JobResult:
     wfe_step_series_nm: np.ndarray | None = None  # (steps, 3) when requested
     optical_gain_compensation: bool = False   # stage-2 reconstructor diag(1/OG) R used
     stage2_optical_gains: np.ndarray | None = None  # (n_modes,) the OG used, if so
+    # statistical errors (engine.stats: jackknife over n_segments segments of segment_s)
+    wfe_nm_stderr: float = float("nan")          # standard error of wfe_nm [nm]
+    contrast_stderr: np.ndarray | None = None    # standard error of contrast, same shape
+    contrast_40mas_stderr: float = float("nan")  # standard error of contrast_40mas
+    segment_s: float = float("nan")
+    n_segments: int = 0
     calibration_key: str = ""
     calibration_wall_s: float = 0.0
     loop_wall_s: float = 0.0
@@ -78,6 +84,11 @@ class JobResult:
             "contrast_mean": [] if self.contrast_mean is None
             else [float(v) for v in self.contrast_mean],
             "contrast_40mas": f(self.contrast_40mas),
+            "wfe_nm_stderr": f(self.wfe_nm_stderr),
+            "contrast_40mas_stderr": f(self.contrast_40mas_stderr),
+            "contrast_stderr": [] if self.contrast_stderr is None
+            else [float(v) for v in self.contrast_stderr],
+            "segment_s": f(self.segment_s), "n_segments": self.n_segments,
             "annulus_mean_contrast": self.annulus_mean_contrast,
             "strehl": f(self.strehl), "n_psf": self.n_psf,
             "stage1_frames": self.stage1_frames,
@@ -112,7 +123,8 @@ def job_result(cfg, series: WfeSeries, wfe_turbulence_m: np.ndarray, burn_steps:
     """Assemble the :class:`JobResult` of a job of ``cfg`` (a SystemConfig): WFE means over
     the steps after the burn-in (at least the last one), the status of the ``monitor``
     (engine.divergence.DivergenceMonitor), the science metrics of ``science``
-    (engine.long_exposure.ScienceAccumulator.summary), the per-frame WFE series [nm] and,
+    (engine.long_exposure.ScienceAccumulator.summary) with their statistical errors
+    (``ScienceAccumulator.errors``), the per-frame WFE series [nm] and,
     if ``keep_step_series``, the per-step one; ``optical_gains``: those the stage-2
     reconstructor was compensated by, or None."""
     run, n_sub = cfg.run, cfg.rate_ratio
@@ -138,6 +150,7 @@ def job_result(cfg, series: WfeSeries, wfe_turbulence_m: np.ndarray, burn_steps:
         stage2_photons_per_subap_frame=photons_per_subap_frame(cfg, 2),
         gain1=cfg.stage1.gain, gain2=cfg.stage2.gain,
         **science.summary(cfg.science, monitor.status == "ok"),
+        **science.errors((wfe_2 if two else wfe_1)[sl], monitor.status == "ok"),
         stage1_frames=frames_done,
         wfe_series_nm=steps[:frames_done * n_sub].reshape(frames_done, n_sub, 3)
         .mean(axis=1) * 1e9 if frames_done else np.zeros((0, 3)),

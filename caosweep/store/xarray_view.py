@@ -54,7 +54,7 @@ MISSING_MESSAGE = ("open_sweep needs xarray, the optional extra 'xarray': "
 PARAMETERS = (*JOB_PARAMETERS, "seed")
 
 #: Per-job curves along the separation dimension.
-CURVES = ("contrast", "contrast_mean")
+CURVES = ("contrast", "contrast_stderr", "contrast_mean")
 
 #: Per-job images (``images=True``).
 IMAGES = ("psf", "coronagraphic_psf")

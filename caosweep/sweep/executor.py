@@ -22,6 +22,9 @@ atmosphere is computed once per step for the batch, and each job's numbers are e
 it gives alone, whatever its batch.  The workers only turn engine.job.JobOutputs into
 records (:func:`_record`).
 
+With gain factor axes, the gain searches come first (sweep.gainsearch: rounds of search
+jobs through :meth:`SweepRunner._execute`, then /optima), then the grid at factor x optimum.
+
 The optional output "budget" (``sweep.outputs``) is a last phase: once the grid is done,
 one error budget (engine.budget, six loops for both sections) per flux point and section,
 with the gains of the best finished grid job there (sweep.expand.budget_jobs), each budget
@@ -54,13 +57,12 @@ from caosweep.sweep.backends import job_pool
 from caosweep.sweep.expand import (
     Job,
     budget_jobs,
-    flux_point,
     grid_jobs,
     n_budget_jobs,
     n_grid_jobs,
     search1_jobs,
-    search2_jobs,
 )
+from caosweep.sweep.gainsearch import estimate_jobs, run_gain_searches
 from caosweep.sweep.spec import SpecError, SweepSpec
 
 #: Room kept free beyond the expected growth of the .h5 by one write [bytes].
@@ -80,7 +82,7 @@ def spec_fingerprint(spec: SweepSpec) -> str:
     doc = {"system": spec.system, "axes": spec.axes, "duration_s": spec.duration_s,
            "burn_in_s": spec.burn_in_s, "seed": spec.seed, "outputs": list(spec.outputs),
            "gain_search1": list(spec.gain_search1), "gain_search2": list(spec.gain_search2),
-           "fidelity": spec.fidelity}
+           "fidelity": spec.fidelity, **spec.search_options()}
     if spec.search_duration_s is not None:       # only when set: other fingerprints stay
         doc["search_duration_s"] = spec.search_duration_s
     return text_hash(json.dumps(doc, sort_keys=True, default=str))
@@ -220,6 +222,8 @@ def jobs_table(jobs: list[Job]) -> dict[str, list]:
             cols[c].append(row[c])
     for ax in AXES:
         cols[f"i_{ax}"] = [j.axis_index.get(ax, -1) for j in jobs]
+    if any(j.params.get("rate2") is not None for j in jobs):     # rate_search2 only
+        cols["rate2"] = [float(j.config.stage2.rate_hz) for j in jobs]
     return cols
 
 
@@ -411,24 +415,12 @@ class SweepRunner:
             prog.diverged += rec["status"] == "diverged"
             self.on_event("job", {"record": rec, "progress": prog})
 
-    def optimum(self, kind: str, metric: str, jobs: list[Job]) -> dict[tuple, float]:
-        """Best gain per flux point among finished ``kind`` search jobs."""
-        table = hdf5.read_table(self.out)
-        best: dict[tuple, tuple[float, float]] = {}
-        by_key = {j.key: j for j in jobs}
-        for _, row in table.iterrows():
-            j = by_key.get(row["key"])
-            if j is None or row["status"] != "ok" or not np.isfinite(row[metric]):
-                continue
-            fp = flux_point(j.params)
-            g = j.params["gain1" if kind == "search1" else "gain2"]
-            if fp not in best or row[metric] < best[fp][0]:
-                best[fp] = (row[metric], g)
-        return {fp: g for fp, (_, g) in best.items()}
-
     def planned_jobs(self) -> list[Job]:
         """Jobs known without running anything (for --dry-run and the first /jobs table)."""
-        jobs = search1_jobs(self.spec, n_grid_jobs(self.spec))
+        # the stage-1 grid search is known in advance (the first round of sweep.gainsearch
+        # asks exactly these jobs); a bounded search asks its jobs as it goes
+        jobs = search1_jobs(self.spec, n_grid_jobs(self.spec)) \
+            if self.spec.gain_optimizer == "grid" else []
         if not self.spec.uses_factors:
             jobs = grid_jobs(self.spec) + jobs
         return self._filter(jobs)
@@ -477,30 +469,22 @@ class SweepRunner:
         spec = self.spec
         self.check_compatible()
         n_grid = n_grid_jobs(spec)
-        s1 = search1_jobs(spec, n_grid)
         known = self.planned_jobs()
         finished = self.prepare(known)
-        total_est = len(known) + (len(spec.gain_search2) * len({flux_point(j.params)
-                                                                for j in s1})
-                                  if "gain2_factor" in spec.axes else 0)
-        total_est += n_grid if spec.uses_factors else 0
-        total_est += n_budget_jobs(spec)
-        prog = SweepProgress(total=total_est)
+        prog = SweepProgress(total=len(known) + n_budget_jobs(spec))
         if not spec.uses_factors:
             self._execute(known, finished, prog)
             self._run_budget([j for j in known if j.kind == "grid"], known, finished, prog)
             return prog
-        self._execute(s1, finished, prog)
-        opt1 = self.optimum("search1", "wfe_stage1_nm", s1)
-        s2 = search2_jobs(spec, n_grid + len(s1), opt1)
-        self._rewrite_jobs(s1 + s2)
-        self._execute(s2, finished, prog)
-        opt2 = self.optimum("search2", "wfe_nm", s2)
-        grid = self._filter(grid_jobs(spec, opt1 if s1 else None, opt2 if s2 else None))
-        self._rewrite_jobs(grid + s1 + s2)
-        self._write_optima(opt1, opt2)
+        # gain searches (sweep.gainsearch), then the grid at factor x optimum
+        prog.total = estimate_jobs(spec) + n_grid + n_budget_jobs(spec)
+        found = run_gain_searches(self, spec, n_grid, finished, prog)
+        with self._writing():
+            hdf5.write_optima(self.out, found.optima, found.evaluations)
+        grid = self._filter(grid_jobs(spec, found.opt1, found.opt2, found.rate2))
+        self._rewrite_jobs(grid + found.jobs)
         self._execute(grid, finished, prog)
-        self._run_budget(grid, grid + s1 + s2, finished, prog)
+        self._run_budget(grid, grid + found.jobs, finished, prog)
         return prog
 
     def _run_budget(self, grid: list[Job], others: list[Job], finished: set[str],

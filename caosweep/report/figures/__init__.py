@@ -10,7 +10,8 @@ Modules: :mod:`~.common` (FigureOut, labels, views, drawing helpers), :mod:`~.sp
 ("SplitVSMag"), :mod:`~.gains` ("OptiGainCheck"), :mod:`~.vs_mag` ("RMS_STG1_STG2",
 "contrast_mag"), :mod:`~.contrast_psf` ("contrast_and_psf"), :mod:`~.wfe_series` (WFE
 against time), :mod:`~.optical_gains` ("OpticalGain"), :mod:`~.speckle` ("CORRCOEFF"),
-:mod:`~.budget` (error budget), :mod:`~.controllers` (WFE and A1 contrast per stage-2
+:mod:`~.budget` (error budget), :mod:`~.searches` (the evaluated points of the gain
+searches), :mod:`~.controllers` (WFE and A1 contrast per stage-2
 controller).  The single-configuration commands draw theirs with the
 same modules (``optical-gains --plot``, ``speckle --plot``, ``budget --plot``) and
 :mod:`~.control` (``analyze --plot``: the Sec. 2 figures).
@@ -31,12 +32,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 from caosweep.report.data import SweepData
+from caosweep.report.errorbars import degenerate_gain_grid
 from caosweep.report.figures.budget import fig_budget
 from caosweep.report.figures.common import FigureOut, beam_label, split_label, stage_views
 from caosweep.report.figures.contrast_psf import fig_contrast_psf
 from caosweep.report.figures.controllers import controllers_need, fig_controllers
 from caosweep.report.figures.gains import fig_gains, gain_axes
 from caosweep.report.figures.optical_gains import fig_optical_gains
+from caosweep.report.figures.searches import fig_gain_searches, has_evaluations
 from caosweep.report.figures.speckle import fig_speckle
 from caosweep.report.figures.split import fig_split_vs_mag
 from caosweep.report.figures.vs_mag import fig_contrast_mag, fig_wfe_vs_mag
@@ -54,8 +57,9 @@ FIGURES: tuple[tuple[str, FigureFunc, Callable[[SweepData], str]], ...] = (
      lambda d: "" if d.has_axis("split") and d.has_axis("mag")
      else "needs the axes split and mag"),
     ("OptiGainCheck", fig_gains,
-     lambda d: "" if gain_axes(d) else "needs the axes gain1 and gain2 (or gain1_factor and "
-                                       "gain2_factor)"),
+     lambda d: degenerate_gain_grid(d) if gain_axes(d)
+     else "needs the axes gain1 and gain2 (or gain1_factor and gain2_factor)"),
+    ("gain searches", fig_gain_searches, has_evaluations),
     ("RMS_STG1_STG2", fig_wfe_vs_mag,
      lambda d: "" if d.has_axis("mag") else "needs the axis mag"),
     ("contrast_and_psf", fig_contrast_psf,

@@ -12,6 +12,7 @@ from matplotlib.colors import LogNorm
 from matplotlib.patches import Circle
 
 from caosweep.report.data import PROXIMA_MAG_I, SweepData
+from caosweep.report.errorbars import draw_band, stderr_map
 from caosweep.report.figures.common import (
     FigureOut,
     beam_variants,
@@ -95,9 +96,13 @@ def fig_contrast_psf(data: SweepData, out_dir: Path, notes: list[str]) -> list[F
             v = s["view"]
             y = gather(curves, s["index"])
             ax.semilogy(sep_l, y, color=v.color, ls=v.linestyle, lw=1.8, label=v.label)
-            for a, b, cval in zip(sep_l, sep_m if sep_m is not None else sep_l * np.nan, y):
+            se = stderr_map(data, "contrast")              # report.errorbars
+            e = gather(se, s["index"]) if se is not None else np.full(len(sep_l), np.nan)
+            draw_band(ax, sep_l, y, e, v.color)
+            for a, b, cval, err in zip(sep_l, sep_m if sep_m is not None else sep_l * np.nan,
+                                       y, e):
                 rows.append({"system": v.label, "separation_lambda_d": a,
-                             "separation_mas": b, "contrast": cval})
+                             "separation_mas": b, "contrast": cval, "contrast_stderr": err})
         if math.isfinite(scale):
             ax.axvline(sep_c / scale, color="0.4", ls=":", lw=1)
             ax.text(sep_c / scale, 0.02, f" {sep_c:g} mas", transform=ax.get_xaxis_transform(),
@@ -139,7 +144,8 @@ def fig_contrast_psf(data: SweepData, out_dir: Path, notes: list[str]) -> list[F
         name = f"contrast_psf_{n + 1}"
         png, csv = save_figure(fig, out_dir, name, pd.DataFrame(rows))
         cap = (f"Left: raw contrast against separation (lambda/D below, mas above; dotted "
-               f"line at {sep_c:g} mas) for {', '.join(s['view'].label for s in systems)}. "
+               f"line at {sep_c:g} mas; bands: one standard error) for "
+               f"{', '.join(s['view'].label for s in systems)}. "
                f"Right: long-exposure perfect-coronagraph PSFs, log scale, in units of the "
                f"non-coronagraphic PSF peak (dotted circle: {sep_c:g} mas). {cfg}.")
         if "stage1" not in c["systems"] and has_stage1:

@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 
 from caosweep.report.data import SweepData
+from caosweep.report.errorbars import draw_errorbars, stderr_map
 from caosweep.report.figures.common import (
     FigureOut,
     beam_variants,
@@ -47,9 +48,12 @@ def _vs_mag(data: SweepData, out_dir: Path, notes: list[str], metric: str, name:
                 ax.plot(mags, y, ls=v.linestyle, color=v.color, marker=marker, ms=7,
                         mfc="none" if marker != "x" else v.color, mew=1.6,
                         label=f"{v.label}, {vlabel}")
-                for m, val in zip(mags, y):
+                se = stderr_map(data, v.metric)            # report.errorbars
+                e = gather(se, idx) if se is not None else np.full(len(mags), np.nan)
+                draw_errorbars(ax, mags, y, e, v.color)
+                for m, val, err in zip(mags, y, e):
                     rows.append({"panel": plabel, "beam": vlabel, "system": v.label,
-                                 "mag": m, metric: val})
+                                 "mag": m, metric: val, f"{metric}_stderr": err})
         if not any(np.isfinite(r[metric]) for r in rows if r["panel"] == plabel):
             ax.text(0.5, 0.5, "no finished job yet", transform=ax.transAxes, ha="center",
                     va="center", color="0.4", style="italic")
@@ -72,7 +76,8 @@ def _vs_mag(data: SweepData, out_dir: Path, notes: list[str], metric: str, name:
         notes.append(f"{paper}: the sweep has no stage-1-alone (stages = 1) jobs: CAO only.")
     cap = (f"{what} against the I magnitude for stage 1 alone (solid blue) and the CAO "
            f"(dashed orange); circles = grey beam splitting, crosses = dichroic; one panel "
-           f"per r0." + (f" Each point is the {note}." if note else ""))
+           f"per r0; bars: one standard error (docs/STATISTICS.md)."
+           + (f" Each point is the {note}." if note else ""))
     return [FigureOut(name, f"{what} vs magnitude", cap, paper, png, csv)]
 
 
