@@ -437,7 +437,9 @@ def test_cascade_with_controllers_given_as_transfer_functions():
     with pytest.raises(ConfigError, match="integrator gains"):
         tuning.tune_cascade_gains(p, PSD)
     with pytest.raises(ConfigError, match="controller1 / controller2 must be None"):
-        td.simulate_cascade(np.zeros(64), 4, p)
+        td.simulate_cascade_reference(np.zeros(64), 4, p)
+    with pytest.raises(ConfigError, match="controller1 must be None"):   # stage 2 only
+        td.simulate_cascade(np.zeros(64), 4, replace(base, controller1=di))
     with pytest.raises(ConfigError, match="a_0 must not be 0"):
         transfer.DiscreteController((1.0,), (0.0, 1.0))
     with pytest.raises(ConfigError, match="controller2"):

@@ -1,12 +1,15 @@
 """Stage-2 controllers beyond the integrator (issue 22): the general linear controller,
-the notch (resonant) integrator, the POL predictor, and their Sec. 2 analysis."""
+the notch (resonant) integrator, the POL predictor, and their Sec. 2 analysis (each design
+a DiscreteController, analysed as CascadeParams.controller2)."""
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from caosweep.control import general_loop as gl
+from caosweep.control import designs
 from caosweep.control import timedomain as td
 from caosweep.control.integrator import DelayedIntegrator
 from caosweep.control.linear import LinearModalController
@@ -20,7 +23,7 @@ from caosweep.control.predictive import (
     wiener_predictor,
 )
 from caosweep.control.spectra import SchematicZernikePSD
-from caosweep.control.timedomain_general import simulate_cascade_controller
+from caosweep.control.transfer import DiscreteController
 
 
 def test_linear_controller_is_the_integrator_for_b_g_a_1_minus_z():
@@ -48,12 +51,15 @@ def test_linear_controller_filters_per_mode_like_lfilter():
 
 
 def test_general_time_domain_equals_the_numba_kernel_for_the_integrator():
+    """The runtime-controller loop of simulate_cascade (a stage-2 DiscreteController) with
+    the integrator's coefficients equals the numba kernel of the integrator cascade."""
     p = CascadeParams(gain1=0.4, gain2=0.3)
     rng = np.random.default_rng(5)
     phi = rng.standard_normal(8 * 4 * 100)
     w1, w2 = rng.standard_normal(100) * 0.1, rng.standard_normal(400) * 0.1
     ref = td.simulate_cascade(phi, 8, p, w1, w2)
-    got = simulate_cascade_controller(phi, 8, p, DelayedIntegrator(1, 0.3, 2), w1, w2)
+    got = td.simulate_cascade(phi, 8, replace(p, controller2=DiscreteController.integrator(
+        0.3)), w1, w2)
     np.testing.assert_allclose(got.residual2, ref.residual2, atol=1e-12)
 
 
@@ -67,7 +73,7 @@ def _line(x, dt, f0):
 def test_notch_removes_the_line_at_m_f1_in_the_time_domain(m):
     """A sine at m F1 passes stage 1 untouched (its T1 average is zero) and reaches stage 2
     as a line at m F1: the integrator leaves |R2(m F1)| of it (1.265 and 0.8 for g2 = 0.5),
-    the notch design far less; both equal the analytic |R2| of general_loop."""
+    the notch design far less; both equal the analytic |R2| of CascadeParams.rejection."""
     p = CascadeParams(gain1=0.5, gain2=0.5)
     s = 4
     f0 = m * p.f1_hz
@@ -78,11 +84,11 @@ def test_notch_removes_the_line_at_m_f1_in_the_time_domain(m):
     amp_in = abs(_line(td.simulate_cascade(phi, s, p).residual1_t2[burn // s:], p.t2_s, f0))
     out = {}
     for name in ("integrator", "integrator_notch"):
-        des = gl.design(name, p, notch_gain=0.1, notch_radius=0.995)
-        ctl = LinearModalController(1, des.b, des.a, des.delay_frames)
-        ts = simulate_cascade_controller(phi, s, p, ctl)
+        pc = replace(p, controller2=designs.design(name, p, notch_gain=0.1,
+                                                   notch_radius=0.995))
+        ts = td.simulate_cascade(phi, s, pc)
         out[name] = abs(_line(ts.residual2_t2[burn // s:], p.t2_s, f0)) / amp_in
-        theory = abs(des.responses(np.array([f0 - 1e-9]))[1][0])
+        theory = abs(pc.rejection(2, np.array([f0 - 1e-9]))[0])
         assert out[name] == pytest.approx(theory, rel=1e-3), name
     assert out["integrator"] > 0.79
     assert out["integrator_notch"] < 0.12 * out["integrator"]     # 0.073 and 0.112
@@ -153,18 +159,20 @@ def test_analysis_notch_and_predictor_beat_the_integrator_on_the_papers_case():
     p = CascadeParams()
     psd = SchematicZernikePSD()
     ref = analyze(p, DoubleIntegratorParams(), psd).var_residual_cao
-    integ = gl.analyze_controller(p, psd, gl.design("integrator", p))
+    def report(c2):
+        return designs.analyze_controller(replace(p, controller2=c2), psd)
+
+    integ = report(designs.design("integrator", p))
     assert integ["var_residual"] == pytest.approx(ref, rel=1e-9)
-    notch = gl.analyze_controller(p, psd, gl.design("integrator_notch", p, notch_gain=0.05,
-                                                    notch_radius=0.99))
+    notch = report(designs.design("integrator_notch", p, notch_gain=0.05, notch_radius=0.99))
     assert notch["var_residual"] < 0.1 * ref
-    pred = gl.analyze_controller(p, psd, gl.design("predictive", p, psd, order=8))
+    pred = report(designs.design("predictive", p, psd, order=8))
     assert pred["var_residual"] < 0.01 * ref
 
 
 def test_margins_of_the_integrator_match_closed_forms():
     """d = 2: stable for 0 < g < 1, so kappa_high = 1/g; phase margin from |L| = 1."""
-    m = loop_margins([0.5], [1.0, -1.0], 2, 4000.0)
+    m = loop_margins(DiscreteController.integrator(0.5), 2, 4000.0)
     assert m.kappa_high == pytest.approx(2.0, rel=1e-5)
     assert m.gain_margin_db == pytest.approx(20 * np.log10(2), rel=1e-4)
     # |L| = g / |2 sin(w/2)| = 1 at w0 = 2 asin(g/2); PM = 180 - 90 - w0/2 - 2 w0 ... in deg
@@ -177,9 +185,9 @@ def test_margins_of_the_integrator_match_closed_forms():
 def test_unstable_design_is_refused_in_one_line():
     from caosweep.config import ConfigError
     p = CascadeParams(gain2=0.5)
-    des = gl.design("integrator_notch", p, notch_gain=3.0, notch_radius=0.999)
+    des = designs.design("integrator_notch", p, notch_gain=3.0, notch_radius=0.999)
     with pytest.raises(ConfigError, match="unstable") as exc:
-        gl.require_stable(des)
+        designs.require_stable(replace(p, controller2=des))
     assert "\n" not in str(exc.value)
 
 

@@ -9,20 +9,21 @@ from dataclasses import replace
 
 import typer
 
-from caosweep.control import general_loop as gl
+from caosweep.control import designs
 from caosweep.control.loops import CascadeParams
 from caosweep.control.tuning import tune_cascade_gains
 
 
 def controller_report(cascade: CascadeParams, psd, name: str, notch_gain: float,
                       notch_radius: float, predictor_order: int, tune: bool) -> dict:
-    """The document of the command (``general_loop.analyze_controller``), after tuning g1,
-    g2 for the integrator cascade when ``tune``."""
+    """The document of the command (``designs.analyze_controller`` of the cascade with the
+    design ``name`` as its ``controller2``), after tuning g1, g2 for the integrator
+    cascade when ``tune``."""
     if tune:
         cascade = tune_cascade_gains(cascade, psd).params
-    des = gl.design(name, cascade, psd, notch_gain=notch_gain, notch_radius=notch_radius,
-                    order=predictor_order)
-    doc = gl.analyze_controller(cascade, psd, des)
+    c2 = designs.design(name, cascade, psd, notch_gain=notch_gain,
+                        notch_radius=notch_radius, order=predictor_order)
+    doc = designs.analyze_controller(replace(cascade, controller2=c2), psd)
     doc.update(gain1=cascade.gain1, gain2=cascade.gain2, tuned=tune,
                noise_var=cascade.noise_var2)
     return doc
@@ -56,6 +57,6 @@ def echo_controller_report(doc: dict, json_out: bool) -> None:
 def run(cascade: CascadeParams, psd, name: str, notch_gain: float, notch_radius: float,
         predictor_order: int, tune: bool, json_out: bool) -> None:
     """The command body (errors are ConfigError, printed in one line by the CLI)."""
-    doc = controller_report(replace(cascade), psd, name, notch_gain, notch_radius,
+    doc = controller_report(cascade, psd, name, notch_gain, notch_radius,
                             predictor_order, tune)
     echo_controller_report(doc, json_out)

@@ -6,8 +6,9 @@ scalar modal control analysis.
     the simulator's loops use.
 :mod:`caosweep.control.transfer`
     Discrete single-rate transfer functions (integrator at F1 or F2, double integrator
-    with a lead-lag term, any linear controller as a
-    :class:`~caosweep.control.transfer.DiscreteController`).
+    with a lead-lag term) and the one type of a linear stage controller,
+    :class:`~caosweep.control.transfer.DiscreteController` ``C = B / A``, with the
+    spectral radius of a characteristic polynomial.
 :mod:`caosweep.control.loops`
     The loop parameters of the Sec. 2 analysis (the cascade's two stages, the double
     integrator) and their stability.
@@ -18,11 +19,18 @@ scalar modal control analysis.
     The multi-rate decomposition of the cascade (T1-averaged signal, inter-sampling
     signal, periodised and zero-order-held stage-1 residual; exact LPTV residual), the
     double integrator's PSDs and the Sec. 2 variances.
+:mod:`caosweep.control.margins`
+    Gain, phase and modulus margins of one stage's loop with a DiscreteController.
+:mod:`caosweep.control.designs`
+    The stage-2 controllers by name as DiscreteControllers and their Sec. 2 report
+    (``cao-sweep analyze --controller``): the cascade with ``CascadeParams.controller2``
+    through :mod:`~caosweep.control.multirate`, and the margins.
 :mod:`caosweep.control.tuning`
     The global tuning of the gains.
 :mod:`caosweep.control.timedomain`
-    An independent scalar multi-rate simulation on a fine time grid (numba kernel plus
-    a numpy reference) used to check the analytic spectra and variances.
+    An independent scalar multi-rate simulation on a fine time grid (numba kernel of the
+    integrators, a numpy reference, and a loop of the runtime controllers for a stage-2
+    DiscreteController) used to check the analytic spectra and variances.
 
 **Sign convention (one for the package).**  The residual is the input plus the DM,
 ``residual = phi + u`` (turbulence + DM, as in the simulator, engine/loop.py); the
@@ -35,11 +43,11 @@ depend on the sign; :mod:`~caosweep.control.integrator` and
 **Stage controllers** (Controller protocol, :mod:`~caosweep.control.base`), built by
 :func:`make_controller` from ``stageN.controller``: "integrator"
 (:class:`~caosweep.control.integrator.DelayedIntegrator`, the paper's), and for stage 2
-"integrator_notch" (:mod:`~caosweep.control.notch`, on the general
+"integrator_notch" (:mod:`~caosweep.control.notch`, run by the general
 :mod:`~caosweep.control.linear` controller) and "predictive"
-(:mod:`~caosweep.control.predictive`); their Sec. 2 analysis with margins is
-:mod:`~caosweep.control.general_loop` and :mod:`~caosweep.control.margins`
-(docs/CONTROLLERS.md).
+(:mod:`~caosweep.control.predictive`); each design is a
+:class:`~caosweep.control.transfer.DiscreteController` whose Sec. 2 analysis with margins
+is :mod:`~caosweep.control.designs` (docs/CONTROLLERS.md).
 
 The derivations are in ``docs/CONTROL.md``.
 

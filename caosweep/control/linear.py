@@ -10,8 +10,10 @@ removed by a negative command; :mod:`caosweep.control`), and the command applied
 frame k is ``u_k = c_{k-d}`` (d = ``delay_frames``), exactly as for
 :class:`~caosweep.control.integrator.DelayedIntegrator`, which is the case ``B = g``,
 ``A = 1 - z^-1``.  The loop transfer function is ``L = z^-d C``, the rejection
-``R = A / (A + z^-d B)`` and the noise transfer ``N = z^-d B / (A + z^-d B)``
-(:mod:`caosweep.control.general_loop`).
+``R = A / (A + z^-d B)`` and the noise transfer ``N = z^-d B / (A + z^-d B)``: the
+transfer function is a :class:`~caosweep.control.transfer.DiscreteController`
+(:meth:`LinearModalController.from_transfer`), whose Sec. 2 analysis is
+:mod:`caosweep.control.multirate` and :mod:`caosweep.control.margins`.
 
 The filter runs in direct form II transposed (Oppenheim and Schafer, *Discrete-Time Signal
 Processing*, Sec. 6.4), vectorised over modes: coefficient arrays have one row per mode (or
@@ -44,6 +46,14 @@ class LinearModalController:
         (shared by all modes) or (n_modes, nb) / (n_modes, na); ``a[:, 0]`` must be 1.
     delay_frames : d >= 1.
     """
+
+    @classmethod
+    def from_transfer(cls, n_modes: int, controller, delay_frames: int = 2):
+        """The runtime filter of the :class:`~caosweep.control.transfer.DiscreteController`
+        ``controller`` (same ``C`` for every mode), normalised to ``a_0 = 1``."""
+        a0 = controller.denominator[0]
+        return cls(n_modes, np.asarray(controller.numerator) / a0,
+                   np.asarray(controller.denominator) / a0, delay_frames)
 
     def __init__(self, n_modes: int, b, a, delay_frames: int = 2):
         if delay_frames < 1:

@@ -1,11 +1,15 @@
-"""Stability margins of a discrete loop ``L = z^-d B / A`` (one stage, one mode).
+"""Stability margins of one discrete loop ``L = C z^-d`` (one stage, one mode), ``C`` a
+:class:`~caosweep.control.transfer.DiscreteController` ``B / A``.
 
 * Gain margins: the loop gain may be scaled by kappa in ``(kappa_low, kappa_high)``
-  with every closed-loop pole (roots of ``A + kappa z^-d B``) inside the unit circle;
-  found by bisection on the spectral radius from kappa = 1.  ``20 log10 kappa_high`` is
-  the classical (upper) gain margin; ``kappa_low`` matters for an optical gain < 1
-  (a pyramid's), which scales the loop gain.  Unlike a Bode reading this is valid when
-  L itself has unstable poles (e.g. the predictor's ``1 / (1 - z^-d H)``).
+  with every closed-loop pole (roots of ``A + kappa z^-d B``,
+  :meth:`~caosweep.control.transfer.DiscreteController.characteristic_polynomial`) inside
+  the unit circle; found by bisection on the
+  :func:`~caosweep.control.transfer.spectral_radius` from kappa = 1.
+  ``20 log10 kappa_high`` is the classical (upper) gain margin; ``kappa_low`` matters for
+  an optical gain < 1 (a pyramid's), which scales the loop gain.  Unlike a Bode reading
+  this is valid when L itself has unstable poles (e.g. the predictor's
+  ``1 / (1 - z^-d H)``).
 * Phase margin: ``min (180 deg + arg L)`` over the unit-gain crossings ``|L| = 1`` on a
   fine frequency grid (Franklin, Powell and Workman, *Digital Control of Dynamic
   Systems*, Sec. 7.4); none (inf) if |L| never crosses 1.
@@ -17,28 +21,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.polynomial import polynomial as P
+
+from caosweep.control.transfer import DiscreteController, spectral_radius
 
 
-def characteristic_polynomial(b, a, delay_frames: int, kappa: float = 1.0) -> np.ndarray:
-    """``A(z^-1) + kappa z^-d B(z^-1)`` in ascending powers of z^-1 (= descending powers of
-    z after multiplying by z^n: its roots are the closed-loop poles)."""
-    return P.polyadd(np.asarray(a, float),
-                     kappa * np.concatenate([np.zeros(delay_frames), np.asarray(b, float)]))
+def _radius(controller: DiscreteController, delay_frames: int, kappa: float) -> float:
+    return spectral_radius(controller.characteristic_polynomial(delay_frames, kappa))
 
 
-def spectral_radius(b, a, delay_frames: int, kappa: float = 1.0) -> float:
-    """Largest closed-loop pole modulus (< 1: stable)."""
-    c = np.trim_zeros(characteristic_polynomial(b, a, delay_frames, kappa), "b")
-    return float(np.max(np.abs(np.roots(c)))) if c.size > 1 else 0.0
-
-
-def _bisect(b, a, d, lo, hi, stable_at_lo, tol=1e-6):
+def _bisect(controller, d, lo, hi, stable_at_lo, tol=1e-6):
     for _ in range(200):
         if abs(hi - lo) <= tol * max(1.0, abs(hi)):
             break
         mid = 0.5 * (lo + hi)
-        if (spectral_radius(b, a, d, mid) < 1.0) == stable_at_lo:
+        if (_radius(controller, d, mid) < 1.0) == stable_at_lo:
             lo = mid
         else:
             hi = mid
@@ -66,21 +62,20 @@ class Margins:
         return float(20 * np.log10(self.kappa_high)) if self.kappa_high > 0 else -np.inf
 
 
-def loop_margins(b, a, delay_frames: int, rate_hz: float, kappa_max: float = 100.0,
-                 n_freq: int = 20001) -> Margins:
-    """The margins of ``L = z^-d B / A`` at ``rate_hz`` (module docstring)."""
+def loop_margins(controller: DiscreteController, delay_frames: int, rate_hz: float,
+                 kappa_max: float = 100.0, n_freq: int = 20001) -> Margins:
+    """The margins of ``L = C z^-d`` at ``rate_hz`` [Hz] (module docstring)."""
     d = int(delay_frames)
-    rho = spectral_radius(b, a, d)
+    rho = _radius(controller, d, 1.0)
     if rho >= 1.0:
         lo = hi = float("nan")
     else:
-        hi = kappa_max if spectral_radius(b, a, d, kappa_max) < 1 else \
-            _bisect(b, a, d, 1.0, kappa_max, True)
-        lo = 0.0 if spectral_radius(b, a, d, 1e-9) < 1 else _bisect(b, a, d, 1.0, 1e-9, True)
+        hi = kappa_max if _radius(controller, d, kappa_max) < 1 else \
+            _bisect(controller, d, 1.0, kappa_max, True)
+        lo = 0.0 if _radius(controller, d, 1e-9) < 1 else \
+            _bisect(controller, d, 1.0, 1e-9, True)
     f = np.linspace(1e-6, 0.5, n_freq) * rate_hz
-    zi = np.exp(-2j * np.pi * f / rate_hz)
-    num = zi ** d * P.polyval(zi, np.asarray(b, float))
-    den = P.polyval(zi, np.asarray(a, float))
+    den, num = controller.polynomials(f, rate_hz, d)
     with np.errstate(divide="ignore", invalid="ignore"):
         lmag = np.abs(num / den)
         r = den / (den + num)

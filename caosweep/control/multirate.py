@@ -210,14 +210,22 @@ def gain_free_spectra(f, params: CascadeParams, psd) -> GainFreeSpectra:
                             s_bar=frame_averaged_psd(f, psd, p.t1_s))
 
 
-def exact_residual_parts(sp: GainFreeSpectra, p: CascadeParams):
-    """(|R2|^2, stage-2 input PSD from turbulence, stage-1 noise PSD, stage-2 noise PSD)."""
+def stage2_input_parts(sp: GainFreeSpectra, p: CascadeParams):
+    """(turbulence part, stage-1 noise part) of the exact time-averaged PSD of the stage-2
+    input [arb^2/Hz]: ``sum_m |G_m|^2 S_a(f + m F1)`` and ``perio(|N1|^2 s1 T1)``.  They
+    do not depend on the stage-2 controller (the stage-2 loop does not feed stage 1)."""
     t1 = p.noise_transfer(1, sp.f)
     g_m = -t1 * sp.paths
     g_m[0] += 1.0
     s_psi = np.sum(np.abs(g_m) ** 2 * sp.s_a, axis=0)
-    r2sq = np.abs(p.rejection(2, sp.f)) ** 2
     s_noise1 = np.abs(t1) ** 2 * p.noise_var1 * p.t1_s * sp.env
+    return s_psi, s_noise1
+
+
+def exact_residual_parts(sp: GainFreeSpectra, p: CascadeParams):
+    """(|R2|^2, stage-2 input PSD from turbulence, stage-1 noise PSD, stage-2 noise PSD)."""
+    s_psi, s_noise1 = stage2_input_parts(sp, p)
+    r2sq = np.abs(p.rejection(2, sp.f)) ** 2
     n2 = p.noise_transfer(2, sp.f)
     s_noise2 = np.abs(n2) ** 2 * p.noise_var2 * p.t2_s
     return r2sq, s_psi, s_noise1, s_noise2

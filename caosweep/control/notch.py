@@ -19,7 +19,7 @@ pure delay ``z^-d`` there, so the loop ``L = z^-d C`` is real and positive at th
 (negative feedback).  At the Nyquist frequency (omega = pi) the term reduces to
 ``(k / 2) cos(d pi) / (1 + rho z^-1)`` (same peak gain).  rho < 1 sets the width of each
 notch (about ``(1 - rho) F2 / pi`` Hz); k its depth and the cost in stability margins,
-which :mod:`caosweep.control.general_loop` computes.  The controller is
+which :func:`caosweep.control.margins.loop_margins` computes.  The controller is
 
     C(z) = g / (1 - z^-1) + sum_m C_m(z).
 """
@@ -30,6 +30,7 @@ import numpy as np
 from numpy.polynomial import polynomial as P
 
 from caosweep.control.linear import LinearModalController
+from caosweep.control.transfer import DiscreteController
 
 
 def line_frequencies_hz(f1_hz: float, f2_hz: float) -> np.ndarray:
@@ -60,24 +61,25 @@ def _add(b1, a1, b2, a2):
     return P.polyadd(P.polymul(b1, a2), P.polymul(b2, a1)), P.polymul(a1, a2)
 
 
-def notch_integrator_coefficients(gain: float, notch_gain: float, notch_radius: float,
-                                  f1_hz: float, f2_hz: float,
-                                  delay_frames: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """(b, a) of ``C = g / (1 - z^-1) + sum_m C_m`` with one resonant term at every line
-    m F1 in (0, F2/2] (``a[0] = 1``).  ``notch_gain = 0`` gives the plain integrator."""
+def notch_integrator(gain: float, notch_gain: float, notch_radius: float, f1_hz: float,
+                     f2_hz: float, delay_frames: int = 2) -> DiscreteController:
+    """``C = g / (1 - z^-1) + sum_m C_m`` with one resonant term at every line m F1 in
+    (0, F2/2] (``a_0 = 1``), named "integrator_notch".  ``notch_gain = 0`` gives the plain
+    integrator's coefficients."""
     b, a = np.array([float(gain)]), np.array([1.0, -1.0])
-    if notch_gain == 0:
-        return b, a
-    for f in line_frequencies_hz(f1_hz, f2_hz):
-        b, a = _add(b, a, *resonant_term(2 * np.pi * f / f2_hz, notch_gain, notch_radius,
-                                         delay_frames))
-    return b, a
+    if notch_gain != 0:
+        for f in line_frequencies_hz(f1_hz, f2_hz):
+            b, a = _add(b, a, *resonant_term(2 * np.pi * f / f2_hz, notch_gain,
+                                             notch_radius, delay_frames))
+    return DiscreteController(b, a, "integrator_notch",
+                              {"gain": gain, "notch_gain": notch_gain,
+                               "notch_radius": notch_radius})
 
 
 def make_notch_integrator(n_modes: int, gain: float, notch_gain: float, notch_radius: float,
                           f1_hz: float, f2_hz: float,
                           delay_frames: int = 2) -> LinearModalController:
     """The stage-2 controller ``integrator_notch`` (same design for every mode)."""
-    b, a = notch_integrator_coefficients(gain, notch_gain, notch_radius, f1_hz, f2_hz,
-                                         delay_frames)
-    return LinearModalController(n_modes, b, a, delay_frames)
+    return LinearModalController.from_transfer(
+        n_modes, notch_integrator(gain, notch_gain, notch_radius, f1_hz, f2_hz, delay_frames),
+        delay_frames)

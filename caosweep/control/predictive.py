@@ -25,7 +25,13 @@ POL samples are stored for frames ``[train_start, train_start + train_frames)``;
 the autocovariances (biased estimator, so the Toeplitz matrix is positive semi-definite)
 give h per mode, and from then on ``u_{k+d} = -sum_i h_i p_{k-i}``.  In transfer-function
 form (unit optical gain) the frozen loop is ``R = 1 - z^-d H(z)``, ``N = z^-d H(z)``, i.e.
-``C = H / (1 - z^-d H)`` (:mod:`caosweep.control.general_loop`).
+``C = H / (1 - z^-d H)`` (:func:`predictor_transfer`, a
+:class:`~caosweep.control.transfer.DiscreteController`).
+
+**Model design.**  For the Sec. 2 analysis (``cao-sweep analyze --controller predictive``)
+:func:`model_predictor` solves the same normal equations with the autocovariance of the
+model spectrum of the stage-2 POL sequence, ``S_psi + s2`` (the exact stage-2 input PSD of
+:mod:`caosweep.control.multirate` plus the white stage-2 noise).
 """
 
 from __future__ import annotations
@@ -34,6 +40,11 @@ from collections import deque
 
 import numpy as np
 from scipy.linalg import toeplitz
+
+from caosweep.control.loops import CascadeParams
+from caosweep.control.multirate import gain_free_spectra, stage2_input_parts
+from caosweep.control.spectra import default_grid, integrate_psd
+from caosweep.control.transfer import DiscreteController
 
 
 def autocovariance(x: np.ndarray, max_lag: int) -> np.ndarray:
@@ -61,6 +72,38 @@ def wiener_predictor(r: np.ndarray, order: int, horizon: int,
     h = np.linalg.solve(mats, rhs[..., None])[..., 0]
     err = r[:, 0] - np.einsum("ij,ij->i", h, rhs)
     return h, err
+
+
+def psd_autocovariance(f_hz, psd_values, rate_hz: float, max_lag: int) -> np.ndarray:
+    """``r_j = int S(f) cos(2 pi f j / F) df`` over the grid (trapezoid), j = 0..max_lag:
+    the autocovariance of the F-sampled sequence with two-sided PSD S [arb^2]."""
+    f = np.asarray(f_hz, dtype=float)
+    return np.array([integrate_psd(f, psd_values * np.cos(2 * np.pi * f * j / rate_hz))
+                     for j in range(max_lag + 1)])
+
+
+def predictor_transfer(h, delay_frames: int) -> DiscreteController:
+    """``C = H / (1 - z^-d H)`` for the predictor taps h (so ``R = 1 - z^-d H``), named
+    "predictive"."""
+    h = np.asarray(h, dtype=float)
+    a = np.zeros(delay_frames + h.size)
+    a[0] = 1.0
+    a[delay_frames:] -= h
+    return DiscreteController(h, a, "predictive", {"order": int(h.size)})
+
+
+def model_predictor(params: CascadeParams, psd, order: int, f_hz=None) -> DiscreteController:
+    """The stage-2 predictor of ``order`` taps designed on the model POL spectrum of the
+    loops ``params`` and the input ``psd`` (module docstring), on ``f_hz`` (default: a
+    1500-point :func:`~caosweep.control.spectra.default_grid`)."""
+    p = params
+    d = p.delay_frames
+    f = default_grid(p.f1_hz, p.f2_hz, psd, 1500) if f_hz is None else f_hz
+    s_psi, s_n1 = stage2_input_parts(gain_free_spectra(f, p, psd), p)
+    r = psd_autocovariance(f, s_psi + s_n1, p.f2_hz, order + d)
+    r[0] += p.noise_var2                         # white stage-2 noise, per frame
+    h, _ = wiener_predictor(r[None, :], order, d)
+    return predictor_transfer(h[0], d)
 
 
 class PredictiveController:

@@ -9,10 +9,22 @@ phi + u1 + u2), adds white noise, the integrator subtracts ``g y``, and the comm
 applied from frame k + d on and held (the sign convention and timing of
 :mod:`caosweep.control`, its Sec. 2 analysis and the simulator).
 
-:func:`simulate_cascade` is the numba kernel (explicit time stepping with a command
-pipeline); :func:`simulate_cascade_reference` is a numpy reference that uses the
-closed-loop transfer function ``c = -g z^-d / (1 - z^-1 + g z^-d) (y_bar + w)`` with
-``scipy.signal.lfilter``.  A test checks that both agree.
+:func:`simulate_cascade` runs it two ways, which check different things:
+
+* with integrators at both stages (``params.controller2`` None), a numba kernel (explicit
+  time stepping with a command pipeline), fast enough for the long random-process runs
+  that check the analytic spectra and variances statistically;
+* with a stage-2 :class:`~caosweep.control.transfer.DiscreteController`
+  (``params.controller2``), a Python loop over stage-2 frames that runs the loop's own
+  runtime objects (:class:`~caosweep.control.integrator.DelayedIntegrator` at stage 1,
+  :class:`~caosweep.control.linear.LinearModalController` of the design at stage 2), so it
+  checks the controller the physical loop runs against the analytic R2 (e.g. the notch
+  removing its line); slow, for short runs.  With the integrator's coefficients it equals
+  the kernel (tested).
+
+:func:`simulate_cascade_reference` is a numpy reference of the integrator cascade that
+uses the closed-loop transfer function ``c = -g z^-d / (1 - z^-1 + g z^-d) (y_bar + w)``
+with ``scipy.signal.lfilter``.  A test checks that it agrees with the kernel.
 """
 
 from __future__ import annotations
@@ -24,6 +36,8 @@ from numba import njit
 from scipy import signal
 
 from caosweep.config import ConfigError
+from caosweep.control.integrator import DelayedIntegrator
+from caosweep.control.linear import LinearModalController
 from caosweep.control.loops import CascadeParams
 
 
@@ -80,10 +94,14 @@ class CascadeTimeSeries:
         return self._frame_mean(self.residual2, self.samples_per_frame2)
 
 
-def _check_inputs(phi, samples_per_frame2, params, noise1, noise2):
-    if params.controller1 is not None or params.controller2 is not None:
-        raise ConfigError("params: the time-domain check simulates the integrators; "
-                          "controller1 / controller2 must be None")
+def _check_inputs(phi, samples_per_frame2, params, noise1, noise2, controller2=False):
+    """Validated (phi, s, w1, w2); ``controller2``: a stage-2 controller is accepted."""
+    if params.controller1 is not None or (params.controller2 is not None
+                                          and not controller2):
+        allowed = "controller1 must be None" if controller2 else \
+            "controller1 / controller2 must be None"
+        raise ConfigError(f"params: the time-domain check simulates the integrators; "
+                          f"{allowed}")
     phi = np.ascontiguousarray(phi, dtype=np.float64)
     if phi.ndim != 1:
         raise ConfigError(f"phi: must be one-dimensional, got shape {phi.shape}")
@@ -146,24 +164,55 @@ def simulate_cascade(phi, samples_per_frame2: int, params: CascadeParams,
     Stage 1: ``y1_k = mean_{frame k}(phi + u1) + w1_k``, ``x1 -= g1 y1_k``, u1 = x1 from
     frame k + d on.  Stage 2 the same at F2 on ``phi + u1 + u2`` (paper, Sec. 2.1).
 
+    With ``params.controller2`` set, stage 2 is that controller run by the loop's
+    :class:`~caosweep.control.linear.LinearModalController` (a Python loop, module
+    docstring; ``gain2`` unused).
+
     Parameters
     ----------
     phi : input on the fine grid, dt = T2 / samples_per_frame2 [arb.]; its length must be
         a multiple of ``samples_per_frame2 * n``.
     samples_per_frame2 : fine samples per stage-2 frame.
-    params : loops (rates, gains, delay); the noise variances are not used here, the
-        noise sequences are passed explicitly.
+    params : loops (rates, gains, delay, stage-2 controller); the noise variances are not
+        used here, the noise sequences are passed explicitly.
     noise1, noise2 : measurement noise per stage-1 / stage-2 frame (default zero).
 
     Returns
     -------
     CascadeTimeSeries
     """
-    phi, s, w1, w2 = _check_inputs(phi, samples_per_frame2, params, noise1, noise2)
+    phi, s, w1, w2 = _check_inputs(phi, samples_per_frame2, params, noise1, noise2,
+                                   controller2=True)
+    if params.controller2 is not None:
+        return _simulate_runtime_controllers(phi, s, params, w1, w2)
     res1, res2 = _cascade_kernel(phi, s, params.ratio, float(params.gain1),
                                  float(params.gain2), int(params.delay_frames), w1, w2)
     return CascadeTimeSeries(dt_s=params.t2_s / s, params=params, samples_per_frame2=s,
                              phi=phi, residual1=res1, residual2=res2)
+
+
+def _simulate_runtime_controllers(phi, s, params: CascadeParams, w1, w2):
+    """The fine-grid cascade stepped frame by frame with the loop's runtime controllers:
+    stage 1 a DelayedIntegrator, stage 2 the LinearModalController of
+    ``params.controller2`` (validated inputs of :func:`simulate_cascade`)."""
+    n = params.ratio
+    ctl1 = DelayedIntegrator(1, params.gain1, params.delay_frames)
+    ctl2 = LinearModalController.from_transfer(1, params.controller2, params.delay_frames)
+    cells = phi.reshape(-1, s)
+    res1 = np.empty_like(cells)
+    res2 = np.empty_like(cells)
+    acc1 = 0.0
+    for j in range(cells.shape[0]):
+        r1 = cells[j] + ctl1.applied[0]
+        r2 = r1 + ctl2.applied[0]
+        res1[j], res2[j] = r1, r2
+        acc1 += r1.sum()
+        ctl2.step(np.array([r2.mean() + w2[j]]))
+        if j % n == n - 1:
+            ctl1.step(np.array([acc1 / (s * n) + w1[j // n]]))
+            acc1 = 0.0
+    return CascadeTimeSeries(dt_s=params.t2_s / s, params=params, samples_per_frame2=s,
+                             phi=phi, residual1=res1.ravel(), residual2=res2.ravel())
 
 
 def _closed_loop_command(y_bar, w, gain, delay):

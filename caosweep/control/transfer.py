@@ -19,7 +19,7 @@ Adaptive Optics in Astronomy, ch. 6).  Derivations: ``docs/CONTROL.md``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -168,11 +168,17 @@ class DiscreteController:
     ``C(z) = B(z^-1) / A(z^-1)``, the frame delay z^-d kept apart: open loop
     ``L = C z^-d``, rejection ``R = A / (A + B z^-d)``, noise ``N = B z^-d / (A + B z^-d)``
     (the package's sign convention: the command is ``-C z^-d`` times the measurement).
+    The one type of a linear stage controller: the integrator, the double integrator and
+    the stage-2 designs (:mod:`~caosweep.control.notch`, :mod:`~caosweep.control.predictive`)
+    are all one; :class:`~caosweep.control.loops.CascadeParams` takes it as ``controller2``
+    and :class:`~caosweep.control.linear.LinearModalController` runs it in the loop.
 
     Attributes
     ----------
     numerator : b_0, b_1, ... (coefficients of z^0, z^-1, ...).
     denominator : a_0, a_1, ... (a_0 != 0).
+    name, parameters : what the design is called and the values it was made from (for
+        reports and error messages; not part of equality).
 
     The integrator ``x_k = x_{k-1} - g y_k`` is ``B = g``, ``A = 1 - z^-1``
     (:meth:`integrator`); the double integrator with lead-lag of the paper's Sec. 2.2 is
@@ -181,6 +187,8 @@ class DiscreteController:
 
     numerator: tuple[float, ...]
     denominator: tuple[float, ...]
+    name: str = field(default="linear", compare=False)
+    parameters: dict = field(default_factory=dict, compare=False)
 
     def __post_init__(self):
         for name in ("numerator", "denominator"):
@@ -195,45 +203,51 @@ class DiscreteController:
             object.__setattr__(self, name, v)
         if self.denominator[0] == 0:
             raise ConfigError("denominator: the first coefficient a_0 must not be 0")
+        object.__setattr__(self, "parameters", dict(self.parameters))
 
     @classmethod
     def integrator(cls, gain: float) -> DiscreteController:
         """``C = g / (1 - z^-1)``."""
-        return cls((gain,), (1.0, -1.0))
+        return cls((gain,), (1.0, -1.0), "integrator", {"gain": gain})
 
     @classmethod
     def double_integrator(cls, gain: float, alpha: float) -> DiscreteController:
         """``C = g (1 + alpha (1 - z^-1)) / (1 - z^-1)^2`` (paper, Sec. 2.2)."""
-        return cls((gain * (1.0 + alpha), -gain * alpha), (1.0, -2.0, 1.0))
+        return cls((gain * (1.0 + alpha), -gain * alpha), (1.0, -2.0, 1.0),
+                   "double_integrator", {"gain": gain, "alpha": alpha})
 
-    def _polys(self, f_hz, rate_hz: float, delay_frames: int):
+    def polynomials(self, f_hz, rate_hz: float, delay_frames: int = 2):
+        """``(A, B z^-d)`` on the unit circle at ``f_hz`` [Hz]: ``L = B z^-d / A``."""
         zi = z_inverse(f_hz, rate_hz)
         a = np.polyval(self.denominator[::-1], zi)
-        b = np.polyval(self.numerator[::-1], zi) * zi ** delay_frames
+        b = zi ** delay_frames * np.polyval(self.numerator[::-1], zi)
         return a, b
 
     def open_loop(self, f_hz, rate_hz: float, delay_frames: int = 2) -> np.ndarray:
         """``L = C z^-d`` on the unit circle at ``f_hz`` [Hz] (infinite at a pole of C)."""
-        a, b = self._polys(f_hz, rate_hz, delay_frames)
+        a, b = self.polynomials(f_hz, rate_hz, delay_frames)
         with np.errstate(divide="ignore", invalid="ignore"):
             return b / a
 
     def rtf(self, f_hz, rate_hz: float, delay_frames: int = 2) -> np.ndarray:
         """Rejection ``R = 1 / (1 + L) = A / (A + B z^-d)`` at ``f_hz`` [Hz]."""
-        a, b = self._polys(f_hz, rate_hz, delay_frames)
+        a, b = self.polynomials(f_hz, rate_hz, delay_frames)
         return a / (a + b)
 
     def ntf(self, f_hz, rate_hz: float, delay_frames: int = 2) -> np.ndarray:
         """Noise propagation ``N = L / (1 + L) = B z^-d / (A + B z^-d)`` at ``f_hz`` [Hz]."""
-        a, b = self._polys(f_hz, rate_hz, delay_frames)
+        a, b = self.polynomials(f_hz, rate_hz, delay_frames)
         return b / (a + b)
 
-    def characteristic_polynomial(self, delay_frames: int = 2) -> np.ndarray:
-        """``z^N (A(z^-1) + B(z^-1) z^-d)`` in descending powers of z, N the largest power
-        of z^-1: its roots are the closed-loop poles (stable inside the unit circle).  For
-        the integrator it is :func:`integrator_characteristic_polynomial`."""
+    def characteristic_polynomial(self, delay_frames: int = 2,
+                                  loop_gain: float = 1.0) -> np.ndarray:
+        """``z^N (A(z^-1) + kappa B(z^-1) z^-d)`` in descending powers of z (kappa =
+        ``loop_gain``, a factor on the loop gain), N the largest power of z^-1: its roots
+        are the closed-loop poles (stable inside the unit circle, :func:`spectral_radius`).
+        For the integrator and kappa = 1 it is
+        :func:`integrator_characteristic_polynomial`."""
         a, b = np.asarray(self.denominator), np.asarray(self.numerator)
         p = np.zeros(max(a.size, b.size + delay_frames))
         p[:a.size] += a
-        p[delay_frames:delay_frames + b.size] += b
+        p[delay_frames:delay_frames + b.size] += loop_gain * b
         return p
