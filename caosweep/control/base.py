@@ -7,10 +7,13 @@ package's residual convention, residual = turbulence + DM: a positive mode is re
 negative command) and receives the modal command for the next frame.  The pure frame delay
 of the stage (``delay_frames``) is part of the controller, so for the integrator
 ``u_{k+1} = c_{k+1-d}`` with ``c_k = c_{k-1} - g m_k`` (docs/CONTROL.md).
+:class:`FrameDelay` is that delay line, shared by the runtime controllers (integrator,
+linear, predictive).
 """
 
 from __future__ import annotations
 
+from collections import deque
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -30,3 +33,29 @@ class Controller(Protocol):
     def step(self, measurement: np.ndarray) -> np.ndarray:
         """Close the current frame with its modal measurement; return the command for the
         next frame, (n_modes,)."""
+
+
+class FrameDelay:
+    """The pure frame delay every runtime stage controller ends with: the command ``c_k``
+    computed at the end of frame k is applied during frame k + d and held
+    (``u_{k+1} = c_{k+1-d}``, module docstring).  A controller calls :meth:`_init_delay`
+    in its constructor and returns :meth:`_delay` of ``c_k`` from its ``step``."""
+
+    def _init_delay(self, n_modes: int, delay_frames: int) -> None:
+        if delay_frames < 1:
+            raise ValueError("delay_frames: must be >= 1")
+        self.n_modes = int(n_modes)
+        self.delay_frames = int(delay_frames)
+        # commands for the next delay_frames frames, oldest first
+        self._pipeline = deque([np.zeros(self.n_modes) for _ in range(self.delay_frames)])
+
+    @property
+    def applied(self) -> np.ndarray:
+        """Command u_k applied during the current frame."""
+        return self._pipeline[0]
+
+    def _delay(self, command: np.ndarray) -> np.ndarray:
+        """Queue ``c_k``; return the command of the next frame, u_{k+1}."""
+        self._pipeline.popleft()
+        self._pipeline.append(command)
+        return self._pipeline[0]

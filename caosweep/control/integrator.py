@@ -15,12 +15,12 @@ loop is stable for 0 < g < 1 (poles of z^2 - z + g).
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 
+from caosweep.control.base import FrameDelay
 
-class DelayedIntegrator:
+
+class DelayedIntegrator(FrameDelay):
     """Modal integrator ``c <- c - g m`` whose output is delayed by ``delay_frames``.
 
     The residual convention is ``residual = turbulence + DM`` (the package's one sign
@@ -29,24 +29,12 @@ class DelayedIntegrator:
     """
 
     def __init__(self, n_modes: int, gain: float, delay_frames: int = 2):
-        if delay_frames < 1:
-            raise ValueError("delay_frames: must be >= 1")
-        self.n_modes = int(n_modes)
+        self._init_delay(n_modes, delay_frames)
         self.gain = float(gain)
-        self.delay_frames = int(delay_frames)
         self.state = np.zeros(n_modes)
-        # commands for the next delay_frames frames, oldest first
-        self._pipeline = deque([np.zeros(n_modes) for _ in range(self.delay_frames)])
-
-    @property
-    def applied(self) -> np.ndarray:
-        """Command u_k to apply during the current frame."""
-        return self._pipeline[0]
 
     def step(self, measurement: np.ndarray) -> np.ndarray:
         """Close the current frame with its measurement m_k; return the command for the
         next frame, u_{k+1}."""
         self.state = self.state - self.gain * measurement
-        self._pipeline.popleft()
-        self._pipeline.append(self.state.copy())
-        return self._pipeline[0]
+        return self._delay(self.state.copy())

@@ -22,9 +22,9 @@ one row shared by all modes).
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
+
+from caosweep.control.base import FrameDelay
 
 
 def _rows(coefs, n_modes: int, name: str) -> np.ndarray:
@@ -35,7 +35,7 @@ def _rows(coefs, n_modes: int, name: str) -> np.ndarray:
     return np.broadcast_to(c, (n_modes, c.shape[1])).copy()
 
 
-class LinearModalController:
+class LinearModalController(FrameDelay):
     """Per-mode ``c = -(B/A) m``, applied ``delay_frames`` frames later (Controller protocol,
     :mod:`caosweep.control.base`).
 
@@ -56,10 +56,7 @@ class LinearModalController:
                    np.asarray(controller.denominator) / a0, delay_frames)
 
     def __init__(self, n_modes: int, b, a, delay_frames: int = 2):
-        if delay_frames < 1:
-            raise ValueError("delay_frames: must be >= 1")
-        self.n_modes = int(n_modes)
-        self.delay_frames = int(delay_frames)
+        self._init_delay(n_modes, delay_frames)
         b = _rows(b, self.n_modes, "b")
         a = _rows(a, self.n_modes, "a")
         if not np.allclose(a[:, 0], 1.0):
@@ -71,12 +68,6 @@ class LinearModalController:
         self.a[:, :a.shape[1]] = a
         self._s = np.zeros((self.n_modes, max(order - 1, 1)))   # DF-II-T state
         self.output = np.zeros(self.n_modes)                    # last c_k
-        self._pipeline = deque([np.zeros(self.n_modes) for _ in range(self.delay_frames)])
-
-    @property
-    def applied(self) -> np.ndarray:
-        """Command u_k applied during the current frame."""
-        return self._pipeline[0]
 
     def filter(self, measurement: np.ndarray) -> np.ndarray:
         """One step of ``y = (B/A) m`` per mode (direct form II transposed); returns y."""
@@ -92,6 +83,4 @@ class LinearModalController:
     def step(self, measurement: np.ndarray) -> np.ndarray:
         """Close the current frame with m_k; return u_{k+1}."""
         self.output = -self.filter(measurement)
-        self._pipeline.popleft()
-        self._pipeline.append(self.output.copy())
-        return self._pipeline[0]
+        return self._delay(self.output.copy())

@@ -22,23 +22,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from caosweep.control.transfer import DiscreteController, spectral_radius
+from caosweep.control.transfer import DiscreteController, spectral_radius, stability_limit
 
 
 def _radius(controller: DiscreteController, delay_frames: int, kappa: float) -> float:
     return spectral_radius(controller.characteristic_polynomial(delay_frames, kappa))
 
 
-def _bisect(controller, d, lo, hi, stable_at_lo, tol=1e-6):
-    for _ in range(200):
-        if abs(hi - lo) <= tol * max(1.0, abs(hi)):
-            break
-        mid = 0.5 * (lo + hi)
-        if (_radius(controller, d, mid) < 1.0) == stable_at_lo:
-            lo = mid
-        else:
-            hi = mid
-    return lo
+def _bisect(controller, d, stable_x, unstable_x, tol=1e-6):
+    return stability_limit(lambda kappa: _radius(controller, d, kappa), stable_x, unstable_x,
+                           atol=tol, rtol=tol)
 
 
 @dataclass(frozen=True)
@@ -71,9 +64,9 @@ def loop_margins(controller: DiscreteController, delay_frames: int, rate_hz: flo
         lo = hi = float("nan")
     else:
         hi = kappa_max if _radius(controller, d, kappa_max) < 1 else \
-            _bisect(controller, d, 1.0, kappa_max, True)
+            _bisect(controller, d, 1.0, kappa_max)
         lo = 0.0 if _radius(controller, d, 1e-9) < 1 else \
-            _bisect(controller, d, 1.0, 1e-9, True)
+            _bisect(controller, d, 1.0, 1e-9)
     f = np.linspace(1e-6, 0.5, n_freq) * rate_hz
     den, num = controller.polynomials(f, rate_hz, d)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -36,11 +36,10 @@ model spectrum of the stage-2 POL sequence, ``S_psi + s2`` (the exact stage-2 in
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 from scipy.linalg import toeplitz
 
+from caosweep.control.base import FrameDelay
 from caosweep.control.loops import CascadeParams
 from caosweep.control.multirate import gain_free_spectra, stage2_input_parts
 from caosweep.control.spectra import default_grid, integrate_psd
@@ -106,7 +105,7 @@ def model_predictor(params: CascadeParams, psd, order: int, f_hz=None) -> Discre
     return predictor_transfer(h[0], d)
 
 
-class PredictiveController:
+class PredictiveController(FrameDelay):
     """Integrator during training, then per-mode POL Wiener predictor (module docstring);
     implements the Controller protocol (:mod:`caosweep.control.base`).
 
@@ -119,13 +118,10 @@ class PredictiveController:
 
     def __init__(self, n_modes: int, gain: float, order: int, train_start_frames: int,
                  train_frames: int, delay_frames: int = 2):
-        if delay_frames < 1:
-            raise ValueError("delay_frames: must be >= 1")
+        self._init_delay(n_modes, delay_frames)
         if train_frames <= order + delay_frames:
             raise ValueError(f"train_frames: must exceed order + delay = "
                              f"{order + delay_frames}, got {train_frames}")
-        self.n_modes = int(n_modes)
-        self.delay_frames = int(delay_frames)
         self.gain = float(gain)
         self.order = int(order)
         self.train_start = int(train_start_frames)
@@ -136,12 +132,6 @@ class PredictiveController:
         self.prediction_error_var: np.ndarray | None = None
         self._train = np.zeros((self.n_modes, self.train_frames))
         self._hist = np.zeros((self.n_modes, self.order))   # p_k, p_{k-1}, ...
-        self._pipeline = deque([np.zeros(self.n_modes) for _ in range(self.delay_frames)])
-
-    @property
-    def applied(self) -> np.ndarray:
-        """Command u_k applied during the current frame."""
-        return self._pipeline[0]
 
     @property
     def frozen(self) -> bool:
@@ -156,7 +146,7 @@ class PredictiveController:
     def step(self, measurement: np.ndarray) -> np.ndarray:
         """Close frame k with m_k; return u_{k+1}."""
         m = np.asarray(measurement, dtype=np.float64)
-        pol = m - self._pipeline[0]
+        pol = m - self.applied
         self._hist = np.roll(self._hist, 1, axis=1)
         self._hist[:, 0] = pol
         i = self.frame - self.train_start
@@ -170,6 +160,4 @@ class PredictiveController:
         else:
             cmd = -np.einsum("ij,ij->i", self.coefficients, self._hist)
         self.frame += 1
-        self._pipeline.popleft()
-        self._pipeline.append(cmd)
-        return self._pipeline[0]
+        return self._delay(cmd)

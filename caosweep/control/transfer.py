@@ -152,10 +152,21 @@ def integrator_max_stable_gain(delay_frames: int = 2, tol: float = 1e-10) -> flo
     Bisection on the spectral radius of :func:`integrator_characteristic_polynomial`;
     known values: 2 (d = 1), 1 (d = 2), (sqrt(5) - 1) / 2 (d = 3).
     """
-    lo, hi = 0.0, 2.0
-    while hi - lo > tol:
+    return stability_limit(
+        lambda g: spectral_radius(integrator_characteristic_polynomial(g, delay_frames)),
+        0.0, 2.0, atol=tol)
+
+
+def stability_limit(radius, stable_x: float, unstable_x: float, atol: float,
+                    rtol: float = 0.0) -> float:
+    """Bisection for the stability boundary of a loop parameter x between ``stable_x`` and
+    ``unstable_x`` (either order), ``radius(x)`` the spectral radius of the closed loop
+    (< 1 stable); stops when the bracket is within ``max(atol, rtol |hi|)`` and returns
+    its stable end."""
+    lo, hi = stable_x, unstable_x
+    while abs(hi - lo) > max(atol, rtol * abs(hi)):
         mid = 0.5 * (lo + hi)
-        if spectral_radius(integrator_characteristic_polynomial(mid, delay_frames)) < 1.0:
+        if radius(mid) < 1.0:
             lo = mid
         else:
             hi = mid
