@@ -25,15 +25,25 @@ POL samples are stored for frames ``[train_start, train_start + train_frames)``;
 the autocovariances (biased estimator, so the Toeplitz matrix is positive semi-definite)
 give h per mode, and from then on ``u_{k+d} = -sum_i h_i p_{k-i}``.  In transfer-function
 form (unit optical gain) the frozen loop is ``R = 1 - z^-d H(z)``, ``N = z^-d H(z)``, i.e.
-``C = H / (1 - z^-d H)`` (:mod:`caosweep.control.general_loop`).
+``C = H / (1 - z^-d H)`` (:func:`predictor_transfer`, a
+:class:`~caosweep.control.transfer.DiscreteController`).
+
+**Model design.**  For the Sec. 2 analysis (``cao-sweep analyze --controller predictive``)
+:func:`model_predictor` solves the same normal equations with the autocovariance of the
+model spectrum of the stage-2 POL sequence, ``S_psi + s2`` (the exact stage-2 input PSD of
+:mod:`caosweep.control.multirate` plus the white stage-2 noise).
 """
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 from scipy.linalg import toeplitz
+
+from caosweep.control.base import FrameDelay
+from caosweep.control.loops import CascadeParams
+from caosweep.control.multirate import gain_free_spectra, stage2_input_parts
+from caosweep.control.spectra import default_grid, integrate_psd
+from caosweep.control.transfer import DiscreteController
 
 
 def autocovariance(x: np.ndarray, max_lag: int) -> np.ndarray:
@@ -63,7 +73,39 @@ def wiener_predictor(r: np.ndarray, order: int, horizon: int,
     return h, err
 
 
-class PredictiveController:
+def psd_autocovariance(f_hz, psd_values, rate_hz: float, max_lag: int) -> np.ndarray:
+    """``r_j = int S(f) cos(2 pi f j / F) df`` over the grid (trapezoid), j = 0..max_lag:
+    the autocovariance of the F-sampled sequence with two-sided PSD S [arb^2]."""
+    f = np.asarray(f_hz, dtype=float)
+    return np.array([integrate_psd(f, psd_values * np.cos(2 * np.pi * f * j / rate_hz))
+                     for j in range(max_lag + 1)])
+
+
+def predictor_transfer(h, delay_frames: int) -> DiscreteController:
+    """``C = H / (1 - z^-d H)`` for the predictor taps h (so ``R = 1 - z^-d H``), named
+    "predictive"."""
+    h = np.asarray(h, dtype=float)
+    a = np.zeros(delay_frames + h.size)
+    a[0] = 1.0
+    a[delay_frames:] -= h
+    return DiscreteController(h, a, "predictive", {"order": int(h.size)})
+
+
+def model_predictor(params: CascadeParams, psd, order: int, f_hz=None) -> DiscreteController:
+    """The stage-2 predictor of ``order`` taps designed on the model POL spectrum of the
+    loops ``params`` and the input ``psd`` (module docstring), on ``f_hz`` (default: a
+    1500-point :func:`~caosweep.control.spectra.default_grid`)."""
+    p = params
+    d = p.delay_frames
+    f = default_grid(p.f1_hz, p.f2_hz, psd, 1500) if f_hz is None else f_hz
+    s_psi, s_n1 = stage2_input_parts(gain_free_spectra(f, p, psd), p)
+    r = psd_autocovariance(f, s_psi + s_n1, p.f2_hz, order + d)
+    r[0] += p.noise_var2                         # white stage-2 noise, per frame
+    h, _ = wiener_predictor(r[None, :], order, d)
+    return predictor_transfer(h[0], d)
+
+
+class PredictiveController(FrameDelay):
     """Integrator during training, then per-mode POL Wiener predictor (module docstring);
     implements the Controller protocol (:mod:`caosweep.control.base`).
 
@@ -76,13 +118,10 @@ class PredictiveController:
 
     def __init__(self, n_modes: int, gain: float, order: int, train_start_frames: int,
                  train_frames: int, delay_frames: int = 2):
-        if delay_frames < 1:
-            raise ValueError("delay_frames: must be >= 1")
+        self._init_delay(n_modes, delay_frames)
         if train_frames <= order + delay_frames:
             raise ValueError(f"train_frames: must exceed order + delay = "
                              f"{order + delay_frames}, got {train_frames}")
-        self.n_modes = int(n_modes)
-        self.delay_frames = int(delay_frames)
         self.gain = float(gain)
         self.order = int(order)
         self.train_start = int(train_start_frames)
@@ -93,12 +132,6 @@ class PredictiveController:
         self.prediction_error_var: np.ndarray | None = None
         self._train = np.zeros((self.n_modes, self.train_frames))
         self._hist = np.zeros((self.n_modes, self.order))   # p_k, p_{k-1}, ...
-        self._pipeline = deque([np.zeros(self.n_modes) for _ in range(self.delay_frames)])
-
-    @property
-    def applied(self) -> np.ndarray:
-        """Command u_k applied during the current frame."""
-        return self._pipeline[0]
 
     @property
     def frozen(self) -> bool:
@@ -113,7 +146,7 @@ class PredictiveController:
     def step(self, measurement: np.ndarray) -> np.ndarray:
         """Close frame k with m_k; return u_{k+1}."""
         m = np.asarray(measurement, dtype=np.float64)
-        pol = m - self._pipeline[0]
+        pol = m - self.applied
         self._hist = np.roll(self._hist, 1, axis=1)
         self._hist[:, 0] = pol
         i = self.frame - self.train_start
@@ -127,6 +160,4 @@ class PredictiveController:
         else:
             cmd = -np.einsum("ij,ij->i", self.coefficients, self._hist)
         self.frame += 1
-        self._pipeline.popleft()
-        self._pipeline.append(cmd)
-        return self._pipeline[0]
+        return self._delay(cmd)
