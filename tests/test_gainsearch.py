@@ -126,3 +126,87 @@ def test_joint_optimum_by_coordinate_descent(tmp_path, env_cache):
     # the joint optimum is the best CAO point seen, never worse than the individual one
     assert row["wfe_joint_nm"] <= row["wfe_opt_nm"]
     assert row["wfe_joint_nm"] == pytest.approx(min(joint["wfe_nm"].min(), row["wfe_opt_nm"]))
+
+
+def _run_fp(tmp_path, name, optimizer, mag=10.0, duration=0.06, xtol=0.05):
+    spec = parse_spec_text(small_spec_text(
+        axes=f"mag = [{mag}]\ngain1_factor = [1.0]\ngain2_factor = [1.0]\nstages = [2]",
+        duration=duration, extra_sweep=f'gain_optimizer = "{optimizer}"\ngain_xtol = {xtol}'),
+        str(tmp_path / f"{name}.toml"))
+    out = tmp_path / f"{name}.h5"
+    SweepRunner(spec, out, n_jobs=1).run()
+    t = read_table(out)
+    return read_optima(out).iloc[0], read_optima_evaluations(out), t, spec, out
+
+
+def test_analytic_seeded_search_matches_bounded_with_fewer_jobs(tmp_path, env_cache):
+    """gain_optimizer = "analytic": the analytic tier proposes each optimum, the physical
+    golden section refines it on +-gain_bracket; on this case (I = 10, small system) it
+    finds the full bounded search's optimum within gain_xtol with about half the jobs."""
+    xtol = 0.05
+    a, ev, ta, spec, out = _run_fp(tmp_path, "a", "analytic")
+    b, _, tb, _, _ = _run_fp(tmp_path, "b", "bounded")
+    assert a["analytic1_status"] == "ok" and a["analytic2_status"] == "ok"
+    assert abs(a["gain1_opt"] - b["gain1_opt"]) <= xtol
+    assert abs(a["gain2_opt"] - b["gain2_opt"]) <= xtol
+    # the physical search ran inside the bracket around the analytic proposal
+    for s in (1, 2):
+        lo, hi, g = a[f"refine{s}_lo"], a[f"refine{s}_hi"], a[f"gain{s}_analytic"]
+        assert lo == pytest.approx(max(0.0, g - spec.gain_bracket), abs=1e-4)
+        assert hi == pytest.approx(min(1.0, g + spec.gain_bracket), abs=1e-4)
+        phys = ev[(ev["search"] == f"search{s}") & (ev["key"] != "")]
+        assert ((phys["gain"] >= lo - 1e-9) & (phys["gain"] <= hi + 1e-9)).all()
+        assert a[f"n_eval{s}"] == len(phys) == n_evaluations(lo, hi, xtol)
+    # the analytic points are stored (key "", no physical job) and counted
+    for s in (1, 2):
+        an = ev[ev["search"] == f"analytic{s}"]
+        assert (an["key"] == "").all() and len(an) >= a[f"n_analytic{s}"]
+        assert a[f"gain{s}_analytic"] in set(an["gain"])
+    n_phys = lambda t: int(t["kind"].isin(["search1", "search2"]).sum())  # noqa: E731
+    assert n_phys(ta) == a["n_eval1"] + a["n_eval2"]
+    assert n_phys(tb) == 2 * n_evaluations(0, 1, xtol)
+    assert n_phys(ta) < n_phys(tb) < 2 * n_phys(ta) + 1
+    print(f"\nphysical search jobs per flux point: bounded {n_phys(tb)}, analytic-seeded "
+          f"{n_phys(ta)} (+{a['n_analytic1'] + a['n_analytic2']} analytic); grid lists "
+          f"{len(spec.gain_search1) + len(spec.gain_search2)}")
+    # a resumed sweep replays the analytic proposals and the searches: no new job
+    n_rows = len(ta)
+    prog = SweepRunner(spec, out, n_jobs=1).run()
+    assert prog.skipped == prog.done and len(read_table(out)) == n_rows
+
+
+def test_analytic_divergence_falls_back_to_full_bounded_search(tmp_path, env_cache,
+                                                               monkeypatch):
+    """Where the analytic tier diverges at every gain (as at faint CAO today), the stage
+    falls back to the full bounded search on [0, gain_max] and /optima says so."""
+    from types import SimpleNamespace
+
+    import caosweep.analytic
+
+    real = caosweep.analytic.simulate
+
+    def diverged(cfg, cache_dir=None):   # the CAO diverges, stage 1 alone is modelled
+        if cfg.run.stages == 2:
+            return SimpleNamespace(status="diverged", wfe_nm=math.nan,
+                                   wfe_stage1_nm=math.nan)
+        return real(cfg, cache_dir=cache_dir)
+
+    monkeypatch.setattr(caosweep.analytic, "simulate", diverged)
+    a, ev, t, spec, _ = _run_fp(tmp_path, "f", "analytic", mag=8.0, duration=0.04, xtol=0.3)
+    assert a["analytic1_status"] == "ok"
+    assert a["analytic2_status"] == "diverged: full bounded search"
+    assert math.isnan(a["gain2_analytic"])
+    assert (a["refine2_lo"], a["refine2_hi"]) == (0.0, 1.0)
+    assert a["n_eval2"] == n_evaluations(0, 1, 0.3)
+    assert math.isfinite(a["gain2_opt"])
+    assert ev[ev["search"] == "analytic2"]["wfe_nm"].isna().all()
+
+
+def test_spec_gain_bracket():
+    s = parse_spec_text(small_spec_text(extra_sweep='gain_optimizer = "analytic"\n'
+                                                    'gain_bracket = 0.2'))
+    assert s.gain_optimizer == "analytic" and s.gain_bracket == 0.2
+    assert s.search_options() == {"gain_optimizer": "analytic", "gain_bracket": 0.2}
+    for bad in ("gain_bracket = 0", "gain_bracket = 1.5", 'gain_bracket = "x"'):
+        with pytest.raises(SpecError, match="sweep.gain_bracket"):
+            parse_spec_text(small_spec_text(extra_sweep=bad), "s.toml")

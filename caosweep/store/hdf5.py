@@ -469,7 +469,9 @@ def write_optima(path: Path, columns: dict[str, list],
                  evaluations: dict[str, list] | None = None) -> None:
     """Replace /optima by ``columns`` (mag, r0, beam, split, gain1_opt, gain2_opt: one
     entry per flux point; ``beam`` as strings; the bounded search adds rate2_opt,
-    wfe_stage1_opt_nm, wfe_opt_nm, stage2_off, n_eval1, n_eval2) and, if given, the group
+    wfe_stage1_opt_nm, wfe_opt_nm, stage2_off, n_eval1, n_eval2; the analytic-seeded one
+    gain1/2_analytic, analytic1/2_status (strings), n_analytic1/2, refine1/2_lo/hi) and, if
+    given, the group
     /optima/evaluations by ``evaluations`` (one entry per evaluated point:
     sweep.gainsearch)."""
     with open_write(path) as f:
@@ -479,7 +481,7 @@ def write_optima(path: Path, columns: dict[str, list],
         for group, cols in ((g, columns), (g.create_group("evaluations")
                                            if evaluations else None, evaluations or {})):
             for name, values in cols.items():
-                if name in ("beam", "key", "search"):
+                if name in ("beam", "key", "search") or name.endswith("_status"):
                     group.create_dataset(name, data=[str(v) for v in values], dtype=_STR)
                 else:
                     group.create_dataset(name, data=values)

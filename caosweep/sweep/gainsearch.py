@@ -1,7 +1,7 @@
 """The gain searches of a sweep (gain factor axes) as rounds of jobs: the grid lists
 ``gain_search1/2`` (one round per stage: the jobs of previous versions, same keys and
-indices), the bounded search (``gain_optimizer = "bounded"``), ``rate_search2`` and
-``joint_gains``.
+indices), the bounded search (``gain_optimizer = "bounded"``), the analytic-seeded search
+(``gain_optimizer = "analytic"``), ``rate_search2`` and ``joint_gains``.
 
 Per flux point (magnitude, r0, beam, split; sweep.expand.search_points):
 
@@ -15,6 +15,22 @@ Per flux point (magnitude, r0, beam, split; sweep.expand.search_points):
    job and competes with the searched gains (at the configured rate only, see
    :func:`_off_rate`).  The rate and gain of lowest WFE win (the first rate listed on a
    tie).
+
+With ``gain_optimizer = "analytic"`` each stage's search is seeded by the analytic tier
+(caosweep.analytic, docs/ANALYTIC.md): per flux point (and rate) a golden section on the
+analytic objective over the whole range ``[0, gain_max]`` to ``min(gain_xtol,
+ANALYTIC_XTOL)`` (well under a second per evaluation, run in the parent) proposes the
+optimum ``g_a`` (stage 2: with the physical stage-1 optimum, gain 0 = the analytic stage-1
+WFE a candidate), and the physical golden section then runs on ``[max(0, g_a - w),
+min(gain_max, g_a + w)]`` (``w`` = ``gain_bracket``) to ``gain_xtol``.  Where the analytic
+model has no finite value at any searched gain (status "diverged", e.g. a faint CAO whose
+pyramid optical gain has no fixed point) or raises, that stage falls back to the full
+bounded search; /optima says which (``analytic1_status`` / ``analytic2_status``: "ok",
+"diverged: full bounded search", "failed: full bounded search") and holds the proposals
+(``gain1_analytic``, ``gain2_analytic``), the analytic evaluations (``n_analytic1``,
+``n_analytic2``) and the physical brackets (``refine1_lo`` ... ``refine2_hi``); the analytic
+points are in /optima/evaluations with search "analytic1" / "analytic2" and key "".  Gain 0
+("stage 2 off") stays a candidate of the physical stage-2 search as above.
 
 3. optionally (``joint_gains = true``, with both factor axes), the joint optimum by one
    pass of coordinate descent from the individual optimum: the stage-1 gain minimising the
@@ -38,10 +54,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from caosweep.config import apply_overrides
 from caosweep.store import hdf5
 from caosweep.sweep.expand import Job, make_job, search_points
 from caosweep.sweep.optimize import GoldenSection, GridSearch, n_evaluations
 from caosweep.sweep.spec import SweepSpec
+
+#: Final bracket of the golden section on the analytic objective (gain_optimizer
+#: "analytic"; at most gain_xtol): 12 analytic evaluations on [0, 1].
+ANALYTIC_XTOL = 0.01
 
 
 def uses_rounds(spec: SweepSpec) -> bool:
@@ -59,8 +80,11 @@ def estimate_jobs(spec: SweepSpec) -> int:
     n_fp = len(search_points(spec))
 
     def per(stage: int) -> int:
+        gmax = getattr(spec, f"gain_max{stage}")
         if spec.gain_optimizer == "bounded":
-            return n_evaluations(0.0, getattr(spec, f"gain_max{stage}"), spec.gain_xtol)
+            return n_evaluations(0.0, gmax, spec.gain_xtol)
+        if spec.gain_optimizer == "analytic":
+            return n_evaluations(0.0, min(gmax, 2 * spec.gain_bracket), spec.gain_xtol)
         return len(getattr(spec, f"gain_search{stage}"))
 
     n = n_fp * per(1) if "gain1_factor" in spec.axes else 0
@@ -84,10 +108,64 @@ class SearchOutcome:
     evaluations: dict = field(default_factory=dict)     # /optima/evaluations columns
 
 
-def _optimizer(spec: SweepSpec, stage: int):
-    if spec.gain_optimizer == "bounded":
-        return GoldenSection(0.0, getattr(spec, f"gain_max{stage}"), spec.gain_xtol)
+@dataclass
+class Proposal:
+    """The analytic tier's proposal for one stage's gain at one flux point (and rate)."""
+
+    status: str                    # "ok" or "<diverged|failed>: full bounded search"
+    gain: float                    # the analytic optimum (NaN unless ok)
+    n_eval: int                    # analytic evaluations
+    lo: float = math.nan           # the physical search's bracket
+    hi: float = math.nan
+
+
+def _optimizer(spec: SweepSpec, stage: int, proposal: Proposal | None = None):
+    gmax = getattr(spec, f"gain_max{stage}")
+    if proposal is not None:                 # gain_optimizer "analytic" (docstring)
+        if proposal.status == "ok":
+            proposal.lo = round(max(0.0, proposal.gain - spec.gain_bracket), 4)
+            proposal.hi = round(min(gmax, proposal.gain + spec.gain_bracket), 4)
+        else:
+            proposal.lo, proposal.hi = 0.0, gmax
+        return GoldenSection(proposal.lo, proposal.hi, spec.gain_xtol)
+    if spec.gain_optimizer in ("bounded", "analytic"):
+        return GoldenSection(0.0, gmax, spec.gain_xtol)
     return GridSearch(tuple(getattr(spec, f"gain_search{stage}")))
+
+
+def analytic_proposal(spec: SweepSpec, params, stage: int, with_off: bool,
+                      cache_dir=None, record=None) -> Proposal:
+    """The analytic optimum of one stage's gain (module docstring): a golden section on
+    ``[0, gain_max]`` to ``min(gain_xtol, ANALYTIC_XTOL)`` of the analytic tier's
+    ``wfe_stage1_nm`` (stage 1) or ``wfe_nm`` (stage 2; with ``with_off`` gain 0 is a
+    candidate at the analytic stage-1 WFE).  ``params(g)``: the job parameters at gain
+    ``g``; ``record(g, wfe_nm)`` is called for every point evaluated."""
+    from caosweep.analytic import simulate
+
+    metric = "wfe_stage1_nm" if stage == 1 else "wfe_nm"
+    opt = GoldenSection(0.0, getattr(spec, f"gain_max{stage}"),
+                        min(spec.gain_xtol, ANALYTIC_XTOL))
+    off = math.nan
+    while (g := opt.ask()) is not None:
+        try:
+            cfg = apply_overrides(make_job(spec, 0, "analytic", params(g), {}).config,
+                                  {"run.fidelity": "analytic"})
+            r = simulate(cfg, cache_dir=cache_dir)
+        except Exception:                    # the physical search is the fallback
+            return Proposal("failed: full bounded search", math.nan, len(opt.points) + 1)
+        v = float(getattr(r, metric)) if r.status == "ok" else math.inf
+        opt.tell(g, v)
+        if record is not None:
+            record(g, v)
+        if r.status == "ok" and not math.isfinite(off):
+            off = float(r.wfe_stage1_nm)
+    if not any(math.isfinite(f) for _, f in opt.points):
+        return Proposal("diverged: full bounded search", math.nan, len(opt.points))
+    if with_off and math.isfinite(off):
+        opt.tell_extra(0.0, off)
+        if record is not None:
+            record(0.0, off)
+    return Proposal("ok", opt.best()[0], len(opt.points))
 
 
 def _value(row, metric: str) -> float:
@@ -150,11 +228,28 @@ def run_gain_searches(runner, spec: SweepSpec, start: int, finished: set,
     base_rate = spec.base.stage2.rate_hz
     out = SearchOutcome()
     s1: dict = {}
+    analytic = spec.gain_optimizer == "analytic"
+    prop1: dict = {}
+    prop2: dict = {}
+
+    def seed(name, params, stage, fp, rate, with_off, props):
+        """The analytic proposal of one search (gain_optimizer "analytic"), else None."""
+        if not analytic:
+            return None
+        props[name] = analytic_proposal(
+            spec, params, stage, with_off, runner.cache_dir,
+            lambda g, v: rounds._eval(f"analytic{stage}", fp, stage, rate, g, v, None, "",
+                                      "analytic"))
+        return props[name]
+
     if "gain1_factor" in spec.axes:
-        s1 = {fp: (_optimizer(spec, 1),
-                   lambda g, p=p: dict(p, gain1=g, stages=1, gain1_factor=math.nan,
-                                       gain2_factor=math.nan), fp, None)
-              for fp, p in points}
+        for fp, p in points:
+            def params1(g, p=p):
+                return dict(p, gain1=g, stages=1, gain1_factor=math.nan,
+                            gain2_factor=math.nan)
+
+            s1[fp] = (_optimizer(spec, 1, seed(fp, params1, 1, fp, None, False, prop1)),
+                      params1, fp, None)
         rounds.run(s1, "search1", "wfe_stage1_nm", 1)
         for fp, (opt, *_) in s1.items():
             g, _ = opt.best()
@@ -162,16 +257,17 @@ def run_gain_searches(runner, spec: SweepSpec, start: int, finished: set,
                 out.opt1[fp] = g
     s2: dict = {}
     if "gain2_factor" in spec.axes:
+        off_rate = _off_rate(rates(spec), base_rate)
         for fp, p in points:
             g1 = out.opt1.get(fp, p["gain1"])
             for rate in rates(spec):
-                s2[(fp, rate)] = (_optimizer(spec, 2),
-                                  lambda g, p=p, g1=g1, rate=rate: dict(
-                                      p, gain1=g1, gain2=g, stages=2, rate2=rate,
-                                      gain1_factor=math.nan, gain2_factor=math.nan),
-                                  fp, rate)
+                def params2(g, p=p, g1=g1, rate=rate):
+                    return dict(p, gain1=g1, gain2=g, stages=2, rate2=rate,
+                                gain1_factor=math.nan, gain2_factor=math.nan)
+
+                prop = seed((fp, rate), params2, 2, fp, rate, rate == off_rate, prop2)
+                s2[(fp, rate)] = (_optimizer(spec, 2, prop), params2, fp, rate)
         ok_rows = rounds.run(s2, "search2", "wfe_nm", 2)
-        off_rate = _off_rate(rates(spec), base_rate)
         for name, (opt, _, fp, rate) in s2.items():
             row = ok_rows.get(name)
             if row is not None and rate == off_rate:     # gain 0 = stage 2 off (docstring)
@@ -190,6 +286,8 @@ def run_gain_searches(runner, spec: SweepSpec, start: int, finished: set,
     joint = _joint(spec, rounds, points, out) if spec.joint_gains and out.opt2 else {}
     out.jobs = rounds.jobs
     out.optima = _optima_columns(points, s1, s2, out, base_rate)
+    if analytic:
+        out.optima.update(_analytic_columns(spec, points, prop1, prop2, out))
     if spec.joint_gains:
         for k, i in (("gain1_joint", 0), ("gain2_joint", 1), ("wfe_joint_nm", 2)):
             out.optima[k] = np.array([joint.get(fp, (math.nan,) * 3)[i] for fp, _ in points])
@@ -258,3 +356,28 @@ def _optima_columns(points, s1: dict, s2: dict, out: SearchOutcome, base_rate: f
         cols["n_eval2"].append(sum(len(opt.points) for (f, _), (opt, *_) in s2.items()
                                    if f == fp))
     return {k: (np.asarray(v) if k != "beam" else v) for k, v in cols.items()}
+
+
+def _analytic_columns(spec: SweepSpec, points, prop1: dict, prop2: dict,
+                      out: SearchOutcome) -> dict:
+    """The /optima columns of gain_optimizer "analytic" (module docstring); stage 2: the
+    proposal at the chosen rate (the first searched where no rate was chosen)."""
+    cols: dict[str, list] = {}
+    for stage, props in ((1, prop1), (2, prop2)):
+        for k in ("gain{}_analytic", "analytic{}_status", "n_analytic{}", "refine{}_lo",
+                  "refine{}_hi"):
+            cols[k.format(stage)] = []
+        for fp, _ in points:
+            if stage == 1:
+                pr = props.get(fp)
+            else:
+                rate = out.rate2.get(fp, rates(spec)[0]) if spec.rate_search2 else None
+                pr = props.get((fp, rate))
+            pr = pr or Proposal("", math.nan, 0)
+            cols[f"gain{stage}_analytic"].append(pr.gain)
+            cols[f"analytic{stage}_status"].append(pr.status)
+            cols[f"n_analytic{stage}"].append(sum(p.n_eval for (k, p) in props.items()
+                                                  if (k if stage == 1 else k[0]) == fp))
+            cols[f"refine{stage}_lo"].append(pr.lo)
+            cols[f"refine{stage}_hi"].append(pr.hi)
+    return {k: (v if "status" in k else np.asarray(v)) for k, v in cols.items()}

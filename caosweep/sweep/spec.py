@@ -18,7 +18,10 @@ keys are documented in docs/SWEEPS.md; summary:
               sweep.optimize), gain_max1 / gain_max2 (> 0, <= 2; default 1.0), gain_xtol
               (default 0.05), rate_search2 (stage-2 frame rates [Hz] searched per flux
               point, e.g. [4000, 2000, 1000]; default: the configured rate only),
-              joint_gains (bool: also the joint optimum, coordinate descent; default false)
+              joint_gains (bool: also the joint optimum, coordinate descent; default false),
+              gain_optimizer "analytic" (the analytic tier proposes each optimum, the
+              physical golden section refines it on +-gain_bracket, (0, 1], default 0.1;
+              sweep.gainsearch)
     [system]  configuration overrides: dotted keys or nested tables (stage2.rate_hz = 1000)
     [axes]    the axes of caosweep.params.AXES: mag, r0, split (grey fraction to stage 1),
               beam ("dichroic" or grey fractions), gain1, gain2, gain1_factor, gain2_factor,
@@ -57,13 +60,13 @@ AXES_ORDER = AXES
 SWEEP_KEYS = {"name", "seed", "duration_s", "burn_in_s", "description", "gain_search1",
               "gain_search2", "outputs", "fidelity", "search_duration_s",
               "gain_optimizer", "gain_max1", "gain_max2", "gain_xtol", "rate_search2",
-              "joint_gains"}
+              "joint_gains", "gain_bracket"}
 #: Gain-search duration [s] of a fidelity without sweep.search_duration_s (others: the full
 #: duration_s): the fast path's shorter searches (docs/FASTPATH.md).
 DEFAULT_SEARCH_DURATION_S = {"fast": 2.0}
 #: Keys of [system] that moved to [sweep] (read from [system] with a ConfigWarning).
 MOVED_TO_SWEEP = {"run.fidelity": "fidelity", "fast.search_duration_s": "search_duration_s"}
-GAIN_OPTIMIZERS = ("grid", "bounded")
+GAIN_OPTIMIZERS = ("grid", "bounded", "analytic")
 OUTPUTS = {"speckle", "optical_gains", "budget"}
 DEFAULT_GAIN_SEARCH1 = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 DEFAULT_GAIN_SEARCH2 = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
@@ -98,6 +101,7 @@ class SweepSpec:
     gain_xtol: float = 0.05
     rate_search2: tuple[float, ...] = ()       # empty: the configured stage-2 rate only
     joint_gains: bool = False
+    gain_bracket: float = 0.1                  # gain_optimizer "analytic": half-width
 
     @property
     def searches_rates(self) -> bool:
@@ -108,7 +112,8 @@ class SweepSpec:
         specs without them keep their fingerprint)."""
         out = {}
         for k, d in (("gain_optimizer", "grid"), ("gain_max1", 1.0), ("gain_max2", 1.0),
-                     ("gain_xtol", 0.05), ("rate_search2", ()), ("joint_gains", False)):
+                     ("gain_xtol", 0.05), ("rate_search2", ()), ("joint_gains", False),
+                     ("gain_bracket", 0.1)):
             v = getattr(self, k)
             if v != d:
                 out[k] = list(v) if isinstance(v, tuple) else v
@@ -344,6 +349,10 @@ def _search_keys(where: str, sw: dict) -> dict:
         raise SpecError(f"{where}: sweep.gain_xtol: must be a number in [0.001, 0.5], "
                         f"got {v!r}")
     out["gain_xtol"] = float(v)
+    v = sw.get("gain_bracket", 0.1)
+    if not _is_num(v) or not 0 < v <= 1:
+        raise SpecError(f"{where}: sweep.gain_bracket: must be a number in (0, 1], got {v!r}")
+    out["gain_bracket"] = float(v)
     out["rate_search2"] = tuple(_num_list(where, "sweep.rate_search2", sw["rate_search2"],
                                           0, 1e5, True)) if "rate_search2" in sw else ()
     joint = sw.get("joint_gains", False)
