@@ -19,6 +19,9 @@ Layout (schema version ``SCHEMA_VERSION``; listing in docs/ARCHITECTURE.md)::
                                                              wfe_nm (engine.stats: jackknife
                                                              over n_segments of segment_s);
                                                              absent/NaN in older files
+    /results/duration_used_s                                 simulated duration of the job
+                                                             [s] (sweep.target_rel_stderr:
+                                                             the ladder step that met it)
     /results/psf, /results/coronagraphic_psf                 (n_rows, ny, nx), one chunk per
                                                              job, gzip-compressed
     /results/wfe_series_nm                                   (n_rows, n_frames, 3)
@@ -67,7 +70,7 @@ RESULT_SCALARS = {
     "contrast_40mas": "", "contrast_40mas_stderr": "", "contrast_A1": "", "contrast_A2": "",
     "contrast_A3": "", "strehl": "", "diverged_at_s": "s", "stage1_frames": "",
     "n_psf": "", "segment_s": "s", "n_segments": "", "calibration_wall_s": "s",
-    "loop_wall_s": "s", "wall_s": "s",
+    "loop_wall_s": "s", "wall_s": "s", "duration_used_s": "s",
 }
 #: Units of the job parameters (the /grid/<axis> values and the /jobs columns; from
 #: caosweep.params); "" is dimensionless (gains, fractions, indices, counts) or not a
@@ -447,7 +450,8 @@ def results_file_ok(path: Path) -> bool:
             r = f["results"]
             n = r["key"].shape[0]
             for name in ("status", "message", *RESULT_SCALARS):
-                if r[name].shape[0] != n:
+                # a scalar column newer than the file is added by its next append
+                if (name in r or name in ("status", "message")) and r[name].shape[0] != n:
                     return False
             keys = r["key"][:]
             return all(len(k) > 0 for k in keys)

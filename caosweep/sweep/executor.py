@@ -25,6 +25,11 @@ records (:func:`_record`).
 With gain factor axes, the gain searches come first (sweep.gainsearch: rounds of search
 jobs through :meth:`SweepRunner._execute`, then /optima), then the grid at factor x optimum.
 
+With ``sweep.target_rel_stderr`` the grid jobs run through :func:`run_adaptive_batch`:
+each at ``duration_s / 4``, then twice as long, up to ``duration_s``, until the standard error
+of its WFE is at most that fraction of it (column ``duration_used_s``; every run starts from
+t = 0, so a job costs up to 1.75x its longest run).
+
 The optional output "budget" (``sweep.outputs``) is a last phase: once the grid is done,
 one error budget (engine.budget, six loops for both sections) per flux point and section,
 with the gains of the best finished grid job there (sweep.expand.budget_jobs), each budget
@@ -85,6 +90,8 @@ def spec_fingerprint(spec: SweepSpec) -> str:
            "fidelity": spec.fidelity, **spec.search_options()}
     if spec.search_duration_s is not None:       # only when set: other fingerprints stay
         doc["search_duration_s"] = spec.search_duration_s
+    if spec.target_rel_stderr is not None:
+        doc["target_rel_stderr"] = spec.target_rel_stderr
     return text_hash(json.dumps(doc, sort_keys=True, default=str))
 
 
@@ -125,7 +132,8 @@ def run_job(cfg_json: str, key: str, cache_dir: str | None,
         from caosweep.engine import job
 
         cfg = config_from_dict(json.loads(cfg_json))
-        return _record(key, job.run_job(cfg, outputs, cache_dir))
+        return dict(_record(key, job.run_job(cfg, outputs, cache_dir)),
+                    duration_used_s=cfg.run.duration_s)
     except Exception as exc:                          # recorded, the sweep goes on
         return _failed(key, exc)
 
@@ -144,10 +152,66 @@ def run_batch(cfg_jsons: tuple[str, ...], keys: tuple[str, ...], cache_dir: str 
         from caosweep.engine import job
 
         cfgs = [config_from_dict(json.loads(c)) for c in cfg_jsons]
-        return [_record(k, out) for k, out in zip(keys, job.run_jobs(cfgs, outputs,
-                                                                      cache_dir))]
+        return [dict(_record(k, out), duration_used_s=c.run.duration_s)
+                for k, out, c in zip(keys, job.run_jobs(cfgs, outputs, cache_dir), cfgs)]
     except Exception:
         return [run_job(c, k, cache_dir, outputs) for c, k in zip(cfg_jsons, keys)]
+
+
+def duration_ladder(duration_s: float, burn_in_s: float) -> tuple[float, ...]:
+    """The durations [s] a job run to ``sweep.target_rel_stderr`` tries, shortest first:
+    ``duration_s / 4``, ``/ 2``, ``duration_s``, without those too short for two error
+    segments after the burn-in (engine.stats.MIN_SEGMENT_S: their error would be NaN)."""
+    from caosweep.engine.stats import MIN_SEGMENT_S
+
+    steps = [duration_s / 4, duration_s / 2]
+    return tuple(round(d, 9) for d in steps if d - burn_in_s >= 2 * MIN_SEGMENT_S) \
+        + (duration_s,)
+
+
+def meets_target(rec: dict, target_rel_stderr: float) -> bool:
+    """True if the record's ``wfe_nm_stderr / wfe_nm`` is finite and at most the target."""
+    w, se = float(rec.get("wfe_nm", math.nan)), float(rec.get("wfe_nm_stderr", math.nan))
+    return math.isfinite(w) and math.isfinite(se) and w > 0 and se / w <= target_rel_stderr
+
+
+def run_adaptive_batch(cfg_jsons: tuple[str, ...], keys: tuple[str, ...],
+                       cache_dir: str | None, outputs: tuple[str, ...] = (),
+                       target_rel_stderr: float = 0.02) -> list[dict]:
+    """Worker entry point of grid jobs with ``sweep.target_rel_stderr``: each job runs at
+    the durations of :func:`duration_ladder` (its configuration's duration the last), from
+    the start each time (same seed and screens: a longer run begins with the shorter one's
+    turbulence), until its WFE error meets the target; a diverged or failed run is final.
+    The jobs still short of it rerun together (one turbulence per duration: lock step).
+    The record is the last run's, with ``duration_used_s`` and ``wall_s`` the wall time of
+    all the runs; never raises."""
+    from caosweep.config import apply_overrides, config_from_dict
+
+    cfgs = [config_from_dict(json.loads(c)) for c in cfg_jsons]
+    ladder = duration_ladder(cfgs[0].run.duration_s, cfgs[0].run.burn_in_s)
+    recs: list[dict | None] = [None] * len(cfgs)
+    wall = [0.0] * len(cfgs)
+    pending = list(range(len(cfgs)))
+    for k, d in enumerate(ladder):
+        try:
+            sub = [apply_overrides(cfgs[i], {"run.duration_s": d}).to_json() for i in pending]
+        except Exception as exc:                  # recorded, the sweep goes on
+            return [_failed(key, exc) for key in keys]
+        got = run_batch(tuple(sub), tuple(keys[i] for i in pending), cache_dir, outputs)
+        nxt = []
+        for i, rec in zip(pending, got):
+            w = float(rec.get("wall_s", math.nan))
+            wall[i] += w if math.isfinite(w) else 0.0
+            rec["duration_used_s"] = d if rec["status"] != "failed" else math.nan
+            rec["wall_s"] = wall[i]
+            recs[i] = rec
+            if k + 1 < len(ladder) and rec["status"] == "ok" \
+                    and not meets_target(rec, target_rel_stderr):
+                nxt.append(i)
+        pending = nxt
+        if not pending:
+            break
+    return recs
 
 
 def run_budget_job(cfg_json: str, key: str, cache_dir: str | None) -> dict:
@@ -389,7 +453,10 @@ class SweepRunner:
                     pass
 
     def _execute(self, jobs: list[Job], finished: set[str], prog: SweepProgress,
-                 worker: Callable = run_batch, batch_size: int | None = None) -> None:
+                 worker: Callable = run_batch, batch_size: int | None = None,
+                 adaptive: bool = False) -> None:
+        """Run the unfinished ``jobs``; ``adaptive`` (the grid jobs): with
+        ``sweep.target_rel_stderr`` each runs to that error (:func:`run_adaptive_batch`)."""
         with self._writing(self._max_growth):
             write_heatmaps(self.out)          # resume / end of a phase: /heatmaps current
         # jobs sharing a key are one simulation (e.g. stage 1 alone across a gain2 axis)
@@ -402,6 +469,9 @@ class SweepRunner:
         batches = make_batches(todo, batch_size or self.batch_size, self.n_jobs)
         args = [(tuple(j.config.to_json() for j in b), tuple(j.key for j in b),
                  self.cache_dir, tuple(self.spec.outputs)) for b in batches]
+        if adaptive and self.spec.target_rel_stderr is not None and worker is run_batch:
+            worker = run_adaptive_batch
+            args = [(*a, self.spec.target_rel_stderr) for a in args]
         records = (rec for recs in self._pool.imap_unordered(worker, args)  # as they finish
                    for rec in recs)
         for rec in records:
@@ -473,7 +543,7 @@ class SweepRunner:
         finished = self.prepare(known)
         prog = SweepProgress(total=len(known) + n_budget_jobs(spec))
         if not spec.uses_factors:
-            self._execute(known, finished, prog)
+            self._execute(known, finished, prog, adaptive=True)
             self._run_budget([j for j in known if j.kind == "grid"], known, finished, prog)
             return prog
         # gain searches (sweep.gainsearch), then the grid at factor x optimum
@@ -483,7 +553,7 @@ class SweepRunner:
             hdf5.write_optima(self.out, found.optima, found.evaluations)
         grid = self._filter(grid_jobs(spec, found.opt1, found.opt2, found.rate2))
         self._rewrite_jobs(grid + found.jobs)
-        self._execute(grid, finished, prog)
+        self._execute(grid, finished, prog, adaptive=True)
         self._run_budget(grid, grid + found.jobs, finished, prog)
         return prog
 

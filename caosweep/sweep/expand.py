@@ -21,6 +21,8 @@
   phases, each a golden-section search (sweep.optimize) per flux point instead of a grid;
   with ``rate_search2`` the stage-2 search runs at each rate and the CAO grid jobs use the
   rate (and gain) of lowest WFE (job parameter ``rate2``).
+- **Target error** (``sweep.target_rel_stderr``): grid jobs then run with a duration ladder
+  (sweep.executor.run_adaptive_batch) and get their own key (:func:`adaptive_key`).
 - **Error budget** (``sweep.outputs = ["budget"]``): after the grid, one budget job per flux
   point and section (:func:`budget_jobs`; ``kind`` = "budget"), with the gains of the best
   finished grid job there.  Its key (:func:`budget_key`) differs from that of the simulation
@@ -67,6 +69,13 @@ def job_key(cfg: SystemConfig) -> str:
     return content_key(f"{__version__}|{cfg.to_json()}", 20)
 
 
+def adaptive_key(cfg: SystemConfig, target_rel_stderr: float) -> str:
+    """Content key of a grid job run to ``sweep.target_rel_stderr`` (its duration is that
+    of ``cfg`` at most): distinct from the key of the plain job of the same configuration."""
+    return content_key(f"{__version__}|{cfg.to_json()}|target_rel_stderr="
+                       f"{target_rel_stderr!r}", 20)
+
+
 def _beam_params(spec: SweepSpec, point: dict) -> dict:
     if "beam" in point:
         b = point["beam"]
@@ -99,8 +108,10 @@ def make_job(spec: SweepSpec, index: int, kind: str, params: dict, axis_index: d
         cfg = apply_overrides(spec.base, o)
     except ConfigError as exc:
         raise SpecError(f"{spec.path}: job {index} ({kind}): {exc}") from None
+    key = job_key(cfg) if kind != "grid" or spec.target_rel_stderr is None \
+        else adaptive_key(cfg, spec.target_rel_stderr)
     return Job(index=index, kind=kind, params=dict(params), axis_index=dict(axis_index),
-               seed=seed, config=cfg, key=job_key(cfg))
+               seed=seed, config=cfg, key=key)
 
 
 def grid_points(spec: SweepSpec) -> list[tuple[dict, dict]]:

@@ -21,7 +21,9 @@ keys are documented in docs/SWEEPS.md; summary:
               joint_gains (bool: also the joint optimum, coordinate descent; default false),
               gain_optimizer "analytic" (the analytic tier proposes each optimum, the
               physical golden section refines it on +-gain_bracket, (0, 1], default 0.1;
-              sweep.gainsearch)
+              sweep.gainsearch), target_rel_stderr ((0, 1]: each grid job runs at
+              duration_s / 4, / 2, ... until wfe_nm_stderr / wfe_nm is at most this, up
+              to duration_s; sweep.executor.run_adaptive_batch; default: off)
     [system]  configuration overrides: dotted keys or nested tables (stage2.rate_hz = 1000)
     [axes]    the axes of caosweep.params.AXES: mag, r0, split (grey fraction to stage 1),
               beam ("dichroic" or grey fractions), gain1, gain2, gain1_factor, gain2_factor,
@@ -60,7 +62,7 @@ AXES_ORDER = AXES
 SWEEP_KEYS = {"name", "seed", "duration_s", "burn_in_s", "description", "gain_search1",
               "gain_search2", "outputs", "fidelity", "search_duration_s",
               "gain_optimizer", "gain_max1", "gain_max2", "gain_xtol", "rate_search2",
-              "joint_gains", "gain_bracket"}
+              "joint_gains", "gain_bracket", "target_rel_stderr"}
 #: Gain-search duration [s] of a fidelity without sweep.search_duration_s (others: the full
 #: duration_s): the fast path's shorter searches (docs/FASTPATH.md).
 DEFAULT_SEARCH_DURATION_S = {"fast": 2.0}
@@ -102,6 +104,7 @@ class SweepSpec:
     rate_search2: tuple[float, ...] = ()       # empty: the configured stage-2 rate only
     joint_gains: bool = False
     gain_bracket: float = 0.1                  # gain_optimizer "analytic": half-width
+    target_rel_stderr: float | None = None     # grid jobs extended to this wfe_nm error
 
     @property
     def searches_rates(self) -> bool:
@@ -288,6 +291,10 @@ def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C90
     if fidelity not in FIDELITIES:
         raise SpecError(f"{where}: sweep.fidelity: must be one of "
                         f"{', '.join(repr(f) for f in FIDELITIES)}, got {fidelity!r}")
+    target = sw.get("target_rel_stderr")
+    if target is not None and (not _is_num(target) or not 0 < target <= 1):
+        raise SpecError(f"{where}: sweep.target_rel_stderr: must be a number in (0, 1] "
+                        f"(relative standard error of wfe_nm), got {target!r}")
     search_s = sw.get("search_duration_s")
     if search_s is not None and (not _is_num(search_s) or not 0 < search_s <= 3600):
         raise SpecError(f"{where}: sweep.search_duration_s: must be a number in (0, 3600], "
@@ -328,6 +335,7 @@ def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C90
                      gain_search1=gs1, gain_search2=gs2, outputs=tuple(outputs),
                      fidelity=fidelity, base=base,
                      search_duration_s=None if search_s is None else float(search_s),
+                     target_rel_stderr=None if target is None else float(target),
                      **_checked_rates(where, search, base))
 
 
