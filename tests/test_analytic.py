@@ -163,6 +163,48 @@ def test_sh_centroid_gain_table(cache):
     assert geo.sh_optical_gain(0.0) == pytest.approx(geo.sh_og[0])
 
 
+def test_pyramid_optical_gain_table(cache):
+    """The pyramid's optical gain around a residual, measured on the physical pyramid: 1
+    for no residual, the coherent energy exp(-sigma^2) for a small one (the theory of
+    engine.optical_gains, Gaussian phase), and far above it for a large one (the residual
+    PSF modulates the pyramid), falling monotonically, also beyond the table."""
+    geo = geometry(small(), cache)
+    v, g = geo.pyr_og_var_rad2, geo.pyr_og
+    assert v[0] == 0.0 and g[0] == pytest.approx(1.0, abs=1e-6)
+    assert np.all(np.diff(g) < 0) and np.all(g > 0)
+    i = int(np.flatnonzero(v == 0.25)[0])
+    assert g[i] == pytest.approx(math.exp(-0.25), rel=0.05)
+    big = v >= 4.0
+    assert np.all(g[big] > 5 * np.exp(-v[big]))
+    assert 0 < geo.pyramid_optical_gain(4 * v[-1]) < geo.pyramid_optical_gain(2 * v[-1]) \
+        < g[-1]
+
+
+def test_faint_star_cao_has_a_finite_optical_gain_fixed_point(cache):
+    """At a faint star the CAO residual exceeds 2 rad RMS at the pyramid wavelength, where
+    exp(-sigma^2) < 1e-2 (the old model had no fixed point there): the job is "ok", finite,
+    and its optical gain is the table's value at its own final residual (fixed point)."""
+    from caosweep.config import BANDS_M
+
+    cfg = small(**{"star.mag_I": 12.0, "run.stages": 2, "stage1.gain": 0.1,
+                   "stage2.gain": 0.05})
+    geo = geometry(cfg, cache)
+    res = residual(cfg, geo)
+    s2 = res.variance_m2(res.w_final) * (2 * np.pi / BANDS_M[cfg.beam.band(2)][0]) ** 2
+    assert math.exp(-s2) < 1e-2
+    assert res.optical_gain == pytest.approx(geo.pyramid_optical_gain(s2), rel=0.03)
+    r = simulate(cfg, cache)
+    assert r.status == "ok" and math.isfinite(r.wfe_nm) and r.wfe_nm > 0
+
+
+def test_no_correction_is_reported_diverged(cache):
+    """A residual no better than run.divergence_factor x the turbulence is "diverged", as
+    the physical path's "no correction" test."""
+    cfg = small(**{"star.mag_I": 7.0, "run.divergence_factor": 0.05})
+    r = simulate(cfg, cache)
+    assert r.status == "diverged" and "no correction" in r.message
+
+
 @pytest.mark.parametrize("shift", [(1, 0), (-1, 0), (1, 1)])
 def test_sh_aliasing_weight_matches_the_diffractive_sensor(shift, cache):
     """A small sinusoid at g = f + (m, n)/d through the full physical Shack-Hartmann, its

@@ -19,10 +19,11 @@ spot's, ``og1`` (measured once per geometry on the physical SH, :func:`setup.sh_
 against the residual's within-lenslet variance), multiplies the stage-1 loop gain and
 divides the SH noise (the reconstructor is calibrated on the flat spot); fixed point on the
 stage-1 residual.  The pyramid's optical gain OG multiplies the stage-2 loop gain (unless
-``stage2.optical_gain_compensation``); it is taken as the coherent energy
-``exp(-sigma^2)`` of the final residual at the pyramid wavelength (the unmodulated pyramid
-is a knife edge on the PSF core; a model, docs/ANALYTIC.md), found by fixed-point
-iteration.
+``stage2.optical_gain_compensation``) and divides the pyramid noise: measured once per
+geometry on the physical pyramid against the residual phase variance at its wavelength
+(:func:`setup.pyramid_gain_table`; ``exp(-sigma^2)`` for small residuals, falling only as
+about ``sigma^-1.6`` for large ones, where the residual PSF modulates the pyramid), at the
+damped fixed point of the final residual's variance.
 """
 
 from __future__ import annotations
@@ -57,9 +58,6 @@ SH_OG_ITERATIONS = 4
 OG_ITERATIONS = 12
 #: Convergence of the optical gain's fixed point.
 OG_TOL = 2e-3
-#: Below this optical gain the stage-2 loop is reported "diverged": the noise, amplified
-#: by 1 / OG, and the residual feed each other (no fixed point above it).
-OG_MIN = 0.05
 
 
 @dataclass
@@ -292,8 +290,8 @@ def _fast(terms: dict) -> np.ndarray:
 
 
 def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
-    """The residual PSDs of ``cfg`` (module docstring); None if a loop is unstable or the
-    pyramid's optical gain collapses below :data:`OG_MIN`."""
+    """The residual PSDs of ``cfg`` (module docstring); None if a loop is unstable (with
+    its effective gains)."""
     loops = _loops(cfg, 1.0)
     if not loops.stable():
         return None
@@ -333,9 +331,9 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
     og, terms, w_full = 1.0, terms1, w1_full
     if cfg.run.stages == 2:
         lam2 = BANDS_M[cfg.beam.band(2)][0]
-        if cfg.stage2.wfs == "pyramid":   # start from the stage-1 residual's coherent energy
-            og = max(math.exp(-min(_variance(w1_full, piston_w, g.df)
-                                   * (2 * np.pi / lam2) ** 2, 700.0)), OG_MIN)
+        if cfg.stage2.wfs == "pyramid":   # start from the OG around the stage-1 residual
+            og = geo.pyramid_optical_gain(_variance(w1_full, piston_w, g.df)
+                                          * (2 * np.pi / lam2) ** 2)
         n_psd2 = np.zeros_like(g.sx)
         if noise_on and cfg.stage2.wfs == "pyramid":
             var_s = nz.pyramid_signal_variance(photons_per_subap_frame(cfg, 2),
@@ -351,10 +349,8 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
             terms["fitting"] = s1.fitting
             w_full = _embed(full_turb, terms["turbulence"].sum(0) + _fast(terms), h)
             sig2 = _variance(w_full, piston_w, g.df) * (2 * np.pi / lam2) ** 2
-            if cfg.stage2.wfs == "pyramid":        # damped fixed point of OG = exp(-sig2)
-                new = math.sqrt(og * math.exp(-min(sig2, 700.0)))
-                if new < OG_MIN:
-                    return None
+            if cfg.stage2.wfs == "pyramid":        # damped fixed point of OG = table(sig2)
+                new = math.sqrt(og * geo.pyramid_optical_gain(sig2))
                 done, og = abs(new - og) < OG_TOL, new
                 if done:
                     break
@@ -367,16 +363,18 @@ def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> 
     """The analytic tier's result for ``cfg`` (module docstring; docs/ANALYTIC.md): the
     fields of the physical path's JobResult that a long-exposure model gives (WFE per
     stage, Strehl, contrast curves, A1-A3, images); no time series, ``n_psf`` = the
-    number of science frames the physical run would take.  An unstable loop gives status
-    "diverged" (NaN metrics), as the physical path's divergence test would."""
+    number of science frames the physical run would take.  An unstable loop (at its
+    effective gains), or a residual no better than ``run.divergence_factor`` x the
+    turbulence (the physical path's "no correction" test, engine.divergence), gives status
+    "diverged" (NaN metrics)."""
     t0 = time.perf_counter()
     geo = geo if geo is not None else geometry(cfg, cache_dir)
     ph1, ph2 = photons_per_subap_frame(cfg, 1), photons_per_subap_frame(cfg, 2)
     two = cfg.run.stages == 2
     res = residual(cfg, geo)
     if res is None:
-        return _failed_result(cfg, "diverged", "integrator loop unstable or pyramid optical "
-                              f"gain below {OG_MIN:g} (analytic)", ph1, ph2, t0)
+        return _failed_result(cfg, "diverged", "integrator loop unstable at its effective "
+                              "gains (analytic)", ph1, ph2, t0)
     a, tel, sci = cfg.atmosphere, cfg.telescope, cfg.science
     psf, coro, _ = psfm.images(res.w_final, res.df_cpm, sci.wavelength_m, geo)
     exposure = cfg.run.duration_s - cfg.run.burn_in_s
@@ -391,6 +389,11 @@ def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> 
                                                   tel.obstruction_m, nyq)) * 1e9
     wfe1 = math.sqrt(res.variance_m2(res.w_stage1)) * 1e9
     wfe2 = math.sqrt(res.variance_m2(res.w_final)) * 1e9 if two else float("nan")
+    worst = max(wfe1, wfe2) if two else wfe1
+    if not worst < cfg.run.divergence_factor * wfe_t:   # the physical "no correction" test
+        return _failed_result(cfg, "diverged", f"no correction: residual {worst:.0f} nm RMS "
+                              f">= {cfg.run.divergence_factor:g} x the turbulence "
+                              f"({wfe_t:.0f} nm) (analytic)", ph1, ph2, t0)
     return JobResult(
         status="ok", message="", diverged_at_s=None, stages=cfg.run.stages,
         seed=cfg.run.seed, wfe_turbulence_nm=wfe_t, wfe_stage1_nm=wfe1, wfe_stage2_nm=wfe2,
