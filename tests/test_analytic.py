@@ -500,3 +500,36 @@ def test_sweep_with_analytic_fidelity_and_gain_searches(tmp_path, cache, monkeyp
         s = searched1[searched1["mag"] == mag]
         best = s.loc[s["wfe_nm"].idxmin(), "gain1"]
         assert set(grid[grid["mag"] == mag]["gain1"]) == {best}
+
+
+def test_cli_run_fidelity_analytic(tmp_path, cache):
+    """``cao-sweep run SPEC --fidelity analytic`` overrides a physical spec end to end: the
+    gain searches and the grid are analytic jobs (ok, finite, milliseconds of loop), the
+    results file records the fidelity, and outputs the analytic tier cannot give are
+    refused with a one-line error naming the key (not computed by the physical path)."""
+    from conftest import run_cli, small_spec_text
+
+    from caosweep.store import hdf5
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(small_spec_text(
+        axes="mag = [5.0, 10.0]\nstages = [1, 2]\ngain1_factor = [1.0]\ngain2_factor = [1.0]",
+        duration=0.3, extra_sweep="gain_search1 = [0.1, 0.5]\ngain_search2 = [0.05, 0.5]"))
+    out = tmp_path / "a.h5"
+    env = {"CAOSWEEP_CACHE": cache}
+    code, stdout, err = run_cli(["run", spec, "--fidelity", "analytic", "--out", out,
+                                 "--backend", "sequential", "-q"], env=env)
+    assert code == 0, err
+    assert hdf5.read_attrs(out)["fidelity"] == "analytic"
+    table = hdf5.read_table(out)
+    assert set(table["kind"]) == {"grid", "search1", "search2"}
+    assert set(table["status"]) == {"ok"} and np.all(np.isfinite(table["wfe_nm"]))
+    assert np.all(table["loop_wall_s"] == 0.0)               # no closed loop ran
+    for o in ("speckle", "optical_gains", "budget"):
+        bad = tmp_path / f"{o}.toml"
+        bad.write_text(spec.read_text().replace("gain_search1", f'outputs = ["{o}"]\n'
+                                                "gain_search1"))
+        code, _, err = run_cli(["run", bad, "--fidelity", "analytic", "--out",
+                                tmp_path / f"{o}.h5", "--dry-run"], env=env)
+        assert code != 0 and "sweep.outputs" in err and repr(o) in err
+        assert len(err.strip().splitlines()) == 1

@@ -451,13 +451,13 @@ def test_fidelity_option_overrides_the_spec_and_is_recorded(tmp_path):
     from caosweep.sweep.executor import spec_fingerprint
 
     assert spec_fingerprint(fast) != spec_fingerprint(spec)  # a file is not mixed
-    with pytest.raises(SpecError, match=r"^--fidelity: must be one of physical, fast, got "
-                                        r"'quick'$"):
+    with pytest.raises(SpecError, match=r"^--fidelity: must be one of physical, fast, "
+                                        r"analytic, got 'quick'$"):
         with_fidelity(spec, "quick")
     code, out, err = run_cli(["run", str(tmp_path / "s.toml"), "--fidelity", "quick",
                               "--dry-run"])
     assert code == 2 and err.strip() == ("cao-sweep: error: --fidelity: must be one of "
-                                         "physical, fast, got 'quick'")
+                                         "physical, fast, analytic, got 'quick'")
 
 
 def test_one_parameter_table_drives_expansion_columns_and_units():

@@ -44,7 +44,7 @@ class JobOutputs:
 
 
 def _observer(cfg: SystemConfig, outputs: tuple[str, ...]):
-    if "speckle" not in outputs or cfg.run.fidelity == "analytic":   # no time series
+    if "speckle" not in outputs:
         return None
     from caosweep.engine.speckle import make_speckle_observer
 
@@ -94,6 +94,10 @@ def run_jobs(cfgs: list[SystemConfig], outputs: tuple[str, ...] = (), cache_dir=
              ) -> list[JobOutputs]:
     """Run jobs that share one turbulence and their optional ``outputs`` (module
     docstring); one :class:`JobOutputs` per job, in order."""
+    for c in cfgs:       # sweep.spec.check_outputs refuses these first, with the file's name
+        if c.run.fidelity == "analytic" and {"speckle", "optical_gains"} & set(outputs):
+            raise ValueError(f"outputs {sorted(outputs)}: speckle and optical_gains are not "
+                             "available for analytic jobs (docs/ANALYTIC.md)")
     observers = [_observer(c, outputs) for c in cfgs]
     results = _results(list(cfgs), observers, cache_dir)
     return [_with_outputs(c, r, o, outputs, cache_dir)
@@ -106,6 +110,10 @@ def run_job(cfg: SystemConfig, outputs: tuple[str, ...] = (), cache_dir=None,
     ``cfg.run.stages`` selects (1: stage 1 alone, 2: the CAO)."""
     if budget:
         from caosweep.engine.budget import run_budget
+
+        if cfg.run.fidelity == "analytic":
+            raise ValueError("budget: the error budget of an analytic job is "
+                             "caosweep.analytic.model.error_budget, not the physical one")
 
         t0 = time.perf_counter()
         b = run_budget(cfg, cache_dir=cache_dir, stages=(cfg.run.stages,))

@@ -99,6 +99,26 @@ class SweepSpec:
         return None if d is None else min(self.duration_s, d)
 
 
+#: Outputs a fidelity cannot give (docs/ANALYTIC.md: the analytic tier has no time series,
+#: no modal optical-gain estimate and no error-budget job of the store's form), and why.
+UNAVAILABLE_OUTPUTS = {"analytic": {
+    "speckle": "needs the time series of the loop",
+    "optical_gains": "is the physical pyramid's modal estimate (the analytic job records "
+                     "its model's optical gain itself)",
+    "budget": "runs the physical error budget (use cao-sweep budget)"}}
+
+
+def check_outputs(where: str, outputs, fidelity: str, key: str = "sweep.outputs") -> None:
+    """Refuse the outputs a fidelity cannot give (:data:`UNAVAILABLE_OUTPUTS`) with a
+    one-line error naming ``where``, ``key`` and the output."""
+    for o in outputs:
+        why = UNAVAILABLE_OUTPUTS.get(fidelity, {}).get(o)
+        if why:
+            raise SpecError(f"{where}: {key}: {o!r} is not available with fidelity "
+                            f"{fidelity!r} (it {why}); remove it or use "
+                            f"{' or '.join(f for f in FIDELITIES if f != fidelity)}")
+
+
 def with_fidelity(spec: SweepSpec, fidelity: str, option: str = "--fidelity") -> SweepSpec:
     """``spec`` with another fidelity (the command line's ``run --fidelity``), validated
     like sweep.fidelity; errors name ``option`` and the spec file."""
@@ -108,6 +128,7 @@ def with_fidelity(spec: SweepSpec, fidelity: str, option: str = "--fidelity") ->
         base = apply_overrides(spec.base, {"run.fidelity": fidelity})
     except ConfigError as exc:
         raise SpecError(f"{spec.path}: {option} {fidelity}: {exc}") from None
+    check_outputs(f"{spec.path}: {option} {fidelity}", spec.outputs, fidelity)
     return replace(spec, fidelity=fidelity, base=base)
 
 
@@ -252,6 +273,7 @@ def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C90
     if fidelity not in FIDELITIES:
         raise SpecError(f"{where}: sweep.fidelity: must be one of "
                         f"{', '.join(repr(f) for f in FIDELITIES)}, got {fidelity!r}")
+    check_outputs(where, outputs, fidelity)
     search_s = sw.get("search_duration_s")
     if search_s is not None and (not _is_num(search_s) or not 0 < search_s <= 3600):
         raise SpecError(f"{where}: sweep.search_duration_s: must be a number in (0, 3600], "
