@@ -533,3 +533,35 @@ def test_cli_run_fidelity_analytic(tmp_path, cache):
                                 tmp_path / f"{o}.h5", "--dry-run"], env=env)
         assert code != 0 and "sweep.outputs" in err and repr(o) in err
         assert len(err.strip().splitlines()) == 1
+
+
+def test_report_overlays_two_fidelities(tmp_path, cache):
+    """``cao-sweep report A.h5 --compare B.h5``: the same tiny sweep run physical (A) and
+    analytic (B) gives the figure "fidelity overlay" (PNG + CSV holding both fidelities'
+    WFE against magnitude and contrast_mean curves); without --compare it is listed as not
+    drawn; a missing --compare file is a one-line error."""
+    import pandas as pd
+    from conftest import run_cli, small_spec_text
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(small_spec_text(axes="mag = [5.0, 8.0]\nstages = [1, 2]", duration=0.03))
+    env = {"CAOSWEEP_CACHE": cache}
+    a, b = tmp_path / "phys.h5", tmp_path / "ana.h5"
+    for out, extra in ((a, []), (b, ["--fidelity", "analytic"])):
+        code, _, err = run_cli(["run", spec, "--out", out, "--backend", "sequential", "-q",
+                                *extra], env=env)
+        assert code == 0, err
+    code, stdout, err = run_cli(["report", a, "--compare", b, "--out", tmp_path / "rep"])
+    assert code == 0, err
+    df = pd.read_csv(tmp_path / "rep" / "fidelity_overlay.csv")
+    assert (tmp_path / "rep" / "fidelity_overlay.png").exists()
+    assert set(df["fidelity"]) == {"physical", "analytic"}
+    for fid in ("physical", "analytic"):
+        part = df[df["fidelity"] == fid]
+        assert part["wfe_nm"].notna().sum() == 4          # 2 magnitudes x stage 1 / CAO
+        assert (part["contrast_mean"] > 0).sum() > 10
+    code, _, err = run_cli(["report", a, "--out", tmp_path / "rep2"])
+    assert code == 0 and "fidelity overlay: not drawn" in err
+    code, _, err = run_cli(["report", a, "--compare", tmp_path / "nope.h5", "--out",
+                            tmp_path / "rep3"])
+    assert code != 0 and "nope.h5" in err and len(err.strip().splitlines()) == 1

@@ -12,6 +12,9 @@ def register(app: typer.Typer) -> None:
                                    "partial)."),
         out: str = typer.Option(None, "--out", help="Report directory (default "
                                 "results/<name>-report/)."),
+        compare: str = typer.Option(None, "--compare", metavar="B.h5",
+                                    help="A second results file (the same sweep at another "
+                                         "fidelity) to overlay: figure 'fidelity overlay'."),
     ):
         """Write a self-contained report: index.html, PNG figures with their data as CSV,
         summary.csv / summary.md.
@@ -28,7 +31,7 @@ def register(app: typer.Typer) -> None:
         running = in_progress(Path(path))
         if running:
             typer.echo(f"note: {running}: reporting the jobs finished so far", err=True)
-        rep = build_report(path, out)
+        rep = build_report(path, out, compare=compare)
         for note in rep.notes:
             typer.echo(f"note: {note}", err=True)
         typer.echo(f"{rep.index}: {len(rep.figures)} figures, {len(rep.summary)} summary rows")

@@ -81,7 +81,8 @@ def _failures(data: SweepData) -> pd.DataFrame:
     return bad[cols].reset_index(drop=True)
 
 
-def build_report(path: str | Path, out_dir: str | Path | None = None) -> Report:
+def build_report(path: str | Path, out_dir: str | Path | None = None,
+                 compare: str | Path | None = None) -> Report:
     """Write the report of the results file ``path`` into ``out_dir``.
 
     Parameters
@@ -90,6 +91,9 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> Report:
         A cao-sweep results file (complete or partial).
     out_dir : path-like, optional
         Report directory (created); default :func:`default_out_dir`.
+    compare : path-like, optional
+        A second results file, the same sweep at another fidelity (a results file holds
+        one): the figure "fidelity overlay" draws both (docs/REPORT.md).
 
     Returns
     -------
@@ -101,6 +105,8 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> Report:
         If ``path`` is missing or not a results file (one-line message).
     """
     data = read_consistent(Path(path), load_sweep)       # a running sweep: between writes
+    if compare is not None:
+        data.compare = read_consistent(Path(compare), load_sweep)
     out = Path(out_dir) if out_dir is not None else default_out_dir(path)
     out.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []

@@ -49,6 +49,9 @@ class SweepData:
         What the file holds (:func:`caosweep.store.heatmaps.inventory`).
     base : dict
         The base configuration (JSON of SystemConfig) or {}.
+    compare : SweepData or None
+        A second results file to overlay (``cao-sweep report A.h5 --compare B.h5``: the
+        same sweep at another fidelity), set by ``build_report``.
     """
 
     path: Path
@@ -61,6 +64,7 @@ class SweepData:
     optima: pd.DataFrame | None
     inventory: dict
     base: dict = field(default_factory=dict)
+    compare: SweepData | None = None
 
     # ---- convenience ------------------------------------------------------------------
     @property

@@ -11,7 +11,8 @@ Modules: :mod:`~.common` (FigureOut, labels, views, drawing helpers), :mod:`~.sp
 "contrast_mag"), :mod:`~.contrast_psf` ("contrast_and_psf"), :mod:`~.wfe_series` (WFE
 against time), :mod:`~.optical_gains` ("OpticalGain"), :mod:`~.speckle` ("CORRCOEFF"),
 :mod:`~.budget` (error budget), :mod:`~.controllers` (WFE and A1 contrast per stage-2
-controller).  The single-configuration commands draw theirs with the
+controller), :mod:`~.analytic_overlay` (two fidelities of a sweep overlaid, ``report
+--compare``).  The single-configuration commands draw theirs with the
 same modules (``optical-gains --plot``, ``speckle --plot``, ``budget --plot``) and
 :mod:`~.control` (``analyze --plot``: the Sec. 2 figures).
 
@@ -31,6 +32,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from caosweep.report.data import SweepData
+from caosweep.report.figures.analytic_overlay import fig_fidelity_overlay, overlay_need
 from caosweep.report.figures.budget import fig_budget
 from caosweep.report.figures.common import FigureOut, beam_label, split_label, stage_views
 from caosweep.report.figures.contrast_psf import fig_contrast_psf
@@ -76,6 +78,7 @@ FIGURES: tuple[tuple[str, FigureFunc, Callable[[SweepData], str]], ...] = (
      lambda d: "" if "budget_wfe_nm" in d.inventory["results_arrays"]
      else "the sweep holds no error budget (sweep.outputs = [\"budget\"])"),
     ("controllers", fig_controllers, controllers_need),
+    ("fidelity overlay", fig_fidelity_overlay, overlay_need),
 )
 
 
