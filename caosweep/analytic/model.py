@@ -72,7 +72,35 @@ class _Grid:
     sy: np.ndarray
 
 
+#: Arrays that depend only on the geometry and the control regions (or also on r0, L0),
+#: kept between the configurations of a sweep (:func:`_memo`); cleared beyond this size.
+MEMO_SIZE = 64
+_MEMO: dict = {}
+
+
+def _memo(key: tuple, build):
+    """``build()`` once per ``key`` (a pure function of what the key names)."""
+    if key not in _MEMO:
+        if len(_MEMO) >= MEMO_SIZE:
+            _MEMO.clear()
+        _MEMO[key] = build()
+    return _MEMO[key]
+
+
+def _spatial_key(cfg: SystemConfig, geo: Geometry) -> tuple:
+    """What the control regions and alias geometry depend on beyond the geometry."""
+    def st(i):
+        x = cfg.stage(i)
+        return (x.wfs, x.n_act, x.n_modes, x.n_subap,
+                x.sh.spatial_filter_lambda_d if x.sh is not None else 0.0)
+    return (geo.key, cfg.run.stages, cfg.run.anti_aliasing, st(1), st(2))
+
+
 def _grid(geo: Geometry) -> _Grid:
+    return _memo((geo.key, "grid"), lambda: _build_grid(geo))
+
+
+def _build_grid(geo: Geometry) -> _Grid:
     df = float(geo.freq_cpm[1])
     h = geo.half_width_px
     k = np.arange(-h, h + 1)
@@ -113,26 +141,47 @@ class _Stage1:
     fitting: np.ndarray      # (m, m) turbulence PSD outside stage 1's region
 
 
+def _regions(cfg, geo, g: _Grid) -> tuple[np.ndarray, ...]:
+    """(c1s, c2s, c1, c2): the control regions at the sub-points and the cell centres."""
+    def build():
+        c1s = atm.control_region(g.sx, g.sy, cfg, 1)
+        c2s = atm.control_region(g.sx, g.sy, cfg, 2) & c1s if cfg.run.stages == 2 \
+            else np.zeros_like(c1s)
+        c1 = atm.control_region(g.fx, g.fy, cfg, 1)
+        c2 = atm.control_region(g.fx, g.fy, cfg, 2) & c1 if cfg.run.stages == 2 \
+            else np.zeros_like(c1)
+        return c1s, c2s, c1, c2
+    return _memo(_spatial_key(cfg, geo) + ("regions",), build)
+
+
+def _sh_alias_geometry(cfg, geo, g: _Grid, c1) -> tuple[np.ndarray, ...]:
+    """(idx, gx, gy, weight) of the SH aliases of the cells ``idx`` of stage 1's region."""
+    def build():
+        d1 = cfg.telescope.diameter_m / cfg.stage1.n_subap
+        idx = np.flatnonzero(c1)
+        return (idx, *alias_weights_measured(geo.sh_response, g.fx.ravel()[idx],
+                                             g.fy.ravel()[idx], d1, SH_ALIAS_ORDER))
+    return _memo(_spatial_key(cfg, geo) + ("sh_alias",), build)
+
+
+def _von_karman(cfg, geo, name: str, f_build) -> np.ndarray:
+    """The von Karman PSD at the frequencies ``f_build()`` returns (|f| [cycles/m]),
+    kept per (geometry, regions, r0, L0, ``name``)."""
+    a = cfg.atmosphere
+    return _memo(_spatial_key(cfg, geo) + ("vk", name, a.r0_m, a.L0_m),
+                 lambda: atm.von_karman_psd(f_build(), a.r0_m, a.L0_m))
+
+
 def _stage1(cfg, geo, g: _Grid, tab: Tables, vel, wl, noise_psd1) -> _Stage1:
-    a, tel = cfg.atmosphere, cfg.telescope
-    r = np.hypot(g.sx, g.sy)
-    w_sub = atm.von_karman_psd(r, a.r0_m, a.L0_m)
-    c1s = atm.control_region(g.sx, g.sy, cfg, 1)
-    c2s = atm.control_region(g.sx, g.sy, cfg, 2) & c1s if cfg.run.stages == 2 \
-        else np.zeros_like(c1s)
+    w_sub = _von_karman(cfg, geo, "sub", lambda: np.hypot(g.sx, g.sy))
+    c1s, c2s, c1, c2 = _regions(cfg, geo, g)
     res1 = wl[:, None, None, None] * w_sub[None]
     res1[:, c1s] = _lines(tab, "h_stage1", g.sx[c1s], g.sy[c1s], vel, wl) * w_sub[c1s]
-    c1 = atm.control_region(g.fx, g.fy, cfg, 1)
-    c2 = atm.control_region(g.fx, g.fy, cfg, 2) & c1 if cfg.run.stages == 2 \
-        else np.zeros_like(c1)
     alias1 = np.zeros(g.fx.shape)
     sh_alias = None
     if not cfg.run.anti_aliasing and cfg.stage1.wfs == "shack-hartmann":
-        d1 = tel.diameter_m / cfg.stage1.n_subap
-        idx = np.flatnonzero(c1)
-        gx, gy, wgt = alias_weights_measured(geo.sh_response, g.fx.ravel()[idx],
-                                             g.fy.ravel()[idx], d1, SH_ALIAS_ORDER)
-        src = wgt * atm.von_karman_psd(np.hypot(gx, gy), a.r0_m, a.L0_m)
+        idx, gx, gy, wgt = _sh_alias_geometry(cfg, geo, g, c1)
+        src = wgt * _von_karman(cfg, geo, "sh_alias", lambda: np.hypot(gx, gy))
         meas = _lines(tab, "m1", gx, gy, vel, wl) * _lines(tab, "q1_alone", gx, gy, vel,
                                                             np.ones_like(wl))
         alias1.ravel()[idx] = np.sum(src[None] * meas, axis=(0, 1))
@@ -151,13 +200,23 @@ def _sh_sigma_px(cfg, geo) -> float:
                                                  st.sh.centroid, geo.sh_energy))
 
 
-def sh_noise_psd(cfg, geo, fx, fy) -> np.ndarray:
+def sh_noise_psd(cfg, geo, fx, fy, k2=None) -> np.ndarray:
     """The stage-1 reconstruction noise PSD per frame [m^2 m^2] at (fx, fy)
-    (noise.sh_noise_psd_measured with the measured lenslet response)."""
-    kx, ky = geo.sh_response(fx, fy)
+    (noise.sh_noise_psd_measured with the measured lenslet response; ``k2`` its
+    ``|Kx|^2 + |Ky|^2`` there, if known)."""
+    if k2 is None:
+        kx, ky = geo.sh_response(fx, fy)
+        k2 = np.abs(kx) ** 2 + np.abs(ky) ** 2
     d1 = cfg.telescope.diameter_m / cfg.stage1.n_subap
-    return nz.sh_noise_psd_measured(d1, _sh_sigma_px(cfg, geo),
-                                    np.abs(kx) ** 2 + np.abs(ky) ** 2)
+    return nz.sh_noise_psd_measured(d1, _sh_sigma_px(cfg, geo), k2)
+
+
+def _sh_response2(geo, g: _Grid) -> np.ndarray:
+    """``|Kx|^2 + |Ky|^2`` of the measured lenslet response at the sub-points."""
+    def build():
+        kx, ky = geo.sh_response(g.sx, g.sy)
+        return np.abs(kx) ** 2 + np.abs(ky) ** 2
+    return _memo((geo.key, "sh_response2"), build)
 
 
 def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, wl, og,
@@ -182,34 +241,43 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
                                                             np.ones_like(wl))
         alias1.ravel()[idx[in2]] = np.sum(src[None] * meas, axis=(0, 1))
     noise1 = s1.noise1 * np.where(s1.c2, ng1_cao, ng1_alone)
-    alias2 = _pyramid_aliasing(cfg, g, s1, tab, vel, wl, ng1_alone, ng2)
+    alias2 = _pyramid_aliasing(cfg, geo, g, s1, tab, vel, wl, ng1_alone, ng2)
     noise2 = np.where(s1.sub_c2, noise_psd2_sub / og ** 2, 0.0).mean(-1) * ng2
     return {"turbulence": res_layers, "aliasing1": alias1, "noise1": noise1,
             "aliasing2": alias2, "noise2": noise2}
 
 
-def _pyramid_aliasing(cfg, g: _Grid, s1: _Stage1, tab, vel, wl, ng1_alone, ng2):
+def _pyramid_alias_geometry(cfg, geo, g: _Grid, c2) -> tuple[np.ndarray, ...]:
+    """(idx, gx, gy, weight, in stage 1's region, crop cell ix, iy, inside the crop) of
+    the pyramid aliases of the cells ``idx`` of stage 2's region."""
+    def build():
+        d2 = cfg.telescope.diameter_m / cfg.stage2.n_subap
+        idx = np.flatnonzero(c2)
+        gx, gy, wgt = alias_weights("pyramid", g.fx.ravel()[idx], g.fy.ravel()[idx], d2,
+                                    ALIAS_ORDER)
+        in1 = atm.control_region(gx, gy, cfg, 1)
+        h = g.k[-1]
+        ix = np.rint(gx / g.df).astype(int) + h
+        iy = np.rint(gy / g.df).astype(int) + h
+        inside = in1 & (ix >= 0) & (ix <= 2 * h) & (iy >= 0) & (iy <= 2 * h)
+        return idx, gx, gy, wgt, in1, ix, iy, inside
+    return _memo(_spatial_key(cfg, geo) + ("pyr_alias",), build)
+
+
+def _pyramid_aliasing(cfg, geo, g: _Grid, s1: _Stage1, tab, vel, wl, ng1_alone, ng2):
     """Pyramid aliasing into stage 2's region: the stage-1 residual at g (turbulence per
     layer through |N2(g.v)|^2, its aliasing and noise through the white-noise gain) or the
     turbulence beyond stage 1's region."""
     out = np.zeros(g.fx.shape)
     if cfg.run.anti_aliasing or cfg.stage2.wfs != "pyramid":
         return out
-    a, tel = cfg.atmosphere, cfg.telescope
-    d2 = tel.diameter_m / cfg.stage2.n_subap
-    idx = np.flatnonzero(s1.c2)
-    gx, gy, wgt = alias_weights("pyramid", g.fx.ravel()[idx], g.fy.ravel()[idx], d2,
-                                ALIAS_ORDER)
-    w_g = atm.von_karman_psd(np.hypot(gx, gy), a.r0_m, a.L0_m)
-    in1 = atm.control_region(gx, gy, cfg, 1)
+    idx, gx, gy, wgt, in1, ix, iy, inside = _pyramid_alias_geometry(cfg, geo, g, s1.c2)
+    w_g = _von_karman(cfg, geo, "pyr_alias", lambda: np.hypot(gx, gy))
     h1 = _lines(tab, "h_stage1", gx, gy, vel, wl)
     q2 = _lines(tab, "q2", gx, gy, vel, np.ones_like(wl))
     turb = w_g * np.sum(np.where(in1[None], h1, wl[:, None, None]) * q2, axis=0)
-    # non-turbulent stage-1 residual at g: nearest crop cell
+    # non-turbulent stage-1 residual at g: nearest crop cell (ix, iy)
     h = g.k[-1]
-    ix = np.rint(gx / g.df).astype(int) + h
-    iy = np.rint(gy / g.df).astype(int) + h
-    inside = in1 & (ix >= 0) & (ix <= 2 * h) & (iy >= 0) & (iy <= 2 * h)
     fast1 = s1.alias1 + s1.noise1 * ng1_alone
     other = np.where(inside, fast1[np.clip(iy, 0, 2 * h), np.clip(ix, 0, 2 * h)], 0.0) * ng2
     out.ravel()[idx] = np.sum(wgt * (turb + other), axis=0)
@@ -303,12 +371,15 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
     f_max = math.sqrt(2) * f_alias * max(float(np.hypot(*vel.T).max()), 1e-3) + 10.0
     noise_on = cfg.run.noise
     d2 = tel.diameter_m / cfg.stage2.n_subap
-    n_psd1 = sh_noise_psd(cfg, geo, g.sx, g.sy) \
+    n_psd1 = sh_noise_psd(cfg, geo, g.sx, g.sy, _sh_response2(geo, g)) \
         if noise_on and cfg.stage1.wfs == "shack-hartmann" else np.zeros_like(g.sx)
-    full_turb = atm.von_karman_psd(np.hypot(*np.meshgrid(geo.freq_cpm, geo.freq_cpm)),
-                                   a.r0_m, a.L0_m)
-    fy, fx = np.meshgrid(geo.freq_cpm, geo.freq_cpm, indexing="ij")
-    piston_w = 1.0 - atm.piston_filter(np.hypot(fx, fy), tel.diameter_m, tel.obstruction_m)
+    full_turb = _memo((geo.key, "vk_full", a.r0_m, a.L0_m), lambda: atm.von_karman_psd(
+        np.hypot(*np.meshgrid(geo.freq_cpm, geo.freq_cpm)), a.r0_m, a.L0_m))
+
+    def piston_weight():
+        fy, fx = np.meshgrid(geo.freq_cpm, geo.freq_cpm, indexing="ij")
+        return 1.0 - atm.piston_filter(np.hypot(fx, fy), tel.diameter_m, tel.obstruction_m)
+    piston_w = _memo((geo.key, "piston_weight"), piston_weight)
     h = geo.half_width_px
     og1 = 1.0
     sh = cfg.stage1.wfs == "shack-hartmann"
@@ -338,8 +409,8 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
         if noise_on and cfg.stage2.wfs == "pyramid":
             var_s = nz.pyramid_signal_variance(photons_per_subap_frame(cfg, 2),
                                                cfg.stage2.ron_e, geo.pyr_transmitted)
-            n_psd2 = nz.pyramid_noise_psd(g.sx, g.sy, d2, math.sqrt(var_s),
-                                          geo.pyramid_sensitivity2(g.sx, g.sy), lam2)
+            s2 = _memo((geo.key, "pyr_s2"), lambda: geo.pyramid_sensitivity2(g.sx, g.sy))
+            n_psd2 = nz.pyramid_noise_psd(g.sx, g.sy, d2, math.sqrt(var_s), s2, lam2)
         for _ in range(OG_ITERATIONS if cfg.stage2.wfs == "pyramid" else 1):
             loops = _loops(cfg, og, og1)
             if not loops.stable():
