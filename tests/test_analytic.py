@@ -164,20 +164,27 @@ def test_sh_centroid_gain_table(cache):
 
 
 def test_pyramid_optical_gain_table(cache):
-    """The pyramid's optical gain around a residual, measured on the physical pyramid: 1
-    for no residual, the coherent energy exp(-sigma^2) for a small one (the theory of
-    engine.optical_gains, Gaussian phase), and far above it for a large one (the residual
-    PSF modulates the pyramid), falling monotonically, also beyond the table."""
+    """The pyramid's optical gain around a residual, measured on the physical pyramid
+    against the phase variances inside and outside stage 1's band: 1 for no residual,
+    the coherent energy exp(-sigma^2) for a small in-band one (the theory of
+    engine.optical_gains, Gaussian phase), far above it for a large one (the residual PSF
+    modulates the pyramid), falling monotonically along both variances, also beyond the
+    table."""
     geo = geometry(small(), cache)
-    v, g = geo.pyr_og_var_rad2, geo.pyr_og
-    assert v[0] == 0.0 and g[0] == pytest.approx(1.0, abs=1e-6)
-    assert np.all(np.diff(g) < 0) and np.all(g > 0)
+    v, u, g = geo.pyr_og_var_rad2, geo.pyr_og_high_rad2, geo.pyr_og
+    assert g.shape == (v.size, u.size) and v[0] == 0.0 and u[0] == 0.0
+    assert g[0, 0] == pytest.approx(1.0, abs=1e-6)
+    assert np.all(np.diff(g[:, 0]) < 0) and np.all(np.diff(g[0]) < 0)
+    assert np.all(np.diff(g, axis=0) < 0.02) and np.all(np.diff(g, axis=1) < 0.02)  # 3 screens
+    assert np.all(g > 0)
     i = int(np.flatnonzero(v == 0.25)[0])
-    assert g[i] == pytest.approx(math.exp(-0.25), rel=0.05)
+    assert g[i, 0] == pytest.approx(math.exp(-0.25), rel=0.05)
     big = v >= 4.0
-    assert np.all(g[big] > 5 * np.exp(-v[big]))
+    assert np.all(g[big, 0] > 5 * np.exp(-v[big]))
+    assert geo.pyramid_optical_gain(v[i], 0.0) == pytest.approx(g[i, 0])
     assert 0 < geo.pyramid_optical_gain(4 * v[-1]) < geo.pyramid_optical_gain(2 * v[-1]) \
-        < g[-1]
+        < g[-1, 0]
+    assert 0 < geo.pyramid_optical_gain(1.0, 2 * u[-1]) < geo.pyramid_optical_gain(1.0, u[-1])
 
 
 def test_faint_star_cao_has_a_finite_optical_gain_fixed_point(cache):
@@ -190,9 +197,14 @@ def test_faint_star_cao_has_a_finite_optical_gain_fixed_point(cache):
                    "stage2.gain": 0.05})
     geo = geometry(cfg, cache)
     res = residual(cfg, geo)
-    s2 = res.variance_m2(res.w_final) * (2 * np.pi / BANDS_M[cfg.beam.band(2)][0]) ** 2
-    assert math.exp(-s2) < 1e-2
-    assert res.optical_gain == pytest.approx(geo.pyramid_optical_gain(s2), rel=0.03)
+    from caosweep.analytic.setup import stage1_band
+
+    k = (2 * np.pi / BANDS_M[cfg.beam.band(2)][0]) ** 2 * res.df_cpm ** 2
+    wp = res.w_final * res.piston_weight
+    band = stage1_band(cfg, geo.freq_cpm)
+    v_in, v_out = float(np.sum(wp[band])) * k, float(np.sum(wp[~band])) * k
+    assert math.exp(-(v_in + v_out)) < 1e-2
+    assert res.optical_gain == pytest.approx(geo.pyramid_optical_gain(v_in, v_out), rel=0.03)
     r = simulate(cfg, cache)
     assert r.status == "ok" and math.isfinite(r.wfe_nm) and r.wfe_nm > 0
 

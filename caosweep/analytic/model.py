@@ -20,10 +20,10 @@ against the residual's within-lenslet variance), multiplies the stage-1 loop gai
 divides the SH noise (the reconstructor is calibrated on the flat spot); fixed point on the
 stage-1 residual.  The pyramid's optical gain OG multiplies the stage-2 loop gain (unless
 ``stage2.optical_gain_compensation``) and divides the pyramid noise: measured once per
-geometry on the physical pyramid against the residual phase variance at its wavelength
-(:func:`setup.pyramid_gain_table`; ``exp(-sigma^2)`` for small residuals, falling only as
-about ``sigma^-1.6`` for large ones, where the residual PSF modulates the pyramid), at the
-damped fixed point of the final residual's variance.
+geometry on the physical pyramid against the residual phase variances at its wavelength
+inside and outside stage 1's band (:func:`setup.pyramid_gain_table`; ``exp(-sigma^2)`` for
+small residuals, falling only as about ``sigma^-1.2`` for large low-order ones, where the
+residual PSF modulates the pyramid), at the damped fixed point of the final residual.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from caosweep.analytic import atmosphere as atm
 from caosweep.analytic import noise as nz
 from caosweep.analytic import psf as psfm
 from caosweep.analytic.aliasing import alias_weights, alias_weights_measured
-from caosweep.analytic.setup import Geometry, geometry, lenslet_variance_m2
+from caosweep.analytic.setup import Geometry, geometry, lenslet_variance_m2, stage1_band
 from caosweep.analytic.temporal import Loops, Tables, make_tables, noise_gains
 from caosweep.config import BANDS_M, SystemConfig
 from caosweep.engine.result import JobResult
@@ -402,9 +402,14 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
     og, terms, w_full = 1.0, terms1, w1_full
     if cfg.run.stages == 2:
         lam2 = BANDS_M[cfg.beam.band(2)][0]
+        def pyramid_og(w):
+            band = _memo((geo.key, "stage1_band"), lambda: stage1_band(cfg, geo.freq_cpm))
+            k = (2 * np.pi / lam2) ** 2 * g.df ** 2
+            wp = w * piston_w
+            return geo.pyramid_optical_gain(float(np.sum(wp[band])) * k,
+                                            float(np.sum(wp[~band])) * k)
         if cfg.stage2.wfs == "pyramid":   # start from the OG around the stage-1 residual
-            og = geo.pyramid_optical_gain(_variance(w1_full, piston_w, g.df)
-                                          * (2 * np.pi / lam2) ** 2)
+            og = pyramid_og(w1_full)
         n_psd2 = np.zeros_like(g.sx)
         if noise_on and cfg.stage2.wfs == "pyramid":
             var_s = nz.pyramid_signal_variance(photons_per_subap_frame(cfg, 2),
@@ -419,9 +424,8 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
             terms = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, og, n_psd2)
             terms["fitting"] = s1.fitting
             w_full = _embed(full_turb, terms["turbulence"].sum(0) + _fast(terms), h)
-            sig2 = _variance(w_full, piston_w, g.df) * (2 * np.pi / lam2) ** 2
             if cfg.stage2.wfs == "pyramid":        # damped fixed point of OG = table(sig2)
-                new = math.sqrt(og * geo.pyramid_optical_gain(sig2))
+                new = math.sqrt(og * pyramid_og(w_full))
                 done, og = abs(new - og) < OG_TOL, new
                 if done:
                     break

@@ -24,7 +24,7 @@ from caosweep.optics.pupil import make_pupil
 from caosweep.optics.science import make_science_camera
 
 #: Bump when the set-up changes, to invalidate old caches.
-SETUP_VERSION = 4
+SETUP_VERSION = 5
 #: Step of the grid of spatial frequencies on which the SH lenslet response is measured
 #: [cycles per lenslet].
 SH_PROBE_STEP = 0.125
@@ -38,9 +38,11 @@ SH_GAIN_SCREENS = 4
 PYRAMID_PROBE_CPP = (1.0, 2.0, 3.0, 4.5, 6.0, 7.5, 8.5)
 #: Amplitude of the probe sinusoids [rad at the WFS wavelength] (small-phase regime).
 PYRAMID_PROBE_RAD = 0.02
-#: Residual phase variances [rad^2 at the pyramid wavelength] of the pyramid optical-gain
-#: table (:func:`pyramid_gain_table`).
+#: Residual phase variances [rad^2 at the pyramid wavelength] inside stage 1's band of
+#: the pyramid optical-gain table (:func:`pyramid_gain_table`) ...
 PYRAMID_GAIN_VARIANCES_RAD2 = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+#: ... and outside it.
+PYRAMID_GAIN_HIGH_RAD2 = (0.0, 0.25, 0.5, 1.0, 2.0)
 #: Screens per variance of that table.
 PYRAMID_GAIN_SCREENS = 3
 #: Probes of that table per direction (x and the diagonal), at the frequencies that
@@ -65,8 +67,9 @@ class Geometry:
     response [px / m] on (fy, fx) (:meth:`sh_response`); sh_og_var_m2, sh_og : the SH
     centroid gain around a residual, relative to the flat spot's, against the residual's
     within-lenslet variance (:meth:`sh_optical_gain`); pyr_og_var_rad2, pyr_og : the
-    pyramid's optical gain against the residual phase variance at its wavelength
-    (:meth:`pyramid_optical_gain`).
+    pyramid's optical gain (pyr_og[i, j]) against the residual phase variances at its
+    wavelength inside (pyr_og_var_rad2[i]) and outside (pyr_og_high_rad2[j]) stage 1's
+    band (:meth:`pyramid_optical_gain`).
     """
 
     n_fft: int
@@ -91,19 +94,27 @@ class Geometry:
     sh_og_var_m2: np.ndarray
     sh_og: np.ndarray
     pyr_og_var_rad2: np.ndarray
+    pyr_og_high_rad2: np.ndarray
     pyr_og: np.ndarray
     key: str = ""
 
-    def pyramid_optical_gain(self, var_rad2: float) -> float:
+    def pyramid_optical_gain(self, var_in_rad2: float, var_out_rad2: float = 0.0) -> float:
         """The pyramid's optical gain around a residual of piston-removed phase variance
-        ``var_rad2`` [rad^2 at the pyramid wavelength], interpolated in the table
-        measured by :func:`pyramid_gain_table`; beyond its largest variance the power law
-        of its last two points."""
-        v, g = self.pyr_og_var_rad2, self.pyr_og
-        if var_rad2 <= v[-1] or not (g[-1] > 0 and g[-2] > 0 and v[-2] > 0):
-            return float(np.interp(var_rad2, v, g))
-        slope = math.log(g[-1] / g[-2]) / math.log(v[-1] / v[-2])
-        return float(g[-1] * (var_rad2 / v[-1]) ** slope)
+        ``var_in_rad2`` inside stage 1's band and ``var_out_rad2`` outside it [rad^2 at the
+        pyramid wavelength], piston removed; bilinear in the table measured by
+        :func:`pyramid_gain_table`.  Beyond the largest in-band variance the power law of
+        the last two points; beyond the largest out-of-band one the factor
+        ``exp(-excess)`` (the Gaussian-phase law of uncorrelated scattering)."""
+        v, w, g = self.pyr_og_var_rad2, self.pyr_og_high_rad2, self.pyr_og
+        wo = min(max(var_out_rad2, 0.0), w[-1])
+        col = np.array([np.interp(wo, w, row) for row in g])        # over v
+        vi = max(var_in_rad2, 0.0)
+        if vi <= v[-1] or not (col[-1] > 0 and col[-2] > 0 and v[-2] > 0):
+            out = float(np.interp(vi, v, col))
+        else:
+            slope = math.log(col[-1] / col[-2]) / math.log(v[-1] / v[-2])
+            out = float(col[-1] * (vi / v[-1]) ** slope)
+        return out * math.exp(-max(var_out_rad2 - w[-1], 0.0))
 
     def sh_optical_gain(self, lenslet_var_m2: float) -> float:
         """SH centroid gain relative to the flat spot's for a residual of within-lenslet
@@ -264,24 +275,27 @@ def sh_gain_table(cfg: SystemConfig, sh, pupil, freq_cpm, df_cpm, gain_flat: flo
     return np.array(var), np.array(gain)
 
 
-def residual_reference_psd(cfg: SystemConfig, freq_cpm) -> np.ndarray:
-    """The shape of the closed-loop residual of the pyramid optical-gain table [m^2 m^2]
-    on the FFT grid: von Karman (r0 = 0.157 m, L0 = 25 m) outside stage 1's band
-    ``|fx|, |fy| < 1 / (2 d1)``, inside it ``f^-2`` (the shape of a servo-lag and noise
-    dominated residual), continuous at the band's edge on the axes; 0 at f = 0."""
+def stage1_band(cfg: SystemConfig, freq_cpm) -> np.ndarray:
+    """Boolean mask of stage 1's SH band ``|fx|, |fy| < 1 / (2 d1)`` on the FFT grid."""
+    fb = 0.5 * cfg.stage1.n_subap / cfg.telescope.diameter_m
+    fy, fx = np.meshgrid(freq_cpm, freq_cpm, indexing="ij")
+    return (np.abs(fx) < fb) & (np.abs(fy) < fb)
+
+
+def residual_reference_psds(cfg: SystemConfig, freq_cpm) -> tuple[np.ndarray, np.ndarray]:
+    """The two shapes of the closed-loop residual of the pyramid optical-gain table
+    [m^2 m^2, any scale] on the FFT grid: inside stage 1's band ``f^-2`` (a servo-lag and
+    noise dominated residual), outside it von Karman (L0 = 25 m: the fitting error); each
+    0 in the other's region and at f = 0."""
     from caosweep.analytic.atmosphere import von_karman_psd
 
-    tel = cfg.telescope
-    fb = 0.5 * cfg.stage1.n_subap / tel.diameter_m
     fy, fx = np.meshgrid(freq_cpm, freq_cpm, indexing="ij")
     r = np.hypot(fx, fy)
-    edge = von_karman_psd(np.array(fb), 0.157, 25.0)
-    inband = (np.abs(fx) < fb) & (np.abs(fy) < fb)
+    band = stage1_band(cfg, freq_cpm)
     with np.errstate(divide="ignore"):
-        w = np.where(inband, edge * (fb / np.where(r > 0, r, 1.0)) ** 2,
-                     von_karman_psd(r, 0.157, 25.0))
-    w[0, 0] = 0.0
-    return w
+        w_in = np.where(band & (r > 0), 1.0 / np.where(r > 0, r, 1.0) ** 2, 0.0)
+    w_out = np.where(band, 0.0, von_karman_psd(r, 0.157, 25.0))
+    return w_in, w_out
 
 
 def pyramid_gain_table(cfg: SystemConfig, pyr, pupil, freq_cpm, df_cpm,
@@ -292,18 +306,19 @@ def pyramid_gain_table(cfg: SystemConfig, pyr, pupil, freq_cpm, df_cpm,
     diagonal, :data:`PYRAMID_GAIN_PROBES` frequencies splitting stage 2's control disk
     into equal areas), projected on the flat-wavefront response,
     ``g = d(0) . d(phi) / |d(0)|^2``, averaged over the probes and
-    :data:`PYRAMID_GAIN_SCREENS` random screens of the reference shape
-    (:func:`residual_reference_psd`) scaled to each phase variance of
-    :data:`PYRAMID_GAIN_VARIANCES_RAD2`.  Returns (piston-removed phase variance at the
-    pyramid wavelength [rad^2], optical gain), increasing variance."""
+    :data:`PYRAMID_GAIN_SCREENS` random screens of the two reference shapes
+    (:func:`residual_reference_psds`) scaled to each pair of phase variances inside
+    (:data:`PYRAMID_GAIN_VARIANCES_RAD2`) and outside (:data:`PYRAMID_GAIN_HIGH_RAD2`)
+    stage 1's band.  Returns (in-band variances, out-of-band variances [rad^2,
+    piston-removed, at the pyramid wavelength], optical gain (n_in, n_out))."""
     from caosweep.analytic.atmosphere import piston_filter
 
     tel = cfg.telescope
     lam = pyr.wavelength_m
-    w_ref = residual_reference_psd(cfg, freq_cpm)
     fy, fx = np.meshgrid(freq_cpm, freq_cpm, indexing="ij")
     pw = 1.0 - piston_filter(np.hypot(fx, fy), tel.diameter_m, tel.obstruction_m)
-    var_ref = float(np.sum(w_ref * pw)) * df_cpm ** 2 * (2 * np.pi / lam) ** 2
+    shapes = [w / (float(np.sum(w * pw)) * df_cpm ** 2 * (2 * np.pi / lam) ** 2)
+              for w in residual_reference_psds(cfg, freq_cpm)]      # unit variance each
     nf, n = freq_cpm.size, pupil.n
     x = (np.arange(n) - (n - 1) / 2.0) * pupil.pixel_m
     xx, yy = np.meshgrid(x, x)
@@ -320,17 +335,19 @@ def pyramid_gain_table(cfg: SystemConfig, pyr, pupil, freq_cpm, df_cpm,
                 / (2 * amp) for p in probes]
     flat = responses(np.zeros((n, n)))
     rng = np.random.default_rng(rng_seed)
-    gains = []
-    for v in PYRAMID_GAIN_VARIANCES_RAD2:
-        a = np.sqrt(v / var_ref * w_ref) * df_cpm
-        vals = []
-        for _ in range(PYRAMID_GAIN_SCREENS if v > 0 else 1):
-            c = (rng.standard_normal((nf, nf)) + 1j * rng.standard_normal((nf, nf))) * a
-            opd = np.real(np.fft.ifft2(c))[:n, :n] * nf * nf
-            vals.append(np.mean([np.dot(d0, d) / np.dot(d0, d0)
-                                 for d0, d in zip(flat, responses(opd))]))
-        gains.append(float(np.mean(vals)))
-    return np.array(PYRAMID_GAIN_VARIANCES_RAD2, float), np.array(gains)
+    gains = np.zeros((len(PYRAMID_GAIN_VARIANCES_RAD2), len(PYRAMID_GAIN_HIGH_RAD2)))
+    for i, v in enumerate(PYRAMID_GAIN_VARIANCES_RAD2):
+        for j, u in enumerate(PYRAMID_GAIN_HIGH_RAD2):
+            a = np.sqrt(v * shapes[0] + u * shapes[1]) * df_cpm
+            vals = []
+            for _ in range(PYRAMID_GAIN_SCREENS if v + u > 0 else 1):
+                c = (rng.standard_normal((nf, nf)) + 1j * rng.standard_normal((nf, nf))) * a
+                opd = np.real(np.fft.ifft2(c))[:n, :n] * nf * nf
+                vals.append(np.mean([np.dot(d0, d) / np.dot(d0, d0)
+                                     for d0, d in zip(flat, responses(opd))]))
+            gains[i, j] = float(np.mean(vals))
+    return (np.array(PYRAMID_GAIN_VARIANCES_RAD2, float),
+            np.array(PYRAMID_GAIN_HIGH_RAD2, float), gains)
 
 
 def _pyramid_constants(pyr, pupil) -> tuple[float, np.ndarray, np.ndarray]:
@@ -396,18 +413,20 @@ def build_geometry(cfg: SystemConfig) -> Geometry:
     if cfg.stage2.wfs == "pyramid":
         pyr, _ = _build_wfs(cfg, pupil, 2)
         t, probes, s2a, s2d = _pyramid_constants(pyr, pupil)
-        og_var, og = pyramid_gain_table(cfg, pyr, pupil, np.fft.fftfreq(nf, pupil.pixel_m),
-                                        1.0 / (nf * pupil.pixel_m))
+        og_var, og_high, og = pyramid_gain_table(cfg, pyr, pupil,
+                                                 np.fft.fftfreq(nf, pupil.pixel_m),
+                                                 1.0 / (nf * pupil.pixel_m))
     else:
         t, probes, s2a, s2d = np.nan, np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)
-        og_var, og = np.array([0.0, 1.0]), np.ones(2)
+        og_var, og_high, og = np.array([0.0, 1.0]), np.array([0.0, 1.0]), np.ones((2, 2))
     return Geometry(n_fft=nf, pixel_m=pupil.pixel_m,
                     freq_cpm=np.fft.fftfreq(nf, pupil.pixel_m), acorr=acorr,
                     n_valid=pupil.n_valid, half_width_px=cam.half_width_px,
                     radius_lambda_d=cam.radius_lambda_d,
                     lambda_over_d_mas=cam.lambda_over_d_mas, pyr_transmitted=t,
                     pyr_probe_cpm=probes, pyr_s2_axis=s2a, pyr_s2_diag=s2d,
-                    pyr_og_var_rad2=og_var, pyr_og=og, key=setup_key(cfg), **arrays)
+                    pyr_og_var_rad2=og_var, pyr_og_high_rad2=og_high, pyr_og=og,
+                    key=setup_key(cfg), **arrays)
 
 
 _MEMO: dict[str, Geometry] = {}
