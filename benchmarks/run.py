@@ -271,6 +271,30 @@ def analytic(cache: str, repeat: int = 5) -> dict:
     return out
 
 
+def paper_sweep_jobs() -> dict:
+    """Jobs of every sweeps/paper-*.toml under ``--fidelity analytic`` (without its
+    ``outputs``, which the tier refuses): stage-1-alone and CAO jobs, gain searches
+    included (the executor's count: search1, search2 per flux point, the grid)."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    from caosweep.sweep.expand import flux_point, n_grid_jobs, search1_jobs
+    from caosweep.sweep.spec import load_spec, with_fidelity
+
+    out = {}
+    for path in sorted(Path("sweeps").glob("paper-*.toml")):
+        spec = with_fidelity(replace(load_spec(path), outputs=()), "analytic")
+        n_grid = n_grid_jobs(spec)
+        s1 = search1_jobs(spec, n_grid)
+        n_s2 = (len(spec.gain_search2) * len({flux_point(j.params) for j in s1})
+                if "gain2_factor" in spec.axes else 0)
+        stages = spec.axes.get("stages", [spec.base.run.stages])
+        n_cao = n_s2 + n_grid * sum(1 for v in stages if int(v) == 2) // len(stages)
+        out[path.stem] = {"stage1": len(s1) + n_grid - n_grid * sum(
+            1 for v in stages if int(v) == 2) // len(stages), "cao": n_cao}
+    return out
+
+
 def calibration(cache: str) -> dict:
     from caosweep.config import SystemConfig
     from caosweep.engine.calibration import calibrate
@@ -340,6 +364,16 @@ def main() -> None:
               f"({a['analytic_stages1_wall_s']:.2f} s wall), CAO "
               f"{a['analytic_stages2_cpu_s']:.2f} s CPU ({a['analytic_stages2_wall_s']:.2f} s "
               f"wall), peak {a['peak_rss_mb']:.0f} MB (issue 18 target < 1 s)")
+        jobs = paper_sweep_jobs()
+        total = 0.0
+        for name, n in jobs.items():
+            cpu = (n["stage1"] * a["analytic_stages1_cpu_s"]
+                   + n["cao"] * a["analytic_stages2_cpu_s"])
+            total += cpu
+            print(f"  {name:28s} {n['stage1'] + n['cao']:4d} jobs ({n['cao']} CAO): "
+                  f"{cpu / 2:5.0f} s on two cores (projected from the CPU per configuration)")
+        print(f"  every paper sweep: {total / 2:.0f} s on two cores, projected; issue 18 "
+              f"target 120 s: {'met' if total / 2 <= 120 else 'NOT met'}")
     print(f"(peak RSS of this driver: "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)")
 

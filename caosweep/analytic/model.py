@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -357,6 +357,42 @@ def _fast(terms: dict) -> np.ndarray:
     return sum(v for k, v in terms.items() if k not in ("turbulence", "fitting"))
 
 
+def _stage1_key(cfg: SystemConfig, geo: Geometry) -> tuple:
+    """What the stage-1 part of :func:`residual` depends on: everything but the run's
+    length and seed, the stage-2 gain and its compensation (the stage-1 loop does not see
+    stage 2; the stage-2 gain's stability at OG = 1 is tested before); the same for a
+    gain search's CAO jobs and the grid's stage-1-alone and CAO jobs of a flux point."""
+    r = cfg.run
+    return (geo.key, "stage1", cfg.atmosphere, cfg.telescope, cfg.star, cfg.beam, cfg.stage1,
+            replace(cfg.stage2, gain=0.0, optical_gain_compensation=False), cfg.science,
+            cfg.photometry, r.stages, r.noise, r.anti_aliasing)
+
+
+def _stage1_part(cfg, geo, g: _Grid, vel, wl, f_max, n_psd1, full_turb, h):
+    """The stage-1 residual at the fixed point of the SH centroid gain: (og1, the
+    _Stage1, its terms, its PSD on the full grid), or None if the loop is unstable."""
+    tel = cfg.telescope
+    og1 = 1.0
+    sh = cfg.stage1.wfs == "shack-hartmann"
+    for _ in range(SH_OG_ITERATIONS if sh else 1):   # fixed point of the SH centroid gain
+        loops = _loops(cfg, 1.0, og1)
+        if not loops.stable():
+            return None
+        tab = make_tables(loops, f_max)
+        s1 = _stage1(cfg, geo, g, tab, vel, wl, n_psd1 / og1 ** 2)
+        terms1 = {"turbulence": s1.res1_layers, "fitting": s1.fitting,
+                  "aliasing1": s1.alias1, "noise1": s1.noise1 * noise_gains(loops)[0]}
+        w1_full = _embed(full_turb, terms1["turbulence"].sum(0) + _fast(terms1), h)
+        if not sh:
+            break
+        new = geo.sh_optical_gain(lenslet_variance_m2(
+            w1_full, geo.freq_cpm, tel.diameter_m / cfg.stage1.n_subap, g.df))
+        done, og1 = abs(new - og1) < OG_TOL, new
+        if done:
+            break
+    return og1, s1, terms1, w1_full
+
+
 def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
     """The residual PSDs of ``cfg`` (module docstring); None if a loop is unstable (with
     its effective gains)."""
@@ -381,24 +417,11 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
         return 1.0 - atm.piston_filter(np.hypot(fx, fy), tel.diameter_m, tel.obstruction_m)
     piston_w = _memo((geo.key, "piston_weight"), piston_weight)
     h = geo.half_width_px
-    og1 = 1.0
-    sh = cfg.stage1.wfs == "shack-hartmann"
-    for _ in range(SH_OG_ITERATIONS if sh else 1):   # fixed point of the SH centroid gain
-        loops = _loops(cfg, 1.0, og1)
-        if not loops.stable():
-            return None
-        tab = make_tables(loops, f_max)
-        s1 = _stage1(cfg, geo, g, tab, vel, wl, n_psd1 / og1 ** 2)
-        terms1 = {"turbulence": s1.res1_layers, "fitting": s1.fitting,
-                  "aliasing1": s1.alias1, "noise1": s1.noise1 * noise_gains(loops)[0]}
-        w1_full = _embed(full_turb, terms1["turbulence"].sum(0) + _fast(terms1), h)
-        if not sh:
-            break
-        new = geo.sh_optical_gain(lenslet_variance_m2(
-            w1_full, geo.freq_cpm, tel.diameter_m / cfg.stage1.n_subap, g.df))
-        done, og1 = abs(new - og1) < OG_TOL, new
-        if done:
-            break
+    st1 = _memo(_stage1_key(cfg, geo), lambda: _stage1_part(cfg, geo, g, vel, wl, f_max,
+                                                             n_psd1, full_turb, h))
+    if st1 is None:
+        return None
+    og1, s1, terms1, w1_full = st1
     og, terms, w_full = 1.0, terms1, w1_full
     if cfg.run.stages == 2:
         lam2 = BANDS_M[cfg.beam.band(2)][0]
