@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -74,8 +75,11 @@ class _Grid:
 
 #: Arrays that depend only on the geometry and the control regions (or also on r0, L0),
 #: kept between the configurations of a sweep (:func:`_memo`); cleared beyond this size.
-MEMO_SIZE = 64
+MEMO_SIZE = 128
 _MEMO: dict = {}
+#: Stage-1 parts kept (:func:`_stage1_key`; the most recently used, a few MB each).
+STAGE1_MEMO_SIZE = 16
+_STAGE1_MEMO: OrderedDict = OrderedDict()
 
 
 def _memo(key: tuple, build):
@@ -85,6 +89,18 @@ def _memo(key: tuple, build):
             _MEMO.clear()
         _MEMO[key] = build()
     return _MEMO[key]
+
+
+def _memo_stage1(key: tuple, build):
+    """:func:`_memo` for the stage-1 parts: least recently used out first."""
+    if key in _STAGE1_MEMO:
+        _STAGE1_MEMO.move_to_end(key)
+        return _STAGE1_MEMO[key]
+    val = build()
+    _STAGE1_MEMO[key] = val
+    while len(_STAGE1_MEMO) > STAGE1_MEMO_SIZE:
+        _STAGE1_MEMO.popitem(last=False)
+    return val
 
 
 def _spatial_key(cfg: SystemConfig, geo: Geometry) -> tuple:
@@ -417,8 +433,8 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
         return 1.0 - atm.piston_filter(np.hypot(fx, fy), tel.diameter_m, tel.obstruction_m)
     piston_w = _memo((geo.key, "piston_weight"), piston_weight)
     h = geo.half_width_px
-    st1 = _memo(_stage1_key(cfg, geo), lambda: _stage1_part(cfg, geo, g, vel, wl, f_max,
-                                                             n_psd1, full_turb, h))
+    st1 = _memo_stage1(_stage1_key(cfg, geo), lambda: _stage1_part(
+        cfg, geo, g, vel, wl, f_max, n_psd1, full_turb, h))
     if st1 is None:
         return None
     og1, s1, terms1, w1_full = st1
