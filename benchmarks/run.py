@@ -248,7 +248,9 @@ def loop(label: str, duration_s: float, cache: str, repeat: int = 3) -> dict:
 def analytic(cache: str, repeat: int = 5) -> dict:
     """The analytic tier (caosweep.analytic, issue 18) at mag 7, grey 80/20: the one-off
     per-geometry set-up (cold) and the median CPU and wall time per configuration after it,
-    stage 1 alone and the CAO (CPU time: the per-core cost, less sensitive to the load)."""
+    stage 1 alone and the CAO, each configuration a new one (magnitudes 7.0, 7.1, ...: the
+    tier keeps a configuration's stage-1 part), and a CAO job of a stage-2 gain search
+    (the stage-1 part shared; CPU time: the per-core cost, less sensitive to the load)."""
     from caosweep.analytic import simulate
     from caosweep.analytic.setup import geometry
     from caosweep.config import SystemConfig, apply_overrides
@@ -257,17 +259,22 @@ def analytic(cache: str, repeat: int = 5) -> dict:
     t0 = time.perf_counter()
     geometry(cfg, cache_dir=cache)
     out = {"analytic_setup_cold_s": time.perf_counter() - t0}
-    for stages in (1, 2):
-        c = apply_overrides(cfg, {"run.stages": stages})
-        simulate(c, cache_dir=cache)
+    simulate(apply_overrides(cfg, {"star.mag_I": 6.0}), cache_dir=cache)      # warm-up
+    runs = {f"stages{st}": [apply_overrides(cfg, {"run.stages": st,
+                                                  "star.mag_I": 7.0 + 0.1 * i})
+                            for i in range(repeat)] for st in (1, 2)}
+    runs["search2"] = [apply_overrides(cfg, {"stage2.gain": 0.1 + 0.1 * i})
+                       for i in range(repeat)]
+    simulate(apply_overrides(cfg, {"stage2.gain": 0.05}), cache_dir=cache)   # its stage 1
+    for name, cfgs in runs.items():
         cpu, wall = [], []
-        for _ in range(repeat):
+        for c in cfgs:
             t0, w0 = time.process_time(), time.perf_counter()
             simulate(c, cache_dir=cache)
             cpu.append(time.process_time() - t0)
             wall.append(time.perf_counter() - w0)
-        out[f"analytic_stages{stages}_cpu_s"] = sorted(cpu)[repeat // 2]
-        out[f"analytic_stages{stages}_wall_s"] = sorted(wall)[repeat // 2]
+        out[f"analytic_{name}_cpu_s"] = sorted(cpu)[repeat // 2]
+        out[f"analytic_{name}_wall_s"] = sorted(wall)[repeat // 2]
     return out
 
 
@@ -289,9 +296,9 @@ def paper_sweep_jobs() -> dict:
         n_s2 = (len(spec.gain_search2) * len({flux_point(j.params) for j in s1})
                 if "gain2_factor" in spec.axes else 0)
         stages = spec.axes.get("stages", [spec.base.run.stages])
-        n_cao = n_s2 + n_grid * sum(1 for v in stages if int(v) == 2) // len(stages)
-        out[path.stem] = {"stage1": len(s1) + n_grid - n_grid * sum(
-            1 for v in stages if int(v) == 2) // len(stages), "cao": n_cao}
+        n_grid_cao = n_grid * sum(1 for v in stages if int(v) == 2) // len(stages)
+        out[path.stem] = {"stage1": len(s1) + n_grid - n_grid_cao, "cao_search": n_s2,
+                          "cao_grid": n_grid_cao}
     return out
 
 
@@ -363,14 +370,17 @@ def main() -> None:
               f"per configuration stage 1 alone {a['analytic_stages1_cpu_s']:.2f} s CPU "
               f"({a['analytic_stages1_wall_s']:.2f} s wall), CAO "
               f"{a['analytic_stages2_cpu_s']:.2f} s CPU ({a['analytic_stages2_wall_s']:.2f} s "
-              f"wall), peak {a['peak_rss_mb']:.0f} MB (issue 18 target < 1 s)")
+              f"wall), CAO of a stage-2 gain search {a['analytic_search2_cpu_s']:.2f} s CPU, "
+              f"peak {a['peak_rss_mb']:.0f} MB (issue 18 target < 1 s)")
         jobs = paper_sweep_jobs()
         total = 0.0
         for name, n in jobs.items():
             cpu = (n["stage1"] * a["analytic_stages1_cpu_s"]
-                   + n["cao"] * a["analytic_stages2_cpu_s"])
+                   + n["cao_search"] * a["analytic_search2_cpu_s"]
+                   + n["cao_grid"] * a["analytic_stages2_cpu_s"])
             total += cpu
-            print(f"  {name:28s} {n['stage1'] + n['cao']:4d} jobs ({n['cao']} CAO): "
+            n_all = n["stage1"] + n["cao_search"] + n["cao_grid"]
+            print(f"  {name:28s} {n_all:4d} jobs ({n['cao_search'] + n['cao_grid']} CAO): "
                   f"{cpu / 2:5.0f} s on two cores (projected from the CPU per configuration)")
         print(f"  every paper sweep: {total / 2:.0f} s on two cores, projected; issue 18 "
               f"target 120 s: {'met' if total / 2 <= 120 else 'NOT met'}")

@@ -455,11 +455,12 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
                                                cfg.stage2.ron_e, geo.pyr_transmitted)
             s2 = _memo((geo.key, "pyr_s2"), lambda: geo.pyramid_sensitivity2(g.sx, g.sy))
             n_psd2 = nz.pyramid_noise_psd(g.sx, g.sy, d2, math.sqrt(var_s), s2, lam2)
+        tab = None                  # the stage-1 tables do not change with OG: kept
         for _ in range(OG_ITERATIONS if cfg.stage2.wfs == "pyramid" else 1):
             loops = _loops(cfg, og, og1)
             if not loops.stable():
                 return None
-            tab = make_tables(loops, f_max)
+            tab = make_tables(loops, f_max, stage1=tab)
             terms = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, og, n_psd2)
             terms["fitting"] = s1.fitting
             w_full = _embed(full_turb, terms["turbulence"].sum(0) + _fast(terms), h)

@@ -32,7 +32,7 @@ band are the noise gains.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -160,18 +160,22 @@ class Tables:
 
 
 def make_tables(loops: Loops, f_max_hz: float, points: int = 8001,
-                t2_average: bool = False) -> Tables:
-    """:class:`Tables` on ``[-f_max, f_max]``."""
+                t2_average: bool = False, stage1: Tables | None = None) -> Tables:
+    """:class:`Tables` on ``[-f_max, f_max]``; with ``stage1`` (tables of the same grid
+    and the same stage-1 loop) its stage-1 tables (``h_stage1``, ``m1``, ``q1_alone``:
+    they do not depend on stage 2) are taken and only the others computed."""
     f = np.linspace(-f_max_hz, f_max_hz, points)
     two = loops.stages == 2
+    cao = dict(h_cao=turbulence_line_power(f, loops, t2_average) if two else
+               np.full_like(f, np.nan),
+               q1_cao=stage1_error_power(f, loops, True) if two else np.full_like(f, np.nan),
+               q2=stage2_error_power(f, loops) if two else np.full_like(f, np.nan))
+    if stage1 is not None:
+        return replace(stage1, **cao)
     return Tables(f_hz=f,
                   h_stage1=turbulence_line_power(f, loops, t2_average, with_stage2=False),
-                  h_cao=turbulence_line_power(f, loops, t2_average) if two else
-                  np.full_like(f, np.nan),
                   m1=stage1_measurement_line(f, loops, t2_average),
-                  q1_alone=stage1_error_power(f, loops, False),
-                  q1_cao=stage1_error_power(f, loops, True) if two else np.full_like(f, np.nan),
-                  q2=stage2_error_power(f, loops) if two else np.full_like(f, np.nan))
+                  q1_alone=stage1_error_power(f, loops, False), **cao)
 
 
 __all__ = ["Loops", "Tables", "make_tables", "noise_gains", "stage1_error_power",
