@@ -209,6 +209,24 @@ def test_faint_star_cao_has_a_finite_optical_gain_fixed_point(cache):
     assert r.status == "ok" and math.isfinite(r.wfe_nm) and r.wfe_nm > 0
 
 
+@pytest.mark.slow
+def test_faint_star_cao_matches_a_short_physical_run():
+    """Full system, r0 0.157, I = 10, grey 80/20, gains 0.1 / 0.05 (the analytic optima):
+    the analytic CAO WFE is finite and within 15 % of a 0.3-s physical run (seed 1; measured
+    296 / 326 nm) and so is stage 1's (309 / 299 nm).  About 20 s with the calibration and
+    the analytic set-up in the default cache ($CAOSWEEP_CACHE)."""
+    from caosweep.engine.loop import simulate as physical
+
+    cfg = apply_overrides(SystemConfig(), {
+        "atmosphere.r0_m": 0.157, "star.mag_I": 10.0, "beam.mode": "grey", "beam.split": 0.8,
+        "stage1.gain": 0.1, "stage2.gain": 0.05, "run.duration_s": 0.3, "run.burn_in_s": 0.1,
+        "run.seed": 1})
+    a, p = simulate(cfg), physical(cfg)
+    assert a.status == p.status == "ok" and math.isfinite(a.wfe_nm)
+    assert a.wfe_nm == pytest.approx(p.wfe_nm, rel=0.15)
+    assert a.wfe_stage1_nm == pytest.approx(p.wfe_stage1_nm, rel=0.15)
+
+
 def test_no_correction_is_reported_diverged(cache):
     """A residual no better than run.divergence_factor x the turbulence is "diverged", as
     the physical path's "no correction" test."""
