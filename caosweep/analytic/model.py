@@ -77,8 +77,9 @@ class _Grid:
 #: kept between the configurations of a sweep (:func:`_memo`); cleared beyond this size.
 MEMO_SIZE = 128
 _MEMO: dict = {}
-#: Stage-1 parts kept (:func:`_stage1_key`; the most recently used, a few MB each).
-STAGE1_MEMO_SIZE = 16
+#: Stage-1 parts kept (:func:`_stage1_key`; the most recently used, about 13 MB each at
+#: full size: a gain search runs the jobs of one flux point one after the other).
+STAGE1_MEMO_SIZE = 4
 _STAGE1_MEMO: OrderedDict = OrderedDict()
 
 
