@@ -163,6 +163,78 @@ def test_sh_centroid_gain_table(cache):
     assert geo.sh_optical_gain(0.0) == pytest.approx(geo.sh_og[0])
 
 
+def test_pyramid_optical_gain_table(cache):
+    """The pyramid's optical gain around a residual, measured on the physical pyramid
+    against the phase variances inside and outside stage 1's band: 1 for no residual,
+    the coherent energy exp(-sigma^2) for a small in-band one (the theory of
+    engine.optical_gains, Gaussian phase), far above it for a large one (the residual PSF
+    modulates the pyramid), falling monotonically along both variances, also beyond the
+    table."""
+    geo = geometry(small(), cache)
+    v, u, g = geo.pyr_og_var_rad2, geo.pyr_og_high_rad2, geo.pyr_og
+    assert g.shape == (v.size, u.size) and v[0] == 0.0 and u[0] == 0.0
+    assert g[0, 0] == pytest.approx(1.0, abs=1e-6)
+    assert np.all(np.diff(g[:, 0]) < 0) and np.all(np.diff(g[0]) < 0)
+    assert np.all(np.diff(g, axis=0) < 0.02) and np.all(np.diff(g, axis=1) < 0.02)  # 3 screens
+    assert np.all(g > 0)
+    i = int(np.flatnonzero(v == 0.25)[0])
+    assert g[i, 0] == pytest.approx(math.exp(-0.25), rel=0.05)
+    big = v >= 4.0
+    assert np.all(g[big, 0] > 5 * np.exp(-v[big]))
+    assert geo.pyramid_optical_gain(v[i], 0.0) == pytest.approx(g[i, 0])
+    assert 0 < geo.pyramid_optical_gain(4 * v[-1]) < geo.pyramid_optical_gain(2 * v[-1]) \
+        < g[-1, 0]
+    assert 0 < geo.pyramid_optical_gain(1.0, 2 * u[-1]) < geo.pyramid_optical_gain(1.0, u[-1])
+
+
+def test_faint_star_cao_has_a_finite_optical_gain_fixed_point(cache):
+    """At a faint star the CAO residual exceeds 2 rad RMS at the pyramid wavelength, where
+    exp(-sigma^2) < 1e-2 (the old model had no fixed point there): the job is "ok", finite,
+    and its optical gain is the table's value at its own final residual (fixed point)."""
+    from caosweep.config import BANDS_M
+
+    cfg = small(**{"star.mag_I": 12.0, "run.stages": 2, "stage1.gain": 0.1,
+                   "stage2.gain": 0.05})
+    geo = geometry(cfg, cache)
+    res = residual(cfg, geo)
+    from caosweep.analytic.setup import stage1_band
+
+    k = (2 * np.pi / BANDS_M[cfg.beam.band(2)][0]) ** 2 * res.df_cpm ** 2
+    wp = res.w_final * res.piston_weight
+    band = stage1_band(cfg, geo.freq_cpm)
+    v_in, v_out = float(np.sum(wp[band])) * k, float(np.sum(wp[~band])) * k
+    assert math.exp(-(v_in + v_out)) < 1e-2
+    assert res.optical_gain == pytest.approx(geo.pyramid_optical_gain(v_in, v_out), rel=0.03)
+    r = simulate(cfg, cache)
+    assert r.status == "ok" and math.isfinite(r.wfe_nm) and r.wfe_nm > 0
+
+
+@pytest.mark.slow
+def test_faint_star_cao_matches_a_short_physical_run():
+    """Full system, r0 0.157, I = 10, grey 80/20, gains 0.1 / 0.05 (the analytic optima):
+    the analytic CAO WFE is finite and within 15 % of a 0.3-s physical run (seed 1; measured
+    296 / 326 nm) and so is stage 1's (309 / 299 nm).  About 20 s with the calibration and
+    the analytic set-up in the default cache ($CAOSWEEP_CACHE)."""
+    from caosweep.engine.loop import simulate as physical
+
+    cfg = apply_overrides(SystemConfig(), {
+        "atmosphere.r0_m": 0.157, "star.mag_I": 10.0, "beam.mode": "grey", "beam.split": 0.8,
+        "stage1.gain": 0.1, "stage2.gain": 0.05, "run.duration_s": 0.3, "run.burn_in_s": 0.1,
+        "run.seed": 1})
+    a, p = simulate(cfg), physical(cfg)
+    assert a.status == p.status == "ok" and math.isfinite(a.wfe_nm)
+    assert a.wfe_nm == pytest.approx(p.wfe_nm, rel=0.15)
+    assert a.wfe_stage1_nm == pytest.approx(p.wfe_stage1_nm, rel=0.15)
+
+
+def test_no_correction_is_reported_diverged(cache):
+    """A residual no better than run.divergence_factor x the turbulence is "diverged", as
+    the physical path's "no correction" test."""
+    cfg = small(**{"star.mag_I": 7.0, "run.divergence_factor": 0.05})
+    r = simulate(cfg, cache)
+    assert r.status == "diverged" and "no correction" in r.message
+
+
 @pytest.mark.parametrize("shift", [(1, 0), (-1, 0), (1, 1)])
 def test_sh_aliasing_weight_matches_the_diffractive_sensor(shift, cache):
     """A small sinusoid at g = f + (m, n)/d through the full physical Shack-Hartmann, its
@@ -458,3 +530,68 @@ def test_sweep_with_analytic_fidelity_and_gain_searches(tmp_path, cache, monkeyp
         s = searched1[searched1["mag"] == mag]
         best = s.loc[s["wfe_nm"].idxmin(), "gain1"]
         assert set(grid[grid["mag"] == mag]["gain1"]) == {best}
+
+
+def test_cli_run_fidelity_analytic(tmp_path, cache):
+    """``cao-sweep run SPEC --fidelity analytic`` overrides a physical spec end to end: the
+    gain searches and the grid are analytic jobs (ok, finite, milliseconds of loop), the
+    results file records the fidelity, and outputs the analytic tier cannot give are
+    refused with a one-line error naming the key (not computed by the physical path)."""
+    from conftest import run_cli, small_spec_text
+
+    from caosweep.store import hdf5
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(small_spec_text(
+        axes="mag = [5.0, 10.0]\nstages = [1, 2]\ngain1_factor = [1.0]\ngain2_factor = [1.0]",
+        duration=0.3, extra_sweep="gain_search1 = [0.1, 0.5]\ngain_search2 = [0.05, 0.5]"))
+    out = tmp_path / "a.h5"
+    env = {"CAOSWEEP_CACHE": cache}
+    code, stdout, err = run_cli(["run", spec, "--fidelity", "analytic", "--out", out,
+                                 "--backend", "sequential", "-q"], env=env)
+    assert code == 0, err
+    assert hdf5.read_attrs(out)["fidelity"] == "analytic"
+    table = hdf5.read_table(out)
+    assert set(table["kind"]) == {"grid", "search1", "search2"}
+    assert set(table["status"]) == {"ok"} and np.all(np.isfinite(table["wfe_nm"]))
+    assert np.all(table["loop_wall_s"] == 0.0)               # no closed loop ran
+    for o in ("speckle", "optical_gains", "budget"):
+        bad = tmp_path / f"{o}.toml"
+        bad.write_text(spec.read_text().replace("gain_search1", f'outputs = ["{o}"]\n'
+                                                "gain_search1"))
+        code, _, err = run_cli(["run", bad, "--fidelity", "analytic", "--out",
+                                tmp_path / f"{o}.h5", "--dry-run"], env=env)
+        assert code != 0 and "sweep.outputs" in err and repr(o) in err
+        assert len(err.strip().splitlines()) == 1
+
+
+def test_report_overlays_two_fidelities(tmp_path, cache):
+    """``cao-sweep report A.h5 --compare B.h5``: the same tiny sweep run physical (A) and
+    analytic (B) gives the figure "fidelity overlay" (PNG + CSV holding both fidelities'
+    WFE against magnitude and contrast_mean curves); without --compare it is listed as not
+    drawn; a missing --compare file is a one-line error."""
+    import pandas as pd
+    from conftest import run_cli, small_spec_text
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(small_spec_text(axes="mag = [5.0, 8.0]\nstages = [1, 2]", duration=0.03))
+    env = {"CAOSWEEP_CACHE": cache}
+    a, b = tmp_path / "phys.h5", tmp_path / "ana.h5"
+    for out, extra in ((a, []), (b, ["--fidelity", "analytic"])):
+        code, _, err = run_cli(["run", spec, "--out", out, "--backend", "sequential", "-q",
+                                *extra], env=env)
+        assert code == 0, err
+    code, stdout, err = run_cli(["report", a, "--compare", b, "--out", tmp_path / "rep"])
+    assert code == 0, err
+    df = pd.read_csv(tmp_path / "rep" / "fidelity_overlay.csv")
+    assert (tmp_path / "rep" / "fidelity_overlay.png").exists()
+    assert set(df["fidelity"]) == {"physical", "analytic"}
+    for fid in ("physical", "analytic"):
+        part = df[df["fidelity"] == fid]
+        assert part["wfe_nm"].notna().sum() == 4          # 2 magnitudes x stage 1 / CAO
+        assert (part["contrast_mean"] > 0).sum() > 10
+    code, _, err = run_cli(["report", a, "--out", tmp_path / "rep2"])
+    assert code == 0 and "fidelity overlay: not drawn" in err
+    code, _, err = run_cli(["report", a, "--compare", tmp_path / "nope.h5", "--out",
+                            tmp_path / "rep3"])
+    assert code != 0 and "nope.h5" in err and len(err.strip().splitlines()) == 1

@@ -19,17 +19,19 @@ spot's, ``og1`` (measured once per geometry on the physical SH, :func:`setup.sh_
 against the residual's within-lenslet variance), multiplies the stage-1 loop gain and
 divides the SH noise (the reconstructor is calibrated on the flat spot); fixed point on the
 stage-1 residual.  The pyramid's optical gain OG multiplies the stage-2 loop gain (unless
-``stage2.optical_gain_compensation``); it is taken as the coherent energy
-``exp(-sigma^2)`` of the final residual at the pyramid wavelength (the unmodulated pyramid
-is a knife edge on the PSF core; a model, docs/ANALYTIC.md), found by fixed-point
-iteration.
+``stage2.optical_gain_compensation``) and divides the pyramid noise: measured once per
+geometry on the physical pyramid against the residual phase variances at its wavelength
+inside and outside stage 1's band (:func:`setup.pyramid_gain_table`; ``exp(-sigma^2)`` for
+small residuals, falling only as about ``sigma^-1.2`` for large low-order ones, where the
+residual PSF modulates the pyramid), at the damped fixed point of the final residual.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from collections import OrderedDict
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -37,7 +39,7 @@ from caosweep.analytic import atmosphere as atm
 from caosweep.analytic import noise as nz
 from caosweep.analytic import psf as psfm
 from caosweep.analytic.aliasing import alias_weights, alias_weights_measured
-from caosweep.analytic.setup import Geometry, geometry, lenslet_variance_m2
+from caosweep.analytic.setup import Geometry, geometry, lenslet_variance_m2, stage1_band
 from caosweep.analytic.temporal import Loops, Tables, make_tables, noise_gains
 from caosweep.config import BANDS_M, SystemConfig
 from caosweep.engine.result import JobResult
@@ -57,9 +59,6 @@ SH_OG_ITERATIONS = 4
 OG_ITERATIONS = 12
 #: Convergence of the optical gain's fixed point.
 OG_TOL = 2e-3
-#: Below this optical gain the stage-2 loop is reported "diverged": the noise, amplified
-#: by 1 / OG, and the residual feed each other (no fixed point above it).
-OG_MIN = 0.05
 
 
 @dataclass
@@ -74,7 +73,51 @@ class _Grid:
     sy: np.ndarray
 
 
+#: Arrays that depend only on the geometry and the control regions (or also on r0, L0),
+#: kept between the configurations of a sweep (:func:`_memo`); cleared beyond this size.
+MEMO_SIZE = 128
+_MEMO: dict = {}
+#: Stage-1 parts kept (:func:`_stage1_key`; the most recently used, about 13 MB each at
+#: full size: a gain search runs the jobs of one flux point one after the other).
+STAGE1_MEMO_SIZE = 4
+_STAGE1_MEMO: OrderedDict = OrderedDict()
+
+
+def _memo(key: tuple, build):
+    """``build()`` once per ``key`` (a pure function of what the key names)."""
+    if key not in _MEMO:
+        if len(_MEMO) >= MEMO_SIZE:
+            _MEMO.clear()
+        _MEMO[key] = build()
+    return _MEMO[key]
+
+
+def _memo_stage1(key: tuple, build):
+    """:func:`_memo` for the stage-1 parts: least recently used out first."""
+    if key in _STAGE1_MEMO:
+        _STAGE1_MEMO.move_to_end(key)
+        return _STAGE1_MEMO[key]
+    val = build()
+    _STAGE1_MEMO[key] = val
+    while len(_STAGE1_MEMO) > STAGE1_MEMO_SIZE:
+        _STAGE1_MEMO.popitem(last=False)
+    return val
+
+
+def _spatial_key(cfg: SystemConfig, geo: Geometry) -> tuple:
+    """What the control regions and alias geometry depend on beyond the geometry."""
+    def st(i):
+        x = cfg.stage(i)
+        return (x.wfs, x.n_act, x.n_modes, x.n_subap,
+                x.sh.spatial_filter_lambda_d if x.sh is not None else 0.0)
+    return (geo.key, cfg.run.stages, cfg.run.anti_aliasing, st(1), st(2))
+
+
 def _grid(geo: Geometry) -> _Grid:
+    return _memo((geo.key, "grid"), lambda: _build_grid(geo))
+
+
+def _build_grid(geo: Geometry) -> _Grid:
     df = float(geo.freq_cpm[1])
     h = geo.half_width_px
     k = np.arange(-h, h + 1)
@@ -115,26 +158,47 @@ class _Stage1:
     fitting: np.ndarray      # (m, m) turbulence PSD outside stage 1's region
 
 
+def _regions(cfg, geo, g: _Grid) -> tuple[np.ndarray, ...]:
+    """(c1s, c2s, c1, c2): the control regions at the sub-points and the cell centres."""
+    def build():
+        c1s = atm.control_region(g.sx, g.sy, cfg, 1)
+        c2s = atm.control_region(g.sx, g.sy, cfg, 2) & c1s if cfg.run.stages == 2 \
+            else np.zeros_like(c1s)
+        c1 = atm.control_region(g.fx, g.fy, cfg, 1)
+        c2 = atm.control_region(g.fx, g.fy, cfg, 2) & c1 if cfg.run.stages == 2 \
+            else np.zeros_like(c1)
+        return c1s, c2s, c1, c2
+    return _memo(_spatial_key(cfg, geo) + ("regions",), build)
+
+
+def _sh_alias_geometry(cfg, geo, g: _Grid, c1) -> tuple[np.ndarray, ...]:
+    """(idx, gx, gy, weight) of the SH aliases of the cells ``idx`` of stage 1's region."""
+    def build():
+        d1 = cfg.telescope.diameter_m / cfg.stage1.n_subap
+        idx = np.flatnonzero(c1)
+        return (idx, *alias_weights_measured(geo.sh_response, g.fx.ravel()[idx],
+                                             g.fy.ravel()[idx], d1, SH_ALIAS_ORDER))
+    return _memo(_spatial_key(cfg, geo) + ("sh_alias",), build)
+
+
+def _von_karman(cfg, geo, name: str, f_build) -> np.ndarray:
+    """The von Karman PSD at the frequencies ``f_build()`` returns (|f| [cycles/m]),
+    kept per (geometry, regions, r0, L0, ``name``)."""
+    a = cfg.atmosphere
+    return _memo(_spatial_key(cfg, geo) + ("vk", name, a.r0_m, a.L0_m),
+                 lambda: atm.von_karman_psd(f_build(), a.r0_m, a.L0_m))
+
+
 def _stage1(cfg, geo, g: _Grid, tab: Tables, vel, wl, noise_psd1) -> _Stage1:
-    a, tel = cfg.atmosphere, cfg.telescope
-    r = np.hypot(g.sx, g.sy)
-    w_sub = atm.von_karman_psd(r, a.r0_m, a.L0_m)
-    c1s = atm.control_region(g.sx, g.sy, cfg, 1)
-    c2s = atm.control_region(g.sx, g.sy, cfg, 2) & c1s if cfg.run.stages == 2 \
-        else np.zeros_like(c1s)
+    w_sub = _von_karman(cfg, geo, "sub", lambda: np.hypot(g.sx, g.sy))
+    c1s, c2s, c1, c2 = _regions(cfg, geo, g)
     res1 = wl[:, None, None, None] * w_sub[None]
     res1[:, c1s] = _lines(tab, "h_stage1", g.sx[c1s], g.sy[c1s], vel, wl) * w_sub[c1s]
-    c1 = atm.control_region(g.fx, g.fy, cfg, 1)
-    c2 = atm.control_region(g.fx, g.fy, cfg, 2) & c1 if cfg.run.stages == 2 \
-        else np.zeros_like(c1)
     alias1 = np.zeros(g.fx.shape)
     sh_alias = None
     if not cfg.run.anti_aliasing and cfg.stage1.wfs == "shack-hartmann":
-        d1 = tel.diameter_m / cfg.stage1.n_subap
-        idx = np.flatnonzero(c1)
-        gx, gy, wgt = alias_weights_measured(geo.sh_response, g.fx.ravel()[idx],
-                                             g.fy.ravel()[idx], d1, SH_ALIAS_ORDER)
-        src = wgt * atm.von_karman_psd(np.hypot(gx, gy), a.r0_m, a.L0_m)
+        idx, gx, gy, wgt = _sh_alias_geometry(cfg, geo, g, c1)
+        src = wgt * _von_karman(cfg, geo, "sh_alias", lambda: np.hypot(gx, gy))
         meas = _lines(tab, "m1", gx, gy, vel, wl) * _lines(tab, "q1_alone", gx, gy, vel,
                                                             np.ones_like(wl))
         alias1.ravel()[idx] = np.sum(src[None] * meas, axis=(0, 1))
@@ -153,13 +217,23 @@ def _sh_sigma_px(cfg, geo) -> float:
                                                  st.sh.centroid, geo.sh_energy))
 
 
-def sh_noise_psd(cfg, geo, fx, fy) -> np.ndarray:
+def sh_noise_psd(cfg, geo, fx, fy, k2=None) -> np.ndarray:
     """The stage-1 reconstruction noise PSD per frame [m^2 m^2] at (fx, fy)
-    (noise.sh_noise_psd_measured with the measured lenslet response)."""
-    kx, ky = geo.sh_response(fx, fy)
+    (noise.sh_noise_psd_measured with the measured lenslet response; ``k2`` its
+    ``|Kx|^2 + |Ky|^2`` there, if known)."""
+    if k2 is None:
+        kx, ky = geo.sh_response(fx, fy)
+        k2 = np.abs(kx) ** 2 + np.abs(ky) ** 2
     d1 = cfg.telescope.diameter_m / cfg.stage1.n_subap
-    return nz.sh_noise_psd_measured(d1, _sh_sigma_px(cfg, geo),
-                                    np.abs(kx) ** 2 + np.abs(ky) ** 2)
+    return nz.sh_noise_psd_measured(d1, _sh_sigma_px(cfg, geo), k2)
+
+
+def _sh_response2(geo, g: _Grid) -> np.ndarray:
+    """``|Kx|^2 + |Ky|^2`` of the measured lenslet response at the sub-points."""
+    def build():
+        kx, ky = geo.sh_response(g.sx, g.sy)
+        return np.abs(kx) ** 2 + np.abs(ky) ** 2
+    return _memo((geo.key, "sh_response2"), build)
 
 
 def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, wl, og,
@@ -184,34 +258,43 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
                                                             np.ones_like(wl))
         alias1.ravel()[idx[in2]] = np.sum(src[None] * meas, axis=(0, 1))
     noise1 = s1.noise1 * np.where(s1.c2, ng1_cao, ng1_alone)
-    alias2 = _pyramid_aliasing(cfg, g, s1, tab, vel, wl, ng1_alone, ng2)
+    alias2 = _pyramid_aliasing(cfg, geo, g, s1, tab, vel, wl, ng1_alone, ng2)
     noise2 = np.where(s1.sub_c2, noise_psd2_sub / og ** 2, 0.0).mean(-1) * ng2
     return {"turbulence": res_layers, "aliasing1": alias1, "noise1": noise1,
             "aliasing2": alias2, "noise2": noise2}
 
 
-def _pyramid_aliasing(cfg, g: _Grid, s1: _Stage1, tab, vel, wl, ng1_alone, ng2):
+def _pyramid_alias_geometry(cfg, geo, g: _Grid, c2) -> tuple[np.ndarray, ...]:
+    """(idx, gx, gy, weight, in stage 1's region, crop cell ix, iy, inside the crop) of
+    the pyramid aliases of the cells ``idx`` of stage 2's region."""
+    def build():
+        d2 = cfg.telescope.diameter_m / cfg.stage2.n_subap
+        idx = np.flatnonzero(c2)
+        gx, gy, wgt = alias_weights("pyramid", g.fx.ravel()[idx], g.fy.ravel()[idx], d2,
+                                    ALIAS_ORDER)
+        in1 = atm.control_region(gx, gy, cfg, 1)
+        h = g.k[-1]
+        ix = np.rint(gx / g.df).astype(int) + h
+        iy = np.rint(gy / g.df).astype(int) + h
+        inside = in1 & (ix >= 0) & (ix <= 2 * h) & (iy >= 0) & (iy <= 2 * h)
+        return idx, gx, gy, wgt, in1, ix, iy, inside
+    return _memo(_spatial_key(cfg, geo) + ("pyr_alias",), build)
+
+
+def _pyramid_aliasing(cfg, geo, g: _Grid, s1: _Stage1, tab, vel, wl, ng1_alone, ng2):
     """Pyramid aliasing into stage 2's region: the stage-1 residual at g (turbulence per
     layer through |N2(g.v)|^2, its aliasing and noise through the white-noise gain) or the
     turbulence beyond stage 1's region."""
     out = np.zeros(g.fx.shape)
     if cfg.run.anti_aliasing or cfg.stage2.wfs != "pyramid":
         return out
-    a, tel = cfg.atmosphere, cfg.telescope
-    d2 = tel.diameter_m / cfg.stage2.n_subap
-    idx = np.flatnonzero(s1.c2)
-    gx, gy, wgt = alias_weights("pyramid", g.fx.ravel()[idx], g.fy.ravel()[idx], d2,
-                                ALIAS_ORDER)
-    w_g = atm.von_karman_psd(np.hypot(gx, gy), a.r0_m, a.L0_m)
-    in1 = atm.control_region(gx, gy, cfg, 1)
+    idx, gx, gy, wgt, in1, ix, iy, inside = _pyramid_alias_geometry(cfg, geo, g, s1.c2)
+    w_g = _von_karman(cfg, geo, "pyr_alias", lambda: np.hypot(gx, gy))
     h1 = _lines(tab, "h_stage1", gx, gy, vel, wl)
     q2 = _lines(tab, "q2", gx, gy, vel, np.ones_like(wl))
     turb = w_g * np.sum(np.where(in1[None], h1, wl[:, None, None]) * q2, axis=0)
-    # non-turbulent stage-1 residual at g: nearest crop cell
+    # non-turbulent stage-1 residual at g: nearest crop cell (ix, iy)
     h = g.k[-1]
-    ix = np.rint(gx / g.df).astype(int) + h
-    iy = np.rint(gy / g.df).astype(int) + h
-    inside = in1 & (ix >= 0) & (ix <= 2 * h) & (iy >= 0) & (iy <= 2 * h)
     fast1 = s1.alias1 + s1.noise1 * ng1_alone
     other = np.where(inside, fast1[np.clip(iy, 0, 2 * h), np.clip(ix, 0, 2 * h)], 0.0) * ng2
     out.ravel()[idx] = np.sum(wgt * (turb + other), axis=0)
@@ -291,27 +374,21 @@ def _fast(terms: dict) -> np.ndarray:
     return sum(v for k, v in terms.items() if k not in ("turbulence", "fitting"))
 
 
-def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
-    """The residual PSDs of ``cfg`` (module docstring); None if a loop is unstable or the
-    pyramid's optical gain collapses below :data:`OG_MIN`."""
-    loops = _loops(cfg, 1.0)
-    if not loops.stable():
-        return None
-    a, tel = cfg.atmosphere, cfg.telescope
-    g = _grid(geo)
-    vel = atm.layer_velocities(cfg)
-    wl = atm.layer_weights(cfg)
-    f_alias = (np.abs(g.sx).max() + (ALIAS_ORDER + 0.5) * cfg.stage1.n_subap / tel.diameter_m)
-    f_max = math.sqrt(2) * f_alias * max(float(np.hypot(*vel.T).max()), 1e-3) + 10.0
-    noise_on = cfg.run.noise
-    d2 = tel.diameter_m / cfg.stage2.n_subap
-    n_psd1 = sh_noise_psd(cfg, geo, g.sx, g.sy) \
-        if noise_on and cfg.stage1.wfs == "shack-hartmann" else np.zeros_like(g.sx)
-    full_turb = atm.von_karman_psd(np.hypot(*np.meshgrid(geo.freq_cpm, geo.freq_cpm)),
-                                   a.r0_m, a.L0_m)
-    fy, fx = np.meshgrid(geo.freq_cpm, geo.freq_cpm, indexing="ij")
-    piston_w = 1.0 - atm.piston_filter(np.hypot(fx, fy), tel.diameter_m, tel.obstruction_m)
-    h = geo.half_width_px
+def _stage1_key(cfg: SystemConfig, geo: Geometry) -> tuple:
+    """What the stage-1 part of :func:`residual` depends on: everything but the run's
+    length and seed, the stage-2 gain and its compensation (the stage-1 loop does not see
+    stage 2; the stage-2 gain's stability at OG = 1 is tested before); the same for a
+    gain search's CAO jobs and the grid's stage-1-alone and CAO jobs of a flux point."""
+    r = cfg.run
+    return (geo.key, "stage1", cfg.atmosphere, cfg.telescope, cfg.star, cfg.beam, cfg.stage1,
+            replace(cfg.stage2, gain=0.0, optical_gain_compensation=False), cfg.science,
+            cfg.photometry, r.stages, r.noise, r.anti_aliasing)
+
+
+def _stage1_part(cfg, geo, g: _Grid, vel, wl, f_max, n_psd1, full_turb, h):
+    """The stage-1 residual at the fixed point of the SH centroid gain: (og1, the
+    _Stage1, its terms, its PSD on the full grid), or None if the loop is unstable."""
+    tel = cfg.telescope
     og1 = 1.0
     sh = cfg.stage1.wfs == "shack-hartmann"
     for _ in range(SH_OG_ITERATIONS if sh else 1):   # fixed point of the SH centroid gain
@@ -330,31 +407,66 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
         done, og1 = abs(new - og1) < OG_TOL, new
         if done:
             break
+    return og1, s1, terms1, w1_full
+
+
+def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
+    """The residual PSDs of ``cfg`` (module docstring); None if a loop is unstable (with
+    its effective gains)."""
+    loops = _loops(cfg, 1.0)
+    if not loops.stable():
+        return None
+    a, tel = cfg.atmosphere, cfg.telescope
+    g = _grid(geo)
+    vel = atm.layer_velocities(cfg)
+    wl = atm.layer_weights(cfg)
+    f_alias = (np.abs(g.sx).max() + (ALIAS_ORDER + 0.5) * cfg.stage1.n_subap / tel.diameter_m)
+    f_max = math.sqrt(2) * f_alias * max(float(np.hypot(*vel.T).max()), 1e-3) + 10.0
+    noise_on = cfg.run.noise
+    d2 = tel.diameter_m / cfg.stage2.n_subap
+    n_psd1 = sh_noise_psd(cfg, geo, g.sx, g.sy, _sh_response2(geo, g)) \
+        if noise_on and cfg.stage1.wfs == "shack-hartmann" else np.zeros_like(g.sx)
+    full_turb = _memo((geo.key, "vk_full", a.r0_m, a.L0_m), lambda: atm.von_karman_psd(
+        np.hypot(*np.meshgrid(geo.freq_cpm, geo.freq_cpm)), a.r0_m, a.L0_m))
+
+    def piston_weight():
+        fy, fx = np.meshgrid(geo.freq_cpm, geo.freq_cpm, indexing="ij")
+        return 1.0 - atm.piston_filter(np.hypot(fx, fy), tel.diameter_m, tel.obstruction_m)
+    piston_w = _memo((geo.key, "piston_weight"), piston_weight)
+    h = geo.half_width_px
+    st1 = _memo_stage1(_stage1_key(cfg, geo), lambda: _stage1_part(
+        cfg, geo, g, vel, wl, f_max, n_psd1, full_turb, h))
+    if st1 is None:
+        return None
+    og1, s1, terms1, w1_full = st1
     og, terms, w_full = 1.0, terms1, w1_full
     if cfg.run.stages == 2:
         lam2 = BANDS_M[cfg.beam.band(2)][0]
-        if cfg.stage2.wfs == "pyramid":   # start from the stage-1 residual's coherent energy
-            og = max(math.exp(-min(_variance(w1_full, piston_w, g.df)
-                                   * (2 * np.pi / lam2) ** 2, 700.0)), OG_MIN)
+        def pyramid_og(w):
+            band = _memo((geo.key, "stage1_band"), lambda: stage1_band(cfg, geo.freq_cpm))
+            k = (2 * np.pi / lam2) ** 2 * g.df ** 2
+            wp = w * piston_w
+            return geo.pyramid_optical_gain(float(np.sum(wp[band])) * k,
+                                            float(np.sum(wp[~band])) * k)
+        if cfg.stage2.wfs == "pyramid":   # start from the OG around the stage-1 residual
+            og = pyramid_og(w1_full)
         n_psd2 = np.zeros_like(g.sx)
         if noise_on and cfg.stage2.wfs == "pyramid":
             var_s = nz.pyramid_signal_variance(photons_per_subap_frame(cfg, 2),
                                                cfg.stage2.ron_e, geo.pyr_transmitted)
-            n_psd2 = nz.pyramid_noise_psd(g.sx, g.sy, d2, math.sqrt(var_s),
-                                          geo.pyramid_sensitivity2(g.sx, g.sy), lam2)
+            s2 = _memo((geo.key, "pyr_s2"), lambda: geo.pyramid_sensitivity2(g.sx, g.sy))
+            n_psd2 = nz.pyramid_noise_psd(g.sx, g.sy, d2, math.sqrt(var_s), s2, lam2)
+        tab = None                  # the stage-1 tables do not change with OG: kept
         for _ in range(OG_ITERATIONS if cfg.stage2.wfs == "pyramid" else 1):
             loops = _loops(cfg, og, og1)
             if not loops.stable():
                 return None
-            tab = make_tables(loops, f_max)
+            tab = make_tables(loops, f_max, stage1=tab)
             terms = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, og, n_psd2)
             terms["fitting"] = s1.fitting
             w_full = _embed(full_turb, terms["turbulence"].sum(0) + _fast(terms), h)
-            sig2 = _variance(w_full, piston_w, g.df) * (2 * np.pi / lam2) ** 2
-            if cfg.stage2.wfs == "pyramid":        # damped fixed point of OG = exp(-sig2)
-                new = math.sqrt(og * math.exp(-min(sig2, 700.0)))
-                if new < OG_MIN:
-                    return None
+            if cfg.stage2.wfs == "pyramid":        # damped fixed point of OG = table(sig2)
+                new = math.sqrt(og * pyramid_og(w_full))
                 done, og = abs(new - og) < OG_TOL, new
                 if done:
                     break
@@ -367,16 +479,18 @@ def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> 
     """The analytic tier's result for ``cfg`` (module docstring; docs/ANALYTIC.md): the
     fields of the physical path's JobResult that a long-exposure model gives (WFE per
     stage, Strehl, contrast curves, A1-A3, images); no time series, ``n_psf`` = the
-    number of science frames the physical run would take.  An unstable loop gives status
-    "diverged" (NaN metrics), as the physical path's divergence test would."""
+    number of science frames the physical run would take.  An unstable loop (at its
+    effective gains), or a residual no better than ``run.divergence_factor`` x the
+    turbulence (the physical path's "no correction" test, engine.divergence), gives status
+    "diverged" (NaN metrics)."""
     t0 = time.perf_counter()
     geo = geo if geo is not None else geometry(cfg, cache_dir)
     ph1, ph2 = photons_per_subap_frame(cfg, 1), photons_per_subap_frame(cfg, 2)
     two = cfg.run.stages == 2
     res = residual(cfg, geo)
     if res is None:
-        return _failed_result(cfg, "diverged", "integrator loop unstable or pyramid optical "
-                              f"gain below {OG_MIN:g} (analytic)", ph1, ph2, t0)
+        return _failed_result(cfg, "diverged", "integrator loop unstable at its effective "
+                              "gains (analytic)", ph1, ph2, t0)
     a, tel, sci = cfg.atmosphere, cfg.telescope, cfg.science
     psf, coro, _ = psfm.images(res.w_final, res.df_cpm, sci.wavelength_m, geo)
     exposure = cfg.run.duration_s - cfg.run.burn_in_s
@@ -391,6 +505,11 @@ def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> 
                                                   tel.obstruction_m, nyq)) * 1e9
     wfe1 = math.sqrt(res.variance_m2(res.w_stage1)) * 1e9
     wfe2 = math.sqrt(res.variance_m2(res.w_final)) * 1e9 if two else float("nan")
+    worst = max(wfe1, wfe2) if two else wfe1
+    if not worst < cfg.run.divergence_factor * wfe_t:   # the physical "no correction" test
+        return _failed_result(cfg, "diverged", f"no correction: residual {worst:.0f} nm RMS "
+                              f">= {cfg.run.divergence_factor:g} x the turbulence "
+                              f"({wfe_t:.0f} nm) (analytic)", ph1, ph2, t0)
     return JobResult(
         status="ok", message="", diverged_at_s=None, stages=cfg.run.stages,
         seed=cfg.run.seed, wfe_turbulence_nm=wfe_t, wfe_stage1_nm=wfe1, wfe_stage2_nm=wfe2,
