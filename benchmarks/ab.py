@@ -54,15 +54,76 @@ def _min_time(fn) -> float:
     return time.perf_counter() - t0
 
 
-def interleaved(fns: dict, repeat: int) -> dict:
-    """Minimum wall time [s] of each callable, calling them in turn ``repeat`` times."""
+def interleaved(fns: dict, repeat: int, between=None) -> dict:
+    """Minimum wall time [s] of each callable, calling them in turn ``repeat`` times;
+    ``between()`` (untimed), if given, runs before each call."""
     for fn in fns.values():
         fn()
     best = {k: float("inf") for k in fns}
     for _ in range(repeat):
         for k, fn in fns.items():
+            if between is not None:
+                between()
             best[k] = min(best[k], _min_time(fn))
     return best
+
+
+#: Bytes read between two calls of a "cold" case: more than the L2 and the L3 share
+#: this VM sees, as the loop's other kernels do between two atmosphere steps.
+EVICT_BYTES = 32 << 20
+
+
+def loop_like_kernels(repeat: int) -> list[tuple[str, float, float]]:
+    """The atmosphere and the DM surfaces as the loop calls them: the time advancing by
+    one 4 kHz step per call, the caches evicted (:data:`EVICT_BYTES` read) before each
+    call.  The new tree's atmosphere is its loop's (``pupil_window``) when it has one."""
+    import importlib
+
+    import numpy as np
+
+    junk = np.ones(EVICT_BYTES // 8)
+    rows = []
+    objs = {}
+    for tag, pkg in (("old", OLD), ("new", "caosweep")):
+        config = importlib.import_module(f"{pkg}.config")
+        atmo = importlib.import_module(f"{pkg}.optics.atmosphere")
+        pupil = importlib.import_module(f"{pkg}.optics.pupil")
+        dmmod = importlib.import_module(f"{pkg}.optics.dm")
+        p = pupil.make_pupil(8.0, 1.16, 216)
+        atm = atmo.make_atmosphere(config.SystemConfig().atmosphere, 216, p.pixel_m,
+                                   np.random.default_rng(1))
+        runs = atmo.pupil_runs(p.mask)
+        win = atm.pupil_window(p.mask) if hasattr(atm, "pupil_window") else None
+        objs[tag] = (atm, runs, win, dmmod.make_dm(p, 37), dmmod.make_dm(p, 19))
+    step = {"old": 0, "new": 0}
+
+    def atm_call(tag):
+        atm, runs, win, _, _ = objs[tag]
+        step[tag] += 1
+        t = step[tag] * 2.5e-4
+        return win.opd_m(t) if win is not None else atm.opd_pupil_m(t, runs)
+
+    rng = np.random.default_rng(0)
+    c1 = rng.normal(size=objs["new"][3].n_valid) * 1e-8
+    c2 = rng.normal(size=objs["new"][4].n_valid) * 1e-8
+    cases = {
+        "atmosphere, advancing, evicted": {t: (lambda t=t: atm_call(t)) for t in objs},
+        "DM1 surface 37x37, evicted": {t: (lambda o=o: o[3].surface_m(c1))
+                                        for t, o in objs.items()},
+        "DM2 surface 19x19, evicted": {t: (lambda o=o: o[4].surface_m(c2))
+                                        for t, o in objs.items()},
+    }
+    for name, fns in cases.items():
+        b = interleaved(fns, repeat, between=junk.sum)
+        rows.append((name, 1e3 * b["old"], 1e3 * b["new"]))
+    # the same results (the atmosphere at the same step, the surfaces)
+    step["old"], step["new"] = 1000, 1000
+    same = (np.array_equal(atm_call("old"), atm_call("new"))
+            and np.array_equal(objs["old"][3].surface_m(c1), objs["new"][3].surface_m(c1))
+            and np.array_equal(objs["old"][4].surface_m(c2), objs["new"][4].surface_m(c2)))
+    rows.append(("(atmosphere and DM results identical: " + ("yes)" if same else "NO)"),
+                 float("nan"), float("nan")))
+    return rows
 
 
 def kernels(old, repeat: int) -> list[tuple[str, float, float]]:
@@ -153,7 +214,11 @@ def main() -> None:
         old = import_revision(args[0], tmp)
         print(f"A/B against {args[0]} (interleaved, min of repeats, one process)")
         print("kernels [ms per call]: old, new, new/old")
-        for name, t_old, t_new in kernels(old, 10 if quick else 40):
+        for name, t_old, t_new in kernels(old, 10 if quick else 40) + loop_like_kernels(
+                30 if quick else 100):
+            if t_old != t_old:                        # a note row
+                print(f"  {name}")
+                continue
             print(f"  {name:32s} {t_old:7.3f} {t_new:7.3f}  x{t_new / t_old:.2f}")
         if "--kernels-only" in sys.argv:
             return

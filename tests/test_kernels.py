@@ -292,6 +292,31 @@ def test_pupil_atmosphere_equals_the_masked_numpy_reference(rng):
         atm.opd_pupil_m(0.0, pupil_runs(np.ones((80, 80), bool)))
 
 
+def test_pupil_window_equals_the_stateless_pupil_atmosphere_bit_for_bit(rng):
+    """The loop's PupilWindow (a contiguous copy of the screens around the window, copied
+    again when the window leaves it) gives opd_pupil_m's numbers to the bit, across
+    refreshes and the wrap-around of the periodic screens (fast wind, small margin)."""
+    pup = make_pupil(8.0, 1.16, 72)
+    cfg = AtmosphereConfig(screen_px=128, wind_scale=8.0)
+    atm = make_atmosphere(cfg, 72, pup.pixel_m, rng)
+    runs = pupil_runs(pup.mask)
+    win = atm.pupil_window(pup.mask, margin_px=6)
+    dt = 2.5e-4
+    origins = set()
+    for k in range(0, 3000, 7):
+        got = win.opd_m(k * dt)
+        origins.add(tuple(win._origin.ravel()))
+        np.testing.assert_array_equal(got, atm.opd_pupil_m(k * dt, runs))
+    # the copies moved many times, and some layer wrapped around the periodic screen
+    assert len(origins) > 50
+    shifts = np.abs(atm.layer_offsets_px(3000 * dt))
+    assert shifts.max() > cfg.screen_px
+    with pytest.raises(ValueError):
+        win.opd_m(0.0, out=np.empty(pup.n_valid - 1))
+    with pytest.raises(ValueError):
+        atm.pupil_window(np.ones((80, 80), bool))
+
+
 # ---- science camera --------------------------------------------------------------------
 
 @pytest.mark.parametrize("npx,screen,scale,atol", [

@@ -33,7 +33,6 @@ from caosweep.engine.result import JobResult, WfeSeries, job_result
 from caosweep.engine.screens import cached_atmosphere
 from caosweep.engine.stage import make_stage1, make_stage2
 from caosweep.keys import cache_root
-from caosweep.optics.atmosphere import pupil_runs
 from caosweep.optics.kernels import pupil_std
 from caosweep.optics.pupil import make_pupil, sampling_operator
 from caosweep.optics.science import make_science_camera
@@ -210,14 +209,14 @@ def run_lockstep(cfgs: list[SystemConfig], calibrations: list | None = None,
     atm = cached_atmosphere(cfg0.atmosphere, pupil.n, pupil.pixel_m, rng_atm,
                             screens_cache_dir(cache_dir)) \
         if (turbulence and disturbance is None) else None
-    runs = pupil_runs(mask)
+    window = atm.pupil_window(mask) if atm is not None else None
     phi_buf = np.empty(pupil.n_valid)
     wfe_turb = np.zeros(n_steps)
     t_loop = time.perf_counter()
     active = list(members)
     for k in range(n_steps):
         if atm is not None:
-            phi = atm.opd_pupil_m(k * dt, runs, out=phi_buf)
+            phi = window.opd_m(k * dt, out=phi_buf)
         elif disturbance is not None:
             phi = np.asarray(disturbance(k * dt))[mask]
         else:

@@ -91,7 +91,7 @@ class Stage:
         n = self.noise
         signal = self.wfs.measure(r, n.photons_per_subap, n.rng, n.ron_e, n.gaussian_above_e)
         command = self.controller.step(self.reconstruct(signal))
-        self.surface_m = self.mirror.surface_m(self.commands(command))
+        self.surface_m = self.mirror.surface_m(self.commands(command), out=self.surface_m)
 
     def end_step(self, k: int, residual_m: np.ndarray) -> bool:
         """After step ``k`` whose residual is ``residual_m``: close the frame (every step);

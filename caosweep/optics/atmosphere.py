@@ -431,6 +431,11 @@ def fft_screen_structure_function(lag_m, n_px: int, pixel_m: float, r0_m: float,
 #: OPD [m] per radian of phase at the r0 reference wavelength (550 nm).
 OPD_PER_RAD_M = R0_REFERENCE_WAVELENGTH_M / (2.0 * np.pi)
 
+#: Pixels of screen kept around the pupil window in a :class:`PupilWindow`'s copy (the
+#: fastest default layer, 40 m/s at 4 kHz on 37 mm pixels, moves 0.27 px per step: a
+#: new copy every ~100 steps).
+WINDOW_MARGIN_PX = 64
+
 
 @njit(cache=True)
 def _frozen_flow_kernel(screens, iy, ix, fy, fx, out):
@@ -485,34 +490,60 @@ def pupil_runs(mask: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, fastmath={"contract"})
-def _frozen_flow_pupil_kernel(screens, iy, ix, fy, fx, runs, out):
+def _frozen_flow_pupil_kernel(src, y0, x0, fy, fx, runs, out):
     """:func:`_frozen_flow_kernel` at the pixels of the row ``runs`` only
     (:func:`pupil_runs`), written in ``array[mask]`` order to the 1-D ``out``.
 
+    ``src`` holds the (padded) float32 screens or a copy of a region of each
+    (:class:`PupilWindow`); layer ``l``'s window starts at ``src[l, y0[l], x0[l]]``.
     Same bilinear formula, factored the other way round (each screen column blended
-    between its two rows, then the columns): equal up to rounding.  Flat unsigned
-    indices, so the run loops vectorise (numba's negative-index wrap-around does not)."""
-    npad = screens.shape[2]
-    tmp = np.empty(npad)
-    for q in range(runs.shape[0]):
-        r = runs[q, 0]
-        c0 = runs[q, 1]
-        n_px = uint64(runs[q, 2] - c0)
-        o = uint64(runs[q, 3])
-        for c in range(n_px):
-            out[o + c] = 0.0
-        for layer in range(screens.shape[0]):
-            s = screens[layer].ravel()
-            wx1 = fx[layer]
-            wx0 = 1.0 - wx1
-            wy1 = fy[layer]
-            wy0 = 1.0 - wy1
-            b0 = uint64((iy[layer] + r) * npad + ix[layer] + c0)
-            b1 = b0 + uint64(npad)
+    between its two rows, then the columns): equal up to rounding.  The layers are the
+    outer loop (each layer's rows are then read as one ascending stream, which the
+    hardware prefetcher follows; each output pixel still sums its layers in order, so the
+    result does not depend on the loop order).  Flat unsigned indices, so the run loops
+    vectorise (numba's negative-index wrap-around does not)."""
+    width = src.shape[2]
+    tmp = np.empty(width)
+    for i in range(out.size):
+        out[i] = 0.0
+    for layer in range(src.shape[0]):
+        s = src[layer].ravel()
+        wx1 = fx[layer]
+        wx0 = 1.0 - wx1
+        wy1 = fy[layer]
+        wy0 = 1.0 - wy1
+        base = y0[layer] * width + x0[layer]
+        for q in range(runs.shape[0]):
+            c0 = runs[q, 1]
+            n_px = uint64(runs[q, 2] - c0)
+            o = uint64(runs[q, 3])
+            b0 = uint64(base + runs[q, 0] * width + c0)
+            b1 = b0 + uint64(width)
             for c in range(n_px + uint64(1)):
                 tmp[c] = wy0 * np.float64(s[b0 + c]) + wy1 * np.float64(s[b1 + c])
             for c in range(n_px):
                 out[o + c] += wx0 * tmp[c] + wx1 * tmp[c + uint64(1)]
+
+
+@njit(cache=True)
+def _refresh_windows(screens, iy, ix, span, window, origin):
+    """Make ``window[l]`` (a copy of ``screens[l, y:y + h, x:x + w]`` with
+    ``(y, x) = origin[l]``) contain the ``span x span`` block at ``(iy[l], ix[l])`` of
+    every layer: a layer whose block has left its copy is copied again, centred on the
+    block (clipped to the screen)."""
+    h, w = window.shape[1], window.shape[2]
+    for layer in range(screens.shape[0]):
+        y, x = origin[layer, 0], origin[layer, 1]
+        if (y >= 0 and y <= iy[layer] and iy[layer] + span <= y + h
+                and x <= ix[layer] and ix[layer] + span <= x + w):
+            continue
+        y = min(max(iy[layer] - (h - span) // 2, 0), screens.shape[1] - h)
+        x = min(max(ix[layer] - (w - span) // 2, 0), screens.shape[2] - w)
+        for a in range(h):
+            for b in range(w):
+                window[layer, a, b] = screens[layer, y + a, x + b]
+        origin[layer, 0] = y
+        origin[layer, 1] = x
 
 
 def _pad_periodic(screen: np.ndarray, out: np.ndarray) -> None:
@@ -676,6 +707,11 @@ class FrozenFlowAtmosphere:
         _frozen_flow_pupil_kernel(self.screens_padded_opd_m, iy, ix, fy, fx, runs, out)
         return out
 
+    def pupil_window(self, mask: np.ndarray, margin_px: int = WINDOW_MARGIN_PX
+                     ) -> PupilWindow:
+        """A :class:`PupilWindow` of this atmosphere for the pupil ``mask``."""
+        return PupilWindow(self, mask, margin_px)
+
     def opd_m_reference(self, t_s: float) -> np.ndarray:
         """Plain numpy reference of :meth:`opd_m` (modulo indexing, unpadded screens)."""
         n, big = self.pupil_px, self.screen_px
@@ -690,6 +726,51 @@ class FrozenFlowAtmosphere:
             out += ((1 - a) * (1 - b) * sub[:-1, :-1] + (1 - a) * b * sub[:-1, 1:]
                     + a * (1 - b) * sub[1:, :-1] + a * b * sub[1:, 1:])
         return out
+
+
+class PupilWindow:
+    """:meth:`FrozenFlowAtmosphere.opd_pupil_m` step after step, from a contiguous copy of
+    the screens around the pupil window (the loop's atmosphere).
+
+    The window ``(pupil_px + 1)^2`` of a layer is a block of rows 9 kB apart in its
+    2265-pixel padded screen: each row is a new short stream for the hardware
+    prefetcher, and in the loop, whose other work evicts the window from the caches
+    between two steps, reading it cost ~2.5x its time in a hot cache.  This object keeps,
+    per layer, a contiguous copy of the ``(pupil_px + 1 + margin_px)^2`` screen region
+    around the window and copies it again once the window has moved out of it (every
+    ~100 steps at the default winds).  The values are the screens' own, read by the same
+    kernel: ``opd_m(t)`` equals ``atm.opd_pupil_m(t, pupil_runs(mask))`` bit for bit
+    (tested).  Holds mutable scratch state: one per loop, not shared between threads.
+    """
+
+    def __init__(self, atmosphere: FrozenFlowAtmosphere, mask: np.ndarray,
+                 margin_px: int = WINDOW_MARGIN_PX):
+        n = atmosphere.pupil_px
+        if np.shape(mask) != (n, n):
+            raise ValueError(f"mask: must be ({n}, {n}), got {np.shape(mask)}")
+        self.atmosphere = atmosphere
+        self.runs = pupil_runs(mask)
+        self.n_valid = int(np.count_nonzero(mask))
+        self._span = n + 1
+        side = min(n + 1 + int(margin_px), atmosphere.screens_padded_opd_m.shape[1])
+        self._window = np.empty((atmosphere.n_layers, side, side), dtype=np.float32)
+        self._origin = np.full((atmosphere.n_layers, 2), -1, dtype=np.int64)
+
+    def opd_m(self, t_s: float, out: np.ndarray | None = None) -> np.ndarray:
+        """The OPD [m] at the pupil pixels at time ``t_s`` (``mask`` order), as
+        :meth:`FrozenFlowAtmosphere.opd_pupil_m`; ``out`` as there."""
+        if out is None:
+            out = np.empty(self.n_valid)
+        elif out.shape != (self.n_valid,) or out.dtype != np.float64 \
+                or not out.flags.c_contiguous:
+            raise ValueError(f"out: must be a C-contiguous ({self.n_valid},) float64 array")
+        iy, ix, fy, fx = self.atmosphere._sampling(t_s)
+        _refresh_windows(self.atmosphere.screens_padded_opd_m, iy, ix, self._span,
+                         self._window, self._origin)
+        _frozen_flow_pupil_kernel(self._window, iy - self._origin[:, 0],
+                                  ix - self._origin[:, 1], fy, fx, self.runs, out)
+        return out
+
 
 
 def make_atmosphere(cfg: AtmosphereConfig, pupil_px: int, pixel_m: float,

@@ -57,15 +57,17 @@ class SurfaceStencils:
 
 @njit(cache=True, fastmath={"contract"})
 def dm_surface_numba(commands, stencils, col_lo, col_hi, group, origin_y, origin_x,
-                     pupil_index, map_px, out):
+                     pupil_index, map_px, work, out):
     """``out = influence @ commands`` from the stencil form (:class:`SurfaceStencils`):
-    every actuator adds its scaled stencil into a zeroed ``(map_px, map_px)`` padded
-    map, which is then read at the pupil pixels.  Equal to the CSR product up to rounding
+    every actuator adds its scaled stencil into the ``(map_px, map_px)`` padded map
+    ``work`` (a 1-D float64 scratch array of ``map_px**2`` elements, zeroed here), which
+    is then read at the pupil pixels.  Equal to the CSR product up to rounding
     (the numpy reference is ``DeformableMirror.influence @ commands``).  Flat unsigned
     indices: numba's wrap-around of negative indices would keep LLVM from vectorising
     the row updates (measured 3x slower)."""
     h = stencils.shape[1]
-    work = np.zeros(map_px * map_px)
+    for i in range(map_px * map_px):
+        work[i] = 0.0
     flat = stencils.ravel()
     for j in range(commands.size):
         c = commands[j]
@@ -117,19 +119,35 @@ class DeformableMirror:
         """The stencil form of the influence matrix, or None (built on first use)."""
         return surface_stencils(self)
 
-    def surface_m(self, commands_m: np.ndarray) -> np.ndarray:
+    @cached_property
+    def _work(self) -> np.ndarray:
+        """Scratch padded map of :func:`dm_surface_numba`, kept between calls (a fresh
+        0.5 MB map per call cost ~10 % of the surface in the loop).  One per mirror: the
+        package runs jobs in processes, never two threads on one mirror."""
+        st = self._stencils
+        return np.empty(st.map_px * st.map_px if st is not None else 0)
+
+    def surface_m(self, commands_m: np.ndarray, out: np.ndarray | None = None
+                  ) -> np.ndarray:
         """OPD [m] over the pupil pixels (1-D, ``pupil.mask`` order) for ``commands_m``:
         ``influence @ commands_m`` (by :func:`dm_surface_numba` for a 1-D float64 command
-        vector when the geometry allows: ~2x faster than the CSR product)."""
+        vector when the geometry allows: ~2x faster than the CSR product).  ``out``
+        (optional, that path only): a C-contiguous float64 vector of the pupil pixels,
+        filled and returned."""
         c = np.asarray(commands_m)
         st = self._stencils if (c.ndim == 1 and c.dtype == np.float64) else None
         if st is None:
             return self.influence @ commands_m
         if c.shape != (self.n_valid,):
             raise ValueError(f"commands_m must have shape ({self.n_valid},), got {c.shape}")
-        out = np.empty(self.influence.shape[0])
+        n_px = self.influence.shape[0]
+        if out is None:
+            out = np.empty(n_px)
+        elif out.shape != (n_px,) or out.dtype != np.float64 or not out.flags.c_contiguous:
+            raise ValueError(f"out: must be a C-contiguous ({n_px},) float64 array")
         dm_surface_numba(np.ascontiguousarray(c), st.stencils, st.col_lo, st.col_hi,
-                         st.group, st.origin_y, st.origin_x, st.pupil_index, st.map_px, out)
+                         st.group, st.origin_y, st.origin_x, st.pupil_index, st.map_px,
+                         self._work, out)
         return out
 
 
@@ -248,7 +266,8 @@ def surface_stencils(dm: DeformableMirror,
         ref = dm.influence @ c
         out = np.empty(len(yy))
         dm_surface_numba(c, st.stencils, st.col_lo, st.col_hi, st.group, st.origin_y,
-                         st.origin_x, st.pupil_index, st.map_px, out)
+                         st.origin_x, st.pupil_index, st.map_px, np.empty(map_px * map_px),
+                         out)
         if not np.all(np.abs(out - ref) <= 1e-12 * np.abs(ref).max()):
             return None
     return st
