@@ -55,6 +55,21 @@ def _timed(fn):
     return time.perf_counter() - t0
 
 
+def _best_evicted(fn, repeat=100, evict_bytes=32 << 20):
+    """Best wall time of ``repeat`` calls of ``fn``, each after reading ``evict_bytes``
+    (more than the L2 and this VM's share of the L3): a kernel as the loop calls it, its
+    data evicted by the loop's other kernels since its last call."""
+    import numpy as np
+
+    junk = np.ones(evict_bytes // 8)
+    fn()
+    best = float("inf")
+    for _ in range(repeat):
+        junk.sum()
+        best = min(best, _timed(fn))
+    return best
+
+
 def limits() -> dict:
     """Measured throughput of this machine's bounding operations (best of repeats, one
     thread): GEMM [flop/s] in float32 and float64 (432^3, the pyramid's size), batched
@@ -167,6 +182,21 @@ def kernels() -> dict:
     phi = np.empty(p.n_valid)
     out["atmosphere_pupil_ms"] = 1e3 * _best(lambda: atm.opd_pupil_m(0.001, runs, out=phi))
     out["atmosphere_pupil_numpy_ms"] = out["atmosphere_numpy_ms"]
+    # as the loop calls it: the time advancing by one 4 kHz step per call, the caches
+    # evicted in between; the stateless call against the loop's PupilWindow
+    win = atm.pupil_window(p.mask)
+    step = [0]
+
+    def advancing(call):
+        def fn():
+            step[0] += 1
+            call(step[0] * 2.5e-4)
+        return fn
+
+    out["atmosphere_evicted_stateless_ms"] = 1e3 * _best_evicted(
+        advancing(lambda t: atm.opd_pupil_m(t, runs, out=phi)))
+    out["atmosphere_evicted_window_ms"] = 1e3 * _best_evicted(
+        advancing(lambda t: win.opd_m(t, out=phi)))
     pyr = make_pyramid(p, 18, 790e-9)
     out["pyramid_images_ms"] = 1e3 * _best(lambda: pyr.images(opd))
     out["pyramid_images_numpy_fft_ms"] = 1e3 * _best(lambda: pyr.images_reference(opd), 3)
@@ -317,6 +347,9 @@ def main() -> None:
             print(f"  {name:16s} {fast:7.2f} ms  (numpy reference {ref:7.2f} ms, "
                   f"x{k[name + '_speedup']:.1f}; floor {k['floors_ms'][name]:.3f} ms, "
                   f"{k['floors_ms'][name] / fast:4.0%} of limit)")
+        print(f"  atmosphere in the loop (time advancing, caches evicted before each call): "
+              f"PupilWindow {k['atmosphere_evicted_window_ms']:.2f} ms, stateless "
+              f"opd_pupil_m {k['atmosphere_evicted_stateless_ms']:.2f} ms")
         print(f"  pyramid_noise    {k['pyramid_noise_ms']:7.3f} ms  (floor "
               f"{k['floors_ms']['pyramid_noise']:.3f} ms)")
         print(f"  sh_measure (photon + read noise)      {k['sh_measure_noisy_ms']:7.2f} ms")

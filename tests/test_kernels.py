@@ -253,6 +253,22 @@ def test_stencil_surface_equals_the_sparse_product(npx, n_act, rng):
         dm.surface_m(np.zeros(dm.n_valid + 1))
 
 
+def test_surface_scratch_map_and_out_reuse(rng):
+    """The mirror keeps its scratch map between calls and may write into ``out``: a
+    sequence of surfaces equals the same surfaces from fresh mirrors, bit for bit."""
+    pupil = make_pupil(8.0, 1.16, 72)
+    dm = make_dm(pupil, 13)
+    buf = np.empty(pupil.n_valid)
+    for _ in range(3):
+        c = rng.normal(size=dm.n_valid) * 1e-7
+        c[rng.random(dm.n_valid) < 0.3] = 0.0
+        got = dm.surface_m(c, out=buf)
+        assert got is buf
+        np.testing.assert_array_equal(got, make_dm(pupil, 13).surface_m(c))
+    with pytest.raises(ValueError):
+        dm.surface_m(c, out=np.empty(pupil.n_valid - 1))
+
+
 def test_stencil_groups_for_a_fractional_pitch(rng):
     dm = make_dm(make_pupil(8.0, 1.16, 200), 37)            # pitch 5.56 px: 9 x 9 phases
     st = surface_stencils(dm)
