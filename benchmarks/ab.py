@@ -7,6 +7,8 @@ two versions call by call and taking the minimum of many repeats of each, can.  
 version is the package of ``REV`` (``git archive``) imported under the name
 ``caosweep_ab_old``; both versions calibrate from the same cache directory.
 
+``--cpu``: the loops' CPU time instead of their wall time (:func:`loops`).
+
 Reports, old and new: the hot kernels (pyramid images, detector noise of a SH frame, SH
 spots, science PSF) and the loops (stage 1 alone with 4 kHz turbulence, the CAO) in ms per
 stage-1 frame, the ratio new / old, and whether the loop's results are identical (they
@@ -178,10 +180,19 @@ def _run(job: tuple, cache: str):
     return sim(cfg, cal, cache_dir=cache)
 
 
-def loops(old, duration_s: float, repeat: int, cache: str) -> list[tuple]:
+def loops(old, duration_s: float, repeat: int, cache: str, cpu: bool = False) -> list[tuple]:
+    """The loops of both versions at mag 5 in ms per stage-1 frame (best of ``repeat``,
+    interleaved).  ``cpu``: the loop's CPU time (``time.process_time``, substituted for
+    the lock-step module's clock) instead of its wall time: on a loaded machine it leaves
+    out the time the scheduler gives other processes, not the cache misses they cause."""
     import importlib
+    import types
 
     rows = []
+    if cpu:
+        for pkg in (OLD, "caosweep"):
+            mod = importlib.import_module(f"{pkg}.engine.lockstep")
+            mod.time = types.SimpleNamespace(perf_counter=time.process_time)
     for label, over in (("stage 1, 4 kHz turbulence", {"run.stages": 1}),
                         ("CAO (2 stages)", {"run.stages": 2})):
         runs = {}
@@ -208,7 +219,7 @@ def loops(old, duration_s: float, repeat: int, cache: str) -> list[tuple]:
 def main() -> None:
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
     if not args:
-        sys.exit("usage: python benchmarks/ab.py REV [--quick] [--kernels-only]")
+        sys.exit("usage: python benchmarks/ab.py REV [--quick] [--kernels-only] [--cpu]")
     quick = "--quick" in sys.argv
     with tempfile.TemporaryDirectory() as tmp:
         old = import_revision(args[0], tmp)
@@ -223,9 +234,11 @@ def main() -> None:
         if "--kernels-only" in sys.argv:
             return
         cache = os.environ.get("CAOSWEEP_AB_CACHE", os.path.join(tmp, "cache"))
-        print("loops [ms per stage-1 frame, mag 5]: old, new, new/old, WFE old/new [nm]")
+        cpu = "--cpu" in sys.argv
+        print(f"loops [{'CPU' if cpu else 'wall'} ms per stage-1 frame, mag 5]: old, new, "
+              "new/old, WFE old/new [nm]")
         for label, t_old, t_new, w_old, w_new, same in loops(
-                old, 0.03 if quick else 0.08, 2 if quick else 4, cache):
+                old, 0.03 if quick else 0.08, 2 if quick else 4, cache, cpu):
             print(f"  {label:28s} {t_old:7.2f} {t_new:7.2f}  x{t_new / t_old:.2f}  "
                   f"{w_old:.3f} / {w_new:.3f} ({'identical' if same else 'DIFFERENT'})")
 

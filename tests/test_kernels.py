@@ -28,6 +28,7 @@ from caosweep.optics.kernels import (
     MatVec32,
     add_std,
     add_std_accumulate,
+    prefetch,
     pupil_std,
     sincos_numba,
 )
@@ -36,6 +37,26 @@ from caosweep.optics.science import _coro_pupil_field_numba, _coro_pupil_field_n
 from caosweep.optics.shack_hartmann import cog_numba, cog_numpy, make_shack_hartmann, mft_quarter
 
 LAM_M = 790e-9
+
+
+# ---- prefetch -------------------------------------------------------------------------
+
+def test_prefetch_compiles_and_changes_no_value(rng):
+    """A numba loop that prefetches ahead (past the end too: a prefetch never faults)
+    gives numpy's values."""
+    from numba import njit
+
+    @njit
+    def copy_prefetching(x, out):
+        for i in range(x.size):
+            prefetch(x, i + 64)
+            out[i] = x[i]
+
+    for dtype in (np.float32, np.float64):
+        x = rng.normal(size=1000).astype(dtype)
+        out = np.empty_like(x)
+        copy_prefetching(x, out)
+        np.testing.assert_array_equal(out, x)
 
 
 # ---- sin / cos ------------------------------------------------------------------------

@@ -32,6 +32,7 @@ from numba import njit, uint64
 from scipy import special
 
 from caosweep.config import R0_REFERENCE_WAVELENGTH_M, AtmosphereConfig, ConfigError
+from caosweep.optics.kernels import prefetch
 from caosweep.optics.pupil import pixel_coordinates
 
 # ---- constants ------------------------------------------------------------------------
@@ -489,6 +490,11 @@ def pupil_runs(mask: np.ndarray) -> np.ndarray:
     return runs
 
 
+#: Rows ahead of the current one that :func:`_frozen_flow_pupil_kernel` prefetches
+#: (1 to 8 measured equal to within 10 %; 4 chosen).
+PREFETCH_ROWS = 4
+
+
 @njit(cache=True, fastmath={"contract"})
 def _frozen_flow_pupil_kernel(src, y0, x0, fy, fx, runs, out):
     """:func:`_frozen_flow_kernel` at the pixels of the row ``runs`` only
@@ -500,8 +506,11 @@ def _frozen_flow_pupil_kernel(src, y0, x0, fy, fx, runs, out):
     between its two rows, then the columns): equal up to rounding.  The layers are the
     outer loop (each layer's rows are then read as one ascending stream, which the
     hardware prefetcher follows; each output pixel still sums its layers in order, so the
-    result does not depend on the loop order).  Flat unsigned indices, so the run loops
-    vectorise (numba's negative-index wrap-around does not)."""
+    result does not depend on the loop order), and the row :data:`PREFETCH_ROWS` ahead is
+    prefetched (in the loop, whose other kernels evict the screens between two steps,
+    the reads of each new row otherwise wait for memory: 0.47 -> 0.29 ms per call, no
+    change with the data in cache).  Flat unsigned indices, so the run loops vectorise
+    (numba's negative-index wrap-around does not)."""
     width = src.shape[2]
     tmp = np.empty(width)
     for i in range(out.size):
@@ -519,6 +528,10 @@ def _frozen_flow_pupil_kernel(src, y0, x0, fy, fx, runs, out):
             o = uint64(runs[q, 3])
             b0 = uint64(base + runs[q, 0] * width + c0)
             b1 = b0 + uint64(width)
+            ahead = b1 + uint64(PREFETCH_ROWS * width)
+            if ahead + n_px < uint64(s.size):
+                for m in range(uint64(0), n_px + uint64(16), uint64(16)):
+                    prefetch(s, ahead + m)           # 16 float32 per 64-byte line
             for c in range(n_px + uint64(1)):
                 tmp[c] = wy0 * np.float64(s[b0 + c]) + wy1 * np.float64(s[b1 + c])
             for c in range(n_px):

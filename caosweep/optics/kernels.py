@@ -16,12 +16,18 @@ the tests (tests/test_kernels.py).
   allocates two 36k-pixel arrays).
 - :class:`MatVec32`: the reconstructor and modal-command mat-vecs with the matrix in
   float32 (half the memory traffic) and float64 arithmetic.
+- :func:`prefetch`: a software prefetch of one cache line (LLVM's ``llvm.prefetch``), for
+  kernels whose reads jump to new rows faster than the hardware prefetcher follows.  It
+  has no effect on any value.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 #: Largest |x| [rad] :func:`sincos` handles (|n| = |x| / (pi/2) stays far below 2^20).
 SINCOS_MAX_ARG = 1.0e5
@@ -42,6 +48,29 @@ _C3 = 2.48015872894767294178e-05
 _C4 = -2.75573143513906633035e-07
 _C5 = 2.08757232129817482790e-09
 _C6 = -1.13596475577881948265e-11
+
+
+@intrinsic
+def prefetch(typingctx, array, index):
+    """``prefetch(array, i)`` inside a numba function: ask the CPU to bring the cache line
+    holding ``array[i]`` (1-D, C-contiguous; ``i`` an integer, not bounds-checked: a
+    prefetch never faults) into all cache levels, for reading.  Semantically a no-op."""
+    sig = types.void(array, index)
+
+    def codegen(context, builder, signature, args):
+        aryty, idxty = signature.args
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]],
+                                       wraparound=False)
+        i8p = builder.bitcast(ptr, ir.IntType(8).as_pointer())
+        i32 = ir.IntType(32)
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ir.VoidType(), [i8p.type, i32, i32, i32]),
+            "llvm.prefetch.p0")
+        builder.call(fn, [i8p, i32(0), i32(3), i32(1)])     # read, keep in all levels, data
+        return context.get_dummy_value()
+
+    return sig, codegen
 
 
 @njit(inline="always")
