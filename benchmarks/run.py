@@ -10,6 +10,8 @@ Measures, at the default sampling (216 px pupil, 36x36 SH, 18x18 pyramid):
   read bandwidth for the float32 mat-vecs); "of limit" = floor / measured time,
 - the same for the loops: the floor of a stage-1 frame is the sum of its kernel calls'
   floors,
+- the atmosphere as the loop calls it (the time advancing, the caches evicted before each
+  call: :func:`_best_evicted`), through the loop's ``PupilWindow`` and the stateless call,
 - wall ms per simulated stage-1 frame of three loops: stage 1 alone single-rate, like
   for like with an OOPAO-style loop (``stages = 1``, ``stage2.rate_hz = 1000``: one
   turbulence step per SH frame; issue 3's target is 10x faster than the ~60 ms per frame
