@@ -122,8 +122,10 @@ class DeformableMirror:
     @cached_property
     def _work(self) -> np.ndarray:
         """Scratch padded map of :func:`dm_surface_numba`, kept between calls (a fresh
-        0.5 MB map per call cost ~10 % of the surface in the loop).  One per mirror: the
-        package runs jobs in processes, never two threads on one mirror."""
+        0.5 MB map per call cost ~10 % of the surface in the loop).  One per mirror, so two
+        threads must not call :meth:`surface_m` on one mirror at once; the package never
+        does (a calibration and its mirrors are loaded per batch, whose jobs run one after
+        the other)."""
         st = self._stencils
         return np.empty(st.map_px * st.map_px if st is not None else 0)
 
