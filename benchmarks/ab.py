@@ -7,6 +7,8 @@ two versions call by call and taking the minimum of many repeats of each, can.  
 version is the package of ``REV`` (``git archive``) imported under the name
 ``caosweep_ab_old``; both versions calibrate from the same cache directory.
 
+``--cpu``: the loops' CPU time instead of their wall time (:func:`loops`).
+
 Reports, old and new: the hot kernels (pyramid images, detector noise of a SH frame, SH
 spots, science PSF) and the loops (stage 1 alone with 4 kHz turbulence, the CAO) in ms per
 stage-1 frame, the ratio new / old, and whether the loop's results are identical (they
@@ -54,15 +56,76 @@ def _min_time(fn) -> float:
     return time.perf_counter() - t0
 
 
-def interleaved(fns: dict, repeat: int) -> dict:
-    """Minimum wall time [s] of each callable, calling them in turn ``repeat`` times."""
+def interleaved(fns: dict, repeat: int, between=None) -> dict:
+    """Minimum wall time [s] of each callable, calling them in turn ``repeat`` times;
+    ``between()`` (untimed), if given, runs before each call."""
     for fn in fns.values():
         fn()
     best = {k: float("inf") for k in fns}
     for _ in range(repeat):
         for k, fn in fns.items():
+            if between is not None:
+                between()
             best[k] = min(best[k], _min_time(fn))
     return best
+
+
+#: Bytes read between two calls of a "cold" case: more than the L2 and the L3 share
+#: this VM sees, as the loop's other kernels do between two atmosphere steps.
+EVICT_BYTES = 32 << 20
+
+
+def loop_like_kernels(repeat: int) -> list[tuple[str, float, float]]:
+    """The atmosphere and the DM surfaces as the loop calls them: the time advancing by
+    one 4 kHz step per call, the caches evicted (:data:`EVICT_BYTES` read) before each
+    call.  The new tree's atmosphere is its loop's (``pupil_window``) when it has one."""
+    import importlib
+
+    import numpy as np
+
+    junk = np.ones(EVICT_BYTES // 8)
+    rows = []
+    objs = {}
+    for tag, pkg in (("old", OLD), ("new", "caosweep")):
+        config = importlib.import_module(f"{pkg}.config")
+        atmo = importlib.import_module(f"{pkg}.optics.atmosphere")
+        pupil = importlib.import_module(f"{pkg}.optics.pupil")
+        dmmod = importlib.import_module(f"{pkg}.optics.dm")
+        p = pupil.make_pupil(8.0, 1.16, 216)
+        atm = atmo.make_atmosphere(config.SystemConfig().atmosphere, 216, p.pixel_m,
+                                   np.random.default_rng(1))
+        runs = atmo.pupil_runs(p.mask)
+        win = atm.pupil_window(p.mask) if hasattr(atm, "pupil_window") else None
+        objs[tag] = (atm, runs, win, dmmod.make_dm(p, 37), dmmod.make_dm(p, 19))
+    step = {"old": 0, "new": 0}
+
+    def atm_call(tag):
+        atm, runs, win, _, _ = objs[tag]
+        step[tag] += 1
+        t = step[tag] * 2.5e-4
+        return win.opd_m(t) if win is not None else atm.opd_pupil_m(t, runs)
+
+    rng = np.random.default_rng(0)
+    c1 = rng.normal(size=objs["new"][3].n_valid) * 1e-8
+    c2 = rng.normal(size=objs["new"][4].n_valid) * 1e-8
+    cases = {
+        "atmosphere, advancing, evicted": {t: (lambda t=t: atm_call(t)) for t in objs},
+        "DM1 surface 37x37, evicted": {t: (lambda o=o: o[3].surface_m(c1))
+                                        for t, o in objs.items()},
+        "DM2 surface 19x19, evicted": {t: (lambda o=o: o[4].surface_m(c2))
+                                        for t, o in objs.items()},
+    }
+    for name, fns in cases.items():
+        b = interleaved(fns, repeat, between=junk.sum)
+        rows.append((name, 1e3 * b["old"], 1e3 * b["new"]))
+    # the same results (the atmosphere at the same step, the surfaces)
+    step["old"], step["new"] = 1000, 1000
+    same = (np.array_equal(atm_call("old"), atm_call("new"))
+            and np.array_equal(objs["old"][3].surface_m(c1), objs["new"][3].surface_m(c1))
+            and np.array_equal(objs["old"][4].surface_m(c2), objs["new"][4].surface_m(c2)))
+    rows.append(("(atmosphere and DM results identical: " + ("yes)" if same else "NO)"),
+                 float("nan"), float("nan")))
+    return rows
 
 
 def kernels(old, repeat: int) -> list[tuple[str, float, float]]:
@@ -117,10 +180,19 @@ def _run(job: tuple, cache: str):
     return sim(cfg, cal, cache_dir=cache)
 
 
-def loops(old, duration_s: float, repeat: int, cache: str) -> list[tuple]:
+def loops(old, duration_s: float, repeat: int, cache: str, cpu: bool = False) -> list[tuple]:
+    """The loops of both versions at mag 5 in ms per stage-1 frame (best of ``repeat``,
+    interleaved).  ``cpu``: the loop's CPU time (``time.process_time``, substituted for
+    the lock-step module's clock) instead of its wall time: on a loaded machine it leaves
+    out the time the scheduler gives other processes, not the cache misses they cause."""
     import importlib
+    import types
 
     rows = []
+    if cpu:
+        for pkg in (OLD, "caosweep"):
+            mod = importlib.import_module(f"{pkg}.engine.lockstep")
+            mod.time = types.SimpleNamespace(perf_counter=time.process_time)
     for label, over in (("stage 1, 4 kHz turbulence", {"run.stages": 1}),
                         ("CAO (2 stages)", {"run.stages": 2})):
         runs = {}
@@ -147,20 +219,26 @@ def loops(old, duration_s: float, repeat: int, cache: str) -> list[tuple]:
 def main() -> None:
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
     if not args:
-        sys.exit("usage: python benchmarks/ab.py REV [--quick] [--kernels-only]")
+        sys.exit("usage: python benchmarks/ab.py REV [--quick] [--kernels-only] [--cpu]")
     quick = "--quick" in sys.argv
     with tempfile.TemporaryDirectory() as tmp:
         old = import_revision(args[0], tmp)
         print(f"A/B against {args[0]} (interleaved, min of repeats, one process)")
         print("kernels [ms per call]: old, new, new/old")
-        for name, t_old, t_new in kernels(old, 10 if quick else 40):
+        for name, t_old, t_new in kernels(old, 10 if quick else 40) + loop_like_kernels(
+                30 if quick else 100):
+            if t_old != t_old:                        # a note row
+                print(f"  {name}")
+                continue
             print(f"  {name:32s} {t_old:7.3f} {t_new:7.3f}  x{t_new / t_old:.2f}")
         if "--kernels-only" in sys.argv:
             return
         cache = os.environ.get("CAOSWEEP_AB_CACHE", os.path.join(tmp, "cache"))
-        print("loops [ms per stage-1 frame, mag 5]: old, new, new/old, WFE old/new [nm]")
+        cpu = "--cpu" in sys.argv
+        print(f"loops [{'CPU' if cpu else 'wall'} ms per stage-1 frame, mag 5]: old, new, "
+              "new/old, WFE old/new [nm]")
         for label, t_old, t_new, w_old, w_new, same in loops(
-                old, 0.03 if quick else 0.08, 2 if quick else 4, cache):
+                old, 0.03 if quick else 0.08, 2 if quick else 4, cache, cpu):
             print(f"  {label:28s} {t_old:7.2f} {t_new:7.2f}  x{t_new / t_old:.2f}  "
                   f"{w_old:.3f} / {w_new:.3f} ({'identical' if same else 'DIFFERENT'})")
 

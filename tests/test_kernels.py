@@ -28,6 +28,7 @@ from caosweep.optics.kernels import (
     MatVec32,
     add_std,
     add_std_accumulate,
+    prefetch,
     pupil_std,
     sincos_numba,
 )
@@ -36,6 +37,26 @@ from caosweep.optics.science import _coro_pupil_field_numba, _coro_pupil_field_n
 from caosweep.optics.shack_hartmann import cog_numba, cog_numpy, make_shack_hartmann, mft_quarter
 
 LAM_M = 790e-9
+
+
+# ---- prefetch -------------------------------------------------------------------------
+
+def test_prefetch_compiles_and_changes_no_value(rng):
+    """A numba loop that prefetches ahead (past the end too: a prefetch never faults)
+    gives numpy's values."""
+    from numba import njit
+
+    @njit
+    def copy_prefetching(x, out):
+        for i in range(x.size):
+            prefetch(x, i + 64)
+            out[i] = x[i]
+
+    for dtype in (np.float32, np.float64):
+        x = rng.normal(size=1000).astype(dtype)
+        out = np.empty_like(x)
+        copy_prefetching(x, out)
+        np.testing.assert_array_equal(out, x)
 
 
 # ---- sin / cos ------------------------------------------------------------------------
@@ -253,6 +274,22 @@ def test_stencil_surface_equals_the_sparse_product(npx, n_act, rng):
         dm.surface_m(np.zeros(dm.n_valid + 1))
 
 
+def test_surface_scratch_map_and_out_reuse(rng):
+    """The mirror keeps its scratch map between calls and may write into ``out``: a
+    sequence of surfaces equals the same surfaces from fresh mirrors, bit for bit."""
+    pupil = make_pupil(8.0, 1.16, 72)
+    dm = make_dm(pupil, 13)
+    buf = np.empty(pupil.n_valid)
+    for _ in range(3):
+        c = rng.normal(size=dm.n_valid) * 1e-7
+        c[rng.random(dm.n_valid) < 0.3] = 0.0
+        got = dm.surface_m(c, out=buf)
+        assert got is buf
+        np.testing.assert_array_equal(got, make_dm(pupil, 13).surface_m(c))
+    with pytest.raises(ValueError):
+        dm.surface_m(c, out=np.empty(pupil.n_valid - 1))
+
+
 def test_stencil_groups_for_a_fractional_pitch(rng):
     dm = make_dm(make_pupil(8.0, 1.16, 200), 37)            # pitch 5.56 px: 9 x 9 phases
     st = surface_stencils(dm)
@@ -290,6 +327,31 @@ def test_pupil_atmosphere_equals_the_masked_numpy_reference(rng):
         atm.opd_pupil_m(0.0, runs, out=np.empty(pup.n_valid - 1))
     with pytest.raises(ValueError):
         atm.opd_pupil_m(0.0, pupil_runs(np.ones((80, 80), bool)))
+
+
+def test_pupil_window_equals_the_stateless_pupil_atmosphere_bit_for_bit(rng):
+    """The loop's PupilWindow (a contiguous copy of the screens around the window, copied
+    again when the window leaves it) gives opd_pupil_m's numbers to the bit, across
+    refreshes and the wrap-around of the periodic screens (fast wind, small margin)."""
+    pup = make_pupil(8.0, 1.16, 72)
+    cfg = AtmosphereConfig(screen_px=128, wind_scale=8.0)
+    atm = make_atmosphere(cfg, 72, pup.pixel_m, rng)
+    runs = pupil_runs(pup.mask)
+    win = atm.pupil_window(pup.mask, margin_px=6)
+    dt = 2.5e-4
+    origins = set()
+    for k in range(0, 3000, 7):
+        got = win.opd_m(k * dt)
+        origins.add(tuple(win._origin.ravel()))
+        np.testing.assert_array_equal(got, atm.opd_pupil_m(k * dt, runs))
+    # the copies moved many times, and some layer wrapped around the periodic screen
+    assert len(origins) > 50
+    shifts = np.abs(atm.layer_offsets_px(3000 * dt))
+    assert shifts.max() > cfg.screen_px
+    with pytest.raises(ValueError):
+        win.opd_m(0.0, out=np.empty(pup.n_valid - 1))
+    with pytest.raises(ValueError):
+        atm.pupil_window(np.ones((80, 80), bool))
 
 
 # ---- science camera --------------------------------------------------------------------
