@@ -625,6 +625,10 @@ def _coerce(key: str, current: Any, value: Any) -> Any:
         except (TypeError, ValueError):
             raise ConfigError(f"{key}: must be a list of numbers, got {value!r}") from None
     if isinstance(current, int):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value                      # exact (64-bit seeds do not fit a float)
+        if isinstance(value, str) and value.strip().lstrip("+-").isdigit():
+            return int(value)
         try:
             f = float(value)
         except (TypeError, ValueError):

@@ -153,3 +153,15 @@ def test_old_flat_stage_keys_are_read_with_one_warning_line():
     assert err.strip() == ("cao-sweep: warning: stage2.pyramid_gap_px: renamed "
                            "stage2.pyramid.gap_px (the old name is read for now)")
     assert json.loads(out)["config"]["stage2"]["pyramid"]["gap_px"] == 10
+
+
+def test_integer_overrides_are_exact_for_64_bit_seeds():
+    """A job's seed (sweep.expand.job_seed: up to 2^64) reaches the configuration exactly:
+    it was once converted through a float, so the seed recorded in /jobs was not the one the
+    job ran with."""
+    seed = 2443396497392509717
+    for value in (seed, str(seed)):
+        assert apply_overrides(SystemConfig(), {"run.seed": value}).run.seed == seed
+    assert apply_overrides(SystemConfig(), {"stage1.n_subap": 36.0}).stage1.n_subap == 36
+    with pytest.raises(ConfigError, match="must be an integer"):
+        apply_overrides(SystemConfig(), {"stage1.n_subap": 36.5})
