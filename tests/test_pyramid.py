@@ -11,6 +11,7 @@ from caosweep.optics.pyramid import (
     _images_fft,
     bin_images_numba,
     bin_images_numpy,
+    bin_images_split_numba,
     checkerboard_blocks,
     hilbert_kernel,
     make_pyramid,
@@ -183,6 +184,30 @@ def test_bin_kernel_numba_equals_numpy(rng):
     q = rng.standard_normal((2 * n, 4 * n)).astype(np.float32)
     assert np.allclose(bin_images_numba(t, q, p), bin_images_numpy(t, q, p), rtol=1e-5,
                        atol=1e-6)
+
+
+def _split_layout(t, q):
+    """``t`` (n, 4n) and ``q`` (2n, 4n) in the layout of the checkerboard path: even / odd
+    rows apart, each column block even columns first (pyramid._row_transform_split_numba)."""
+    n = t.shape[0]
+    cols = np.concatenate([b * n + np.r_[0:n:2, 1:n:2] for b in range(4)])
+    t_even, t_odd = t[0::2][:, cols], t[1::2][:, cols]
+    q_even = np.vstack([q[:n][0::2], q[n:][0::2]])[:, cols]
+    q_odd = np.vstack([q[:n][1::2], q[n:][1::2]])[:, cols]
+    return [np.ascontiguousarray(a) for a in (t_even, t_odd, q_even, q_odd)]
+
+
+@pytest.mark.parametrize("n, p", [(48, 4), (45, 5), (216, 12)])
+def test_split_bin_kernel_equals_dense_bin_kernel_bit_for_bit(rng, n, p):
+    # the two binning kernels share their row-segment sums and scaling
+    # (_bin_row_segments, _scale_images): the same data in the checkerboard layout bins
+    # to the same bits, in float32 and float64
+    for dt in (np.float32, np.float64):
+        t = rng.standard_normal((n, 4 * n)).astype(dt)
+        q = rng.standard_normal((2 * n, 4 * n)).astype(dt)
+        dense = bin_images_numba(t, q, p)
+        assert np.array_equal(bin_images_split_numba(*_split_layout(t, q), p), dense)
+        assert np.allclose(dense, bin_images_numpy(t, q, p), rtol=1e-5, atol=1e-6)
 
 
 def test_slopes_numba_equals_numpy(rng):

@@ -197,6 +197,28 @@ def bin_images_numpy(t: np.ndarray, q: np.ndarray, px_per_subap: int) -> np.ndar
     return out
 
 
+@njit(inline="always")
+def _bin_row_segments(row, p, zero, out_row):
+    """Add the sums of ``row``'s consecutive ``p``-pixel segments (each summed in pixel
+    order from ``zero``, in the precision of ``row``) to ``out_row`` (one detector row of
+    one image): the binning step shared by :func:`bin_images_numba` and
+    :func:`bin_images_split_numba` (inlined, so both compile the same loop)."""
+    for b in range(out_row.shape[0]):
+        acc = zero
+        for jj in range(p):
+            acc += row[b * p + jj]
+        out_row[b] += acc
+
+
+@njit(inline="always")
+def _scale_images(out, scale):
+    """``out *= scale`` element by element (the binned images' ``1 / (16 p^2)``)."""
+    for k in range(out.shape[0]):
+        for a in range(out.shape[1]):
+            for b in range(out.shape[2]):
+                out[k, a, b] *= scale
+
+
 @njit(cache=True, fastmath=True)
 def bin_images_numba(t, q, px_per_subap):
     """numba version of :func:`bin_images_numpy` (same formula and output; intensities
@@ -208,7 +230,6 @@ def bin_images_numba(t, q, px_per_subap):
     out = np.zeros((4, ns, ns))
     row = np.empty(n, t.dtype)
     zero = np.zeros(1, t.dtype)[0]
-    scale = 1.0 / (16.0 * p * p)
     for k in range(4):
         by = k % 2
         bx = k // 2
@@ -221,14 +242,8 @@ def bin_images_numba(t, q, px_per_subap):
                 fr = t[i, c0 + j] - q[ri, c1 + j]
                 fi = t[i, c1 + j] + q[ri, c0 + j]
                 row[j] = fr * fr + fi * fi
-            for b in range(ns):
-                acc = zero
-                for jj in range(p):
-                    acc += row[b * p + jj]
-                out[k, bi, b] += acc
-        for a in range(ns):
-            for b in range(ns):
-                out[k, a, b] *= scale
+            _bin_row_segments(row, p, zero, out[k, bi])
+    _scale_images(out, 1.0 / (16.0 * p * p))
     return out
 
 
@@ -274,7 +289,6 @@ def bin_images_split_numba(t_even, t_odd, q_even, q_odd, px_per_subap):
     row_eo = np.empty(n, t_even.dtype)    # intensities, even columns then odd ones
     row = np.empty(n, t_even.dtype)       # the same in column order
     zero = np.zeros(1, t_even.dtype)[0]
-    scale = 1.0 / (16.0 * p * p)
     for k in range(4):
         by = k % 2
         bx = k // 2
@@ -297,14 +311,8 @@ def bin_images_split_numba(t_even, t_odd, q_even, q_odd, px_per_subap):
                 row[2 * jj + 1] = row_eo[ne + jj]
             if ne > no:
                 row[n - 1] = row_eo[ne - 1]
-            for b in range(ns):
-                acc = zero
-                for jj in range(p):
-                    acc += row[b * p + jj]
-                out[k, bi, b] += acc
-        for a in range(ns):
-            for b in range(ns):
-                out[k, a, b] *= scale
+            _bin_row_segments(row, p, zero, out[k, bi])
+    _scale_images(out, 1.0 / (16.0 * p * p))
     return out
 
 
