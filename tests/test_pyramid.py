@@ -140,19 +140,24 @@ def test_fast_images_equal_literal_fft_model(pup, rng, fft_px):
 
 def test_checkerboard_path_equals_dense_products(pup, pyr, rng):
     # the closed-form operators vanish at even lags, so the products can run on the even /
-    # odd pixels with half the inner length; the dense float32 products are the reference
-    # (images() takes that path only where it is identical to the bit: OpenBLAS here for
-    # 216 px, not for 72 px)
+    # odd pixels with half the inner length; images() always takes that path for them.
+    # It sums the dense products' nonzero terms in the same order: their bits where the
+    # BLAS accumulates in order, float32 rounding (measured <= 2e-7 of the peak) where it
+    # groups the sums otherwise; both within 2e-6 of the complex128 reference
     assert checkerboard_blocks(*pyramid_operators(216, 120, None)) is not None
     assert checkerboard_blocks(*pyramid_operators(216, 120, 480)) is None
     py480 = make_pyramid(pup, 18, LAM, fft_px=480)
     assert py480._split is None and not py480.checkerboard
+    assert pyr.checkerboard
     for rms in (0.1, 1.0, 3.0):
         opd = _aberrated(pup.n, rng, rms)
         split, dense = pyr._images_split(opd), pyr._images_dense(opd)
+        assert np.array_equal(pyr.images(opd), split)
         assert np.abs(split - dense).max() <= 1e-6 * dense.max()
-        if pyr.checkerboard:
-            assert np.array_equal(pyr.images(opd), dense)
+        ref = pyr.images_reference(opd)
+        assert np.abs(split - ref).max() < 2e-6 * ref.max()
+        s_split, s_dense, s_ref = (pyr.signal(i) for i in (split, dense, ref))
+        assert np.abs(s_split - s_dense).max() < 1e-5 * np.abs(s_ref).max()
     # odd pupil sizes: unequal numbers of even and odd pixels
     p15 = make_pupil(D, 1.16, 15)
     py15 = make_pyramid(p15, 5, LAM, gap_px=5)

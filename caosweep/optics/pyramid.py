@@ -30,7 +30,8 @@ Model (details, choices and numbers in ``docs/physics/pyramid.md``):
   is the literal 2-D FFT computation in complex128 that tests compare it with.  In the
   default limit below the ``R_s`` vanish at even lags, so each product runs on the even /
   odd pixels with half the multiply-adds (:func:`checkerboard_blocks`,
-  ``Pyramid.checkerboard``; same results as the dense products).
+  ``Pyramid.checkerboard``; the dense products' terms in the same order: their results
+  to float32 rounding, to the bit with a BLAS that sums in order).
 * Default: the limit ``M -> infinity`` in closed form (continuous focal plane, no
   periodic copies of the images), ``R_+(D) = h(D) - h(D + 2c)``,
   ``R_-(D) = -h(D) + h(D - 2c)`` with ``h`` the discrete Hilbert kernel; the smallest
@@ -424,13 +425,16 @@ class Pyramid:
         (float32: images within 2e-6 of the peak, signals within 1e-5 of the largest
         signal of the float64 result; tested).
     checkerboard : True if :meth:`images` runs the checkerboard path (half the
-        multiply-adds; :func:`checkerboard_blocks`).  It is taken only for operators that
-        are checkerboards and only if it reproduces the dense products to the bit on a
-        probe field at construction: it sums the same terms in the same order, which a
-        BLAS that accumulates in order (OpenBLAS here for pupils of 96 px and more, not
-        for 60-72 px where its small-matrix kernels sum otherwise) turns into identical
-        results.  So the images are the dense products' either way, and numbers do not
-        depend on the path.
+        multiply-adds; :func:`checkerboard_blocks`): always when the operators are
+        checkerboards (the default ``fft_px=None``).  It sums the same nonzero terms in
+        the same order as the dense products; a BLAS that accumulates each product in
+        order over the inner index gives the dense products' bits (OpenBLAS on the
+        AVX-512 machine of the first pass, pupils of 96 px and more); otherwise (the same
+        OpenBLAS on the AVX2 machine of the second pass; 60-72 px on either) they differ
+        at float32 rounding: measured <= 2e-7 of the peak image (each path within
+        1.7e-7 of the float64 images), tested within 1e-6.  Before
+        issue 21's second pyramid pass the path was taken only where it reproduced the
+        dense products to the bit.
     """
 
     n_subap: int
@@ -715,7 +719,7 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
                   gap_px=int(2 * shift - n), shift_px=int(shift),
                   fft_px=None if fft_px is None else int(fft_px),
                   reference_signal=np.zeros(2 * iy.size), flat_images=np.zeros(0),
-                  precision=precision, checkerboard=False,
+                  precision=precision, checkerboard=split is not None,
                   _amplitude=amp, _amplitude32=amp.astype(dt), _r_plus=r_plus,
                   _r_minus=r_minus, _r_stack=r_stack, _r_stack_t=r_stack_t, _iy=iy, _ix=ix,
                   _buf_s=np.empty((2 * n, n), dt),
@@ -725,10 +729,6 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
                   _buf_ph=np.empty((n, n), dt),
                   _split=split, _split_buf=split_buf, _split_field=split_field,
                   pupil_mask=pupil.mask, _grid=np.zeros((n, n)))
-    if split is not None:
-        probe = 0.05 * wavelength_m * np.random.default_rng(0).standard_normal((n, n))
-        object.__setattr__(pyr, "checkerboard", bool(np.array_equal(
-            pyr._images_split(probe), pyr._images_dense(probe))))
     flat = pyr.images(np.zeros((n, n)))
     ref = pyr.raw_signal(flat)
     for a in (valid, illumination, iy, ix, amp, pyr._amplitude32, r_plus, r_minus, r_stack,
