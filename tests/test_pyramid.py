@@ -9,11 +9,14 @@ from caosweep.optics.detector import add_detector_noise
 from caosweep.optics.pupil import Pupil, make_pupil, pixel_coordinates
 from caosweep.optics.pyramid import (
     _images_fft,
+    _karatsuba_left,
+    _karatsuba_right,
     bin_images_numba,
     bin_images_numpy,
     bin_images_split_numba,
     checkerboard_blocks,
     hilbert_kernel,
+    karatsuba_blocks,
     make_pyramid,
     pyramid_operators,
     slopes_numba,
@@ -140,7 +143,8 @@ def test_fast_images_equal_literal_fft_model(pup, rng, fft_px):
 
 def test_checkerboard_path_equals_dense_products(pup, pyr, rng):
     # the closed-form operators vanish at even lags, so the products can run on the even /
-    # odd pixels with half the inner length; images() always takes that path for them.
+    # odd pixels with half the inner length; images() always takes that path for them
+    # (at 216 px with the Karatsuba split of its products, tested below).
     # It sums the dense products' nonzero terms in the same order: their bits where the
     # BLAS accumulates in order, float32 rounding (measured <= 2e-7 of the peak) where it
     # groups the sums otherwise; both within 2e-6 of the complex128 reference
@@ -151,8 +155,7 @@ def test_checkerboard_path_equals_dense_products(pup, pyr, rng):
     assert pyr.checkerboard
     for rms in (0.1, 1.0, 3.0):
         opd = _aberrated(pup.n, rng, rms)
-        split, dense = pyr._images_split(opd), pyr._images_dense(opd)
-        assert np.array_equal(pyr.images(opd), split)
+        split, dense = pyr._images_split(opd, karatsuba=False), pyr._images_dense(opd)
         assert np.abs(split - dense).max() <= 1e-6 * dense.max()
         ref = pyr.images_reference(opd)
         assert np.abs(split - ref).max() < 2e-6 * ref.max()
@@ -165,6 +168,54 @@ def test_checkerboard_path_equals_dense_products(pup, pyr, rng):
     split = py15._images_split(opd)
     assert np.abs(split - py15._images_dense(opd)).max() <= 1e-6 * split.max()
     assert np.abs(split - py15.images_reference(opd)).max() < 2e-6 * split.max()
+
+
+def _toeplitz(col, row):
+    n = col.size
+    d = np.arange(n)[:, None] - np.arange(n)[None, :]
+    return np.where(d >= 0, col[np.abs(d)], row[np.abs(d)])
+
+
+def test_karatsuba_split_equals_the_plain_products(rng):
+    # [M+; M-] Y and X [M+; M-]^T by three half-size products: in float64 the plain
+    # products to rounding, and None for blocks that are not Toeplitz or of odd size
+    h2, m = 20, 33
+    mp = _toeplitz(rng.standard_normal(h2), np.r_[0.0, rng.standard_normal(h2 - 1)])
+    mm = _toeplitz(rng.standard_normal(h2), np.r_[0.0, rng.standard_normal(h2 - 1)])
+    stack = np.vstack([mp, mm])
+    kb = karatsuba_blocks(stack, np.float64)
+    y = rng.standard_normal((h2, m))
+    x = rng.standard_normal((m, h2))
+    h = h2 // 2
+    left, right = np.empty((2 * h2, m)), np.empty((m, 2 * h2))
+    _karatsuba_left(kb, y, left, np.empty((h, m)), *(np.empty((h2, m)) for _ in range(3)))
+    _karatsuba_right(kb, x, right, np.empty((m, h)), *(np.empty((m, h2)) for _ in range(3)))
+    assert np.abs(left - stack @ y).max() < 1e-13 * np.abs(stack @ y).max()
+    assert np.abs(right - x @ stack.T).max() < 1e-13 * np.abs(x @ stack.T).max()
+    bad = stack.copy()
+    bad[3, 5] += 1.0
+    assert karatsuba_blocks(bad, np.float64) is None
+    assert karatsuba_blocks(np.vstack([mp[:-1, :-1], mm[:-1, :-1]]), np.float64) is None
+
+
+def test_karatsuba_path_float32_accuracy_is_stated(pup, pyr, rng):
+    # the default 216 px pupil multiplies by the Karatsuba split (3/4 of the
+    # multiply-adds); its float32 images differ from the plain checkerboard products at
+    # rounding (measured <= 2.2e-7 of the peak, <= 1.4e-7 from float64; the signals
+    # <= 7e-6 of the largest float64 signal): tested within 1e-6 and 1e-5.  Small pupils
+    # (the fast path's 108 px, 72 px) keep the plain products (slower there)
+    assert pyr.karatsuba
+    assert not make_pyramid(pup, 18, LAM, karatsuba=False).karatsuba
+    assert not make_pyramid(make_pupil(D, 1.16, 108), 18, LAM).karatsuba
+    py64 = make_pyramid(pup, 18, LAM, precision="float64")
+    for rms in (0.1, 1.0, 3.0):
+        opd = _aberrated(pup.n, rng, rms)
+        kara, plain, i64 = pyr._images_split(opd), pyr._images_split(opd, False), py64.images(opd)
+        assert np.array_equal(pyr.images(opd), kara)
+        assert np.abs(kara - plain).max() <= 1e-6 * i64.max()
+        assert np.abs(kara - i64).max() <= 1e-6 * i64.max()
+        s64 = py64.signal(i64)
+        assert np.abs(pyr.signal(kara) - s64).max() < 1e-5 * np.abs(s64).max()
 
 
 def test_float64_precision_equals_reference_and_float32_error_is_stated(pup, pyr, rng):

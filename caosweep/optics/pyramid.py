@@ -147,6 +147,13 @@ def pyramid_operators(n: int, shift_px: int,
 
 # ---- kernels ------------------------------------------------------------------------
 
+#: Smallest half-block size ``h`` for which the checkerboard products use the Karatsuba
+#: split (:func:`karatsuba_blocks`): below it the smaller BLAS calls and the extra passes
+#: cost more than the quarter of the multiply-adds they save (measured on this machine:
+#: x0.91 of the images' time at 216 px, ``h = 54``; x1.09 at 108 px, x1.20 at 72 px;
+#: docs/PERFORMANCE.md).
+KARATSUBA_MIN_HALF = 48
+
 
 @njit(cache=True)
 def _row_transform_numba(s, g, out):
@@ -344,6 +351,103 @@ def checkerboard_blocks(r_plus: np.ndarray, r_minus: np.ndarray
     return a, b
 
 
+def karatsuba_blocks(m: np.ndarray, dtype) -> tuple | None:
+    """The three half-size blocks of a Karatsuba split of two stacked Toeplitz blocks.
+
+    ``m = [M_+; M_-]`` (``2 h2 x h2``, ``h2 = 2 h``), each ``M`` Toeplitz, hence
+    ``M = [[M00, M01], [M10, M00]]`` with ``h x h`` blocks (the two diagonal blocks
+    are equal).  Then ``M Y = [P + (M01 - M00) Y1; P + (M10 - M00) Y0]`` with
+    ``P = M00 (Y0 + Y1)``: three block products instead of four, 3/4 of the multiply-adds
+    (Karatsuba's trick on a Toeplitz matrix; Bini & Pan, *Polynomial and Matrix
+    Computations*, 1994, ch. 2), and likewise ``X M^T`` on column halves.  The sums are
+    grouped otherwise than in ``M Y``: float32 rounding differs (measured and tested in
+    ``tests/test_pyramid.py``).
+
+    Returns
+    -------
+    ``(K00, K00^T, K01, K01^T, K10, K10^T)`` in ``dtype``, contiguous:
+    ``K00 = [M_+00; M_-00]``, ``K01 = [M_+01 - M_+00; M_-01 - M_-00]``,
+    ``K10 = [M_+10 - M_+00; M_-10 - M_-00]`` (each ``2 h x h``; differences formed in
+    float64); None unless ``m`` is two square Toeplitz blocks of even size.
+    """
+    h2 = m.shape[1]
+    if m.shape[0] != 2 * h2 or h2 % 2 or h2 < 2:
+        return None
+    h = h2 // 2
+    blocks = []
+    for mm in (m[:h2], m[h2:]):
+        if not (np.array_equal(mm[1:, 1:], mm[:-1, :-1])):      # Toeplitz
+            return None
+        blocks.append((mm[:h, :h], mm[:h, h:] - mm[:h, :h], mm[h:, :h] - mm[:h, :h]))
+    out = []
+    for k in range(3):
+        km = np.ascontiguousarray(np.vstack([blocks[0][k], blocks[1][k]]), dtype=dtype)
+        out += [km, np.ascontiguousarray(km.T)]
+    return tuple(out)
+
+
+@njit(cache=True)
+def _kara_sum_halves(x, out, by_rows):
+    """``out = x0 + x1``: the two row halves of ``x`` (``by_rows``) or its two column
+    halves (the input sum of the Karatsuba split)."""
+    if by_rows:
+        h = x.shape[0] // 2
+        for i in range(h):
+            for j in range(x.shape[1]):
+                out[i, j] = x[i, j] + x[h + i, j]
+    else:
+        h = x.shape[1] // 2
+        for i in range(x.shape[0]):
+            for j in range(h):
+                out[i, j] = x[i, j] + x[i, h + j]
+
+
+@njit(cache=True)
+def _kara_combine(p, q0, q1, out, by_rows):
+    """The outputs of the Karatsuba split: for each operator ``s`` (``M_+``, ``M_-``:
+    halves of ``p, q0, q1``) the first half of its output is ``P_s + Q1_s``, the second
+    ``P_s + Q0_s``; halves of rows (``by_rows``: ``M Y``) or of columns (``X M^T``)."""
+    if by_rows:
+        h = p.shape[0] // 2
+        for s in range(2):
+            for i in range(h):
+                for j in range(p.shape[1]):
+                    out[2 * s * h + i, j] = p[s * h + i, j] + q1[s * h + i, j]
+                    out[(2 * s + 1) * h + i, j] = p[s * h + i, j] + q0[s * h + i, j]
+    else:
+        h = p.shape[1] // 2
+        for i in range(p.shape[0]):
+            for s in range(2):
+                for j in range(h):
+                    out[i, 2 * s * h + j] = p[i, s * h + j] + q1[i, s * h + j]
+                    out[i, (2 * s + 1) * h + j] = p[i, s * h + j] + q0[i, s * h + j]
+
+
+def _karatsuba_left(kb, y, out, buf_sum, buf_p, buf_q0, buf_q1):
+    """``out = [M_+; M_-] @ y`` by the Karatsuba split :func:`karatsuba_blocks` ``kb``
+    (``y`` ``2h x m``, ``out`` ``4h x m``; scratch ``buf_sum`` ``h x m``, the others
+    ``2h x m``)."""
+    k00, _, k01, _, k10, _ = kb
+    h = k00.shape[1]
+    _kara_sum_halves(y, buf_sum, True)
+    np.matmul(k00, buf_sum, out=buf_p)
+    np.matmul(k01, y[h:], out=buf_q1)
+    np.matmul(k10, y[:h], out=buf_q0)
+    _kara_combine(buf_p, buf_q0, buf_q1, out, True)
+
+
+def _karatsuba_right(kb, x, out, buf_sum, buf_p, buf_q0, buf_q1):
+    """``out = x @ [M_+; M_-]^T`` by the Karatsuba split ``kb`` (``x`` ``m x 2h``,
+    ``out`` ``m x 4h``; scratch ``buf_sum`` ``m x h``, the others ``m x 2h``)."""
+    _, k00_t, _, k01_t, _, k10_t = kb
+    h = k00_t.shape[0]
+    _kara_sum_halves(x, buf_sum, False)
+    np.matmul(buf_sum, k00_t, out=buf_p)
+    np.matmul(x[:, h:], k01_t, out=buf_q1)
+    np.matmul(x[:, :h], k10_t, out=buf_q0)
+    _kara_combine(buf_p, buf_q0, buf_q1, out, False)
+
+
 def slopes_numpy(frame: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, float]:
     """Globally normalised slopes maps of valid subapertures (numpy reference of
     :func:`slopes_numba`).
@@ -469,11 +573,23 @@ class Pyramid:
     _split: tuple | None
     _split_buf: tuple | None
     _split_field: tuple | None
+    # Karatsuba split of the checkerboard blocks (karatsuba_blocks of A and B) and its
+    # scratch (first products: sum, P, Q0, Q1; second products: the same); None when
+    # not used
+    _kara: tuple | None = None
+    _kara_buf: tuple | None = None
     #: (n, n) bool pupil pixels of the OPD vectors :meth:`measure` takes
     #: (:class:`caosweep.optics.wfs.WavefrontSensor`), and the float64 scratch grid they
     #: are placed on (zeros outside the pupil)
     pupil_mask: np.ndarray | None = None
     _grid: np.ndarray | None = None
+
+    @property
+    def karatsuba(self) -> bool:
+        """True if the checkerboard path multiplies by the Karatsuba split of its Toeplitz
+        blocks (:func:`karatsuba_blocks`; even numbers of even and odd pixels, half of
+        them >= ``KARATSUBA_MIN_HALF``)."""
+        return self._kara is not None
 
     @property
     def n_valid(self) -> int:
@@ -517,20 +633,31 @@ class Pyramid:
             return self._images_split(opd)
         return self._images_dense(opd)
 
-    def _images_split(self, opd: np.ndarray) -> np.ndarray:
+    def _images_split(self, opd: np.ndarray, karatsuba: bool = True) -> np.ndarray:
         """:meth:`images` by the checkerboard path (:func:`checkerboard_blocks`): every
-        product on the even / odd columns separately, half the multiply-adds."""
+        product on the even / odd columns separately, half the multiply-adds; with
+        ``karatsuba`` (and :attr:`karatsuba`) each of the four products by its Karatsuba
+        split (:func:`karatsuba_blocks`), 3/4 of those."""
         k = 2.0 * np.pi / self.wavelength_m
         a, a_t, b, b_t = self._split
         se, so, ge, go, te, to, qe, qo = self._split_buf
         ph_e, ph_o, amp_e, amp_o = self._split_field
         _pupil_field(opd[:, 0::2], k, amp_e, ph_e, se)
         _pupil_field(opd[:, 1::2], k, amp_o, ph_o, so)
-        np.matmul(se, a_t, out=go)
-        np.matmul(so, b_t, out=ge)
-        _row_transform_split_numba(se, so, ge, go, te, to)
-        np.matmul(a, te, out=qo)
-        np.matmul(b, to, out=qe)
+        if karatsuba and self._kara is not None:
+            ka, kb = self._kara
+            buf1, buf2 = self._kara_buf[:4], self._kara_buf[4:]
+            _karatsuba_right(ka, se, go, *buf1)
+            _karatsuba_right(kb, so, ge, *buf1)
+            _row_transform_split_numba(se, so, ge, go, te, to)
+            _karatsuba_left(ka, te, qo, *buf2)
+            _karatsuba_left(kb, to, qe, *buf2)
+        else:
+            np.matmul(se, a_t, out=go)
+            np.matmul(so, b_t, out=ge)
+            _row_transform_split_numba(se, so, ge, go, te, to)
+            np.matmul(a, te, out=qo)
+            np.matmul(b, to, out=qe)
         return bin_images_split_numba(te, to, qe, qo, self.px_per_subap)
 
     def _images_dense(self, opd_m: np.ndarray | None = None) -> np.ndarray:
@@ -652,7 +779,7 @@ def _images_fft(opd_m, amplitude, wavelength_m, fft_px, shift_px, px_per_subap):
 
 def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 24,
                  min_illumination: float = 0.5, fft_px: int | None = None,
-                 precision: str = "float32") -> Pyramid:
+                 precision: str = "float32", karatsuba: bool = True) -> Pyramid:
     """Build an unmodulated pyramid WFS on ``pupil``.
 
     Parameters
@@ -673,6 +800,10 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
     precision : "float32" (default) or "float64": the arithmetic of the image products
         (float64 costs ~4x: half-rate GEMMs and scalar-speed cos / sin; see
         :class:`Pyramid`).
+    karatsuba : multiply by the Karatsuba split of the checkerboard's Toeplitz blocks
+        where it applies (:func:`karatsuba_blocks`, ``Pyramid.karatsuba``): 3/4 of the
+        multiply-adds, the images at float32 rounding from the plain products (stated in
+        ``docs/PERFORMANCE.md``, tested); False: the plain checkerboard products.
 
     Returns
     -------
@@ -698,7 +829,7 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
     r_stack = np.ascontiguousarray(np.vstack([r_plus, r_minus]), dtype=dt)
     r_stack_t = np.ascontiguousarray(r_stack.T)
     blocks = checkerboard_blocks(r_plus, r_minus)
-    split = split_buf = split_field = None
+    split = split_buf = split_field = kara = kara_buf = None
     if blocks is not None:
         ne, no = (n + 1) // 2, n // 2
         split = tuple(np.ascontiguousarray(m, dtype=dt)
@@ -710,6 +841,15 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
         split_field = (np.empty((n, ne), dt), np.empty((n, no), dt),
                        np.ascontiguousarray(amp_dt[:, 0::2]),
                        np.ascontiguousarray(amp_dt[:, 1::2]))
+        kara = (karatsuba_blocks(blocks[0], dt), karatsuba_blocks(blocks[1], dt))
+        if (ne == no and ne // 2 >= KARATSUBA_MIN_HALF and karatsuba
+                and None not in kara):
+            h = ne // 2
+            kara_buf = tuple(np.empty(shape, dt) for shape in (
+                (2 * n, h), (2 * n, 2 * h), (2 * n, 2 * h), (2 * n, 2 * h),
+                (h, 4 * n), (2 * h, 4 * n), (2 * h, 4 * n), (2 * h, 4 * n)))
+        else:
+            kara = None
     amp = np.ascontiguousarray(pupil.amplitude, dtype=np.float64)
     illumination = amp.reshape(n_subap, p, n_subap, p).mean(axis=(1, 3))
     valid = illumination >= min_illumination - 1e-12
@@ -728,11 +868,13 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
                   _buf_q=np.empty((2 * n, 4 * n), dt),
                   _buf_ph=np.empty((n, n), dt),
                   _split=split, _split_buf=split_buf, _split_field=split_field,
+                  _kara=kara, _kara_buf=kara_buf,
                   pupil_mask=pupil.mask, _grid=np.zeros((n, n)))
     flat = pyr.images(np.zeros((n, n)))
     ref = pyr.raw_signal(flat)
     for a in (valid, illumination, iy, ix, amp, pyr._amplitude32, r_plus, r_minus, r_stack,
-              r_stack_t, flat, ref, *(split or ()), *(split_field or ())[2:]):
+              r_stack_t, flat, ref, *(split or ()), *(split_field or ())[2:],
+              *(m for kb in (kara or ()) for m in kb)):
         a.setflags(write=False)
     object.__setattr__(pyr, "flat_images", flat)
     object.__setattr__(pyr, "reference_signal", ref)
