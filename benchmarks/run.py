@@ -89,6 +89,14 @@ def limits() -> dict:
         a = rng.standard_normal((432, 432)).astype(dt)
         c = np.empty_like(a)
         out[key] = 2 * 432 ** 3 / _min_time(lambda a=a, c=c: np.matmul(a, a, out=c))
+    # float32 GEMM at the shape of the pyramid's largest product (checkerboard block
+    # stack 216 x 108 times the row-transformed field 108 x 864): OpenBLAS's rate depends
+    # on the shape (on the AVX2 machine 35 GFlop/s here against 12 at 432^3)
+    a = rng.standard_normal((216, 108)).astype(np.float32)
+    b = rng.standard_normal((108, 864)).astype(np.float32)
+    c = np.empty((216, 864), np.float32)
+    out["sgemm_pyramid_flops"] = 2 * 216 * 108 * 864 / _min_time(
+        lambda: np.matmul(a, b, out=c))
     x = (rng.standard_normal((216, 432)) + 1j * rng.standard_normal((216, 432))).astype(
         np.complex64)
     out["fft_c64_flops"] = 216 * 5 * 432 * math.log2(432) / _min_time(
@@ -114,10 +122,13 @@ def floors(lim: dict, sh, pyr, cam, dms, n_layers: int, n_pupil_px: int, n_sh_px
 
     n = pyr.n_pupil
     ne, no = (n + 1) // 2, n // 2
-    # pyramid: the four half-length float32 GEMMs of the checkerboard path, else the two
-    # dense ones (24 n^3 flops)
+    # pyramid: the four half-length float32 GEMMs of the checkerboard path (3/4 of them
+    # with the Karatsuba split), else the two dense ones (24 n^3 flops), at the float32
+    # GEMM rate of the pyramid's product shape
     pyr_flops = (2 * (2 * n * ne * 2 * no + 2 * n * no * 2 * ne + 2 * no * ne * 4 * n
                       + 2 * ne * no * 4 * n) if pyr.checkerboard else 24 * n ** 3)
+    if getattr(pyr, "karatsuba", False):
+        pyr_flops *= 0.75
     q, m = sh._mft.shape                     # nodes x pupil samples per lenslet axis
     # SH MFT, complex float64, folded (a quarter of the dense W E W^T multiply-adds)
     sh_flops = sh.n_valid * 8 * (q * m * m + q * q * m) / 4
@@ -133,7 +144,7 @@ def floors(lim: dict, sh, pyr, cam, dms, n_layers: int, n_pupil_px: int, n_sh_px
         "dm_surface": _dm_flops(dms[0]) / lim["dgemm_flops"],
         "dm2_surface": _dm_flops(dms[1]) / lim["dgemm_flops"],
         "reconstructor": 4 * n_recon[0] * n_recon[1] / lim["read_bytes_per_s"],
-        "pyramid_images": pyr_flops / lim["sgemm_flops"],
+        "pyramid_images": pyr_flops / lim.get("sgemm_pyramid_flops", lim["sgemm_flops"]),
         "science_images": psf_flops / lim["fft_c64_flops"],
     }
 
@@ -201,6 +212,8 @@ def kernels() -> dict:
         advancing(lambda t: win.opd_m(t, out=phi)))
     pyr = make_pyramid(p, 18, 790e-9)
     out["pyramid_images_ms"] = 1e3 * _best(lambda: pyr.images(opd))
+    out["pyramid_path"] = ("checkerboard, Karatsuba" if getattr(pyr, "karatsuba", False)
+                           else "checkerboard" if pyr.checkerboard else "dense")
     out["pyramid_images_numpy_fft_ms"] = 1e3 * _best(lambda: pyr.images_reference(opd), 3)
     out["pyramid_measure_noisy_ms"] = 1e3 * _best(lambda: pyr.measure(opd_px, 500.0, rng,
                                                                       0.5))
@@ -368,7 +381,8 @@ def main() -> None:
               f"{cal['calibration_cached_s']:.2f} s, peak {cal['peak_rss_mb']:.0f} MB")
         k = _child("kernels")
         lim = k["limits"]
-        print(f"limits: sgemm {lim['sgemm_flops'] / 1e9:.0f} GFlop/s, dgemm "
+        print(f"limits: sgemm {lim['sgemm_flops'] / 1e9:.0f} GFlop/s (432^3; "
+              f"{lim['sgemm_pyramid_flops'] / 1e9:.0f} at the pyramid's 216x108x864), dgemm "
               f"{lim['dgemm_flops'] / 1e9:.0f} GFlop/s, complex64 FFT "
               f"{lim['fft_c64_flops'] / 1e9:.1f} GFlop/s, uniform "
               f"{lim['uniform_s'] * 1e9:.1f} ns, normal {lim['normal_s'] * 1e9:.1f} ns, "
@@ -386,7 +400,8 @@ def main() -> None:
         print(f"  pyramid_noise    {k['pyramid_noise_ms']:7.3f} ms  (floor "
               f"{k['floors_ms']['pyramid_noise']:.3f} ms)")
         print(f"  sh_measure (photon + read noise)      {k['sh_measure_noisy_ms']:7.2f} ms")
-        print(f"  pyramid_measure (photon + read noise) {k['pyramid_measure_noisy_ms']:7.2f} ms")
+        print(f"  pyramid_measure (photon + read noise) {k['pyramid_measure_noisy_ms']:7.2f} ms"
+              f" (products: {k['pyramid_path']})")
         print("loops [wall ms per simulated stage-1 frame, best of 3]:")
         for label in LOOPS:
             r = _child("loop", label, dur, cache)

@@ -199,11 +199,12 @@ def test_karatsuba_split_equals_the_plain_products(rng):
 
 
 def test_karatsuba_path_float32_accuracy_is_stated(pup, pyr, rng):
-    # the default 216 px pupil multiplies by the Karatsuba split (3/4 of the
-    # multiply-adds); its float32 images differ from the plain checkerboard products at
-    # rounding (measured <= 2.2e-7 of the peak, <= 1.4e-7 from float64; the signals
-    # <= 7e-6 of the largest float64 signal): tested within 1e-6 and 1e-5.  Small pupils
-    # (the fast path's 108 px, 72 px) keep the plain products (slower there)
+    # the default 216 px pupil runs its second products by the Karatsuba split (3/4 of
+    # their multiply-adds); its float32 images differ from the plain checkerboard
+    # products' at rounding (measured <= 9.4e-8 of the peak, <= 1.3e-7 from float64 like
+    # the plain ones; the signals <= 6.7e-6 of the largest float64 signal, plain 3.4e-6):
+    # tested within 1e-6 and 1e-5.  Small pupils (the fast path's 108 px, 72 px) keep the
+    # plain products (slower there)
     assert pyr.karatsuba
     assert not make_pyramid(pup, 18, LAM, karatsuba=False).karatsuba
     assert not make_pyramid(make_pupil(D, 1.16, 108), 18, LAM).karatsuba

@@ -150,7 +150,7 @@ def pyramid_operators(n: int, shift_px: int,
 #: Smallest half-block size ``h`` for which the checkerboard products use the Karatsuba
 #: split (:func:`karatsuba_blocks`): below it the smaller BLAS calls and the extra passes
 #: cost more than the quarter of the multiply-adds they save (measured on this machine:
-#: x0.91 of the images' time at 216 px, ``h = 54``; x1.09 at 108 px, x1.20 at 72 px;
+#: x0.92 of the images' time at 216 px, ``h = 54``; x1.10 at 108 px, x1.20 at 72 px;
 #: docs/PERFORMANCE.md).
 KARATSUBA_MIN_HALF = 48
 
@@ -573,9 +573,8 @@ class Pyramid:
     _split: tuple | None
     _split_buf: tuple | None
     _split_field: tuple | None
-    # Karatsuba split of the checkerboard blocks (karatsuba_blocks of A and B) and its
-    # scratch (first products: sum, P, Q0, Q1; second products: the same); None when
-    # not used
+    # Karatsuba split of the checkerboard blocks (karatsuba_blocks of A and B) and the
+    # scratch of the second products (sum, P, Q0, Q1); None when not used
     _kara: tuple | None = None
     _kara_buf: tuple | None = None
     #: (n, n) bool pupil pixels of the OPD vectors :meth:`measure` takes
@@ -636,26 +635,24 @@ class Pyramid:
     def _images_split(self, opd: np.ndarray, karatsuba: bool = True) -> np.ndarray:
         """:meth:`images` by the checkerboard path (:func:`checkerboard_blocks`): every
         product on the even / odd columns separately, half the multiply-adds; with
-        ``karatsuba`` (and :attr:`karatsuba`) each of the four products by its Karatsuba
-        split (:func:`karatsuba_blocks`), 3/4 of those."""
+        ``karatsuba`` (and :attr:`karatsuba`) the two second products (``R T``, 2/3 of
+        the multiply-adds) by their Karatsuba split (:func:`karatsuba_blocks`), 3/4 of
+        theirs.  (The split of the first products, ``_karatsuba_right``, gained nothing
+        measurable with its extra passes and is not used.)"""
         k = 2.0 * np.pi / self.wavelength_m
         a, a_t, b, b_t = self._split
         se, so, ge, go, te, to, qe, qo = self._split_buf
         ph_e, ph_o, amp_e, amp_o = self._split_field
         _pupil_field(opd[:, 0::2], k, amp_e, ph_e, se)
         _pupil_field(opd[:, 1::2], k, amp_o, ph_o, so)
+        np.matmul(se, a_t, out=go)
+        np.matmul(so, b_t, out=ge)
+        _row_transform_split_numba(se, so, ge, go, te, to)
         if karatsuba and self._kara is not None:
             ka, kb = self._kara
-            buf1, buf2 = self._kara_buf[:4], self._kara_buf[4:]
-            _karatsuba_right(ka, se, go, *buf1)
-            _karatsuba_right(kb, so, ge, *buf1)
-            _row_transform_split_numba(se, so, ge, go, te, to)
-            _karatsuba_left(ka, te, qo, *buf2)
-            _karatsuba_left(kb, to, qe, *buf2)
+            _karatsuba_left(ka, te, qo, *self._kara_buf)
+            _karatsuba_left(kb, to, qe, *self._kara_buf)
         else:
-            np.matmul(se, a_t, out=go)
-            np.matmul(so, b_t, out=ge)
-            _row_transform_split_numba(se, so, ge, go, te, to)
             np.matmul(a, te, out=qo)
             np.matmul(b, to, out=qe)
         return bin_images_split_numba(te, to, qe, qo, self.px_per_subap)
@@ -800,10 +797,11 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
     precision : "float32" (default) or "float64": the arithmetic of the image products
         (float64 costs ~4x: half-rate GEMMs and scalar-speed cos / sin; see
         :class:`Pyramid`).
-    karatsuba : multiply by the Karatsuba split of the checkerboard's Toeplitz blocks
-        where it applies (:func:`karatsuba_blocks`, ``Pyramid.karatsuba``): 3/4 of the
-        multiply-adds, the images at float32 rounding from the plain products (stated in
-        ``docs/PERFORMANCE.md``, tested); False: the plain checkerboard products.
+    karatsuba : the second products by the Karatsuba split of the checkerboard's
+        Toeplitz blocks where it applies (:func:`karatsuba_blocks`, ``Pyramid.karatsuba``):
+        3/4 of their multiply-adds (5/6 of the total), the images at float32 rounding
+        from the plain products (stated in ``docs/PERFORMANCE.md``, tested); False: the
+        plain checkerboard products.
 
     Returns
     -------
@@ -846,7 +844,6 @@ def make_pyramid(pupil: Pupil, n_subap: int, wavelength_m: float, gap_px: int = 
                 and None not in kara):
             h = ne // 2
             kara_buf = tuple(np.empty(shape, dt) for shape in (
-                (2 * n, h), (2 * n, 2 * h), (2 * n, 2 * h), (2 * n, 2 * h),
                 (h, 4 * n), (2 * h, 4 * n), (2 * h, 4 * n), (2 * h, 4 * n)))
         else:
             kara = None
