@@ -10,7 +10,6 @@ from caosweep.optics.pupil import Pupil, make_pupil, pixel_coordinates
 from caosweep.optics.pyramid import (
     _images_fft,
     _karatsuba_left,
-    _karatsuba_right,
     bin_images_numba,
     bin_images_numpy,
     bin_images_split_numba,
@@ -177,21 +176,18 @@ def _toeplitz(col, row):
 
 
 def test_karatsuba_split_equals_the_plain_products(rng):
-    # [M+; M-] Y and X [M+; M-]^T by three half-size products: in float64 the plain
-    # products to rounding, and None for blocks that are not Toeplitz or of odd size
+    # [M+; M-] Y by three half-size products: in float64 the plain product to rounding,
+    # and None for blocks that are not Toeplitz or of odd size
     h2, m = 20, 33
     mp = _toeplitz(rng.standard_normal(h2), np.r_[0.0, rng.standard_normal(h2 - 1)])
     mm = _toeplitz(rng.standard_normal(h2), np.r_[0.0, rng.standard_normal(h2 - 1)])
     stack = np.vstack([mp, mm])
     kb = karatsuba_blocks(stack, np.float64)
     y = rng.standard_normal((h2, m))
-    x = rng.standard_normal((m, h2))
     h = h2 // 2
-    left, right = np.empty((2 * h2, m)), np.empty((m, 2 * h2))
+    left = np.empty((2 * h2, m))
     _karatsuba_left(kb, y, left, np.empty((h, m)), *(np.empty((h2, m)) for _ in range(3)))
-    _karatsuba_right(kb, x, right, np.empty((m, h)), *(np.empty((m, h2)) for _ in range(3)))
     assert np.abs(left - stack @ y).max() < 1e-13 * np.abs(stack @ y).max()
-    assert np.abs(right - x @ stack.T).max() < 1e-13 * np.abs(x @ stack.T).max()
     bad = stack.copy()
     bad[3, 5] += 1.0
     assert karatsuba_blocks(bad, np.float64) is None

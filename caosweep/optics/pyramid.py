@@ -358,14 +358,13 @@ def karatsuba_blocks(m: np.ndarray, dtype) -> tuple | None:
     ``M = [[M00, M01], [M10, M00]]`` with ``h x h`` blocks (the two diagonal blocks
     are equal).  Then ``M Y = [P + (M01 - M00) Y1; P + (M10 - M00) Y0]`` with
     ``P = M00 (Y0 + Y1)``: three block products instead of four, 3/4 of the multiply-adds
-    (Karatsuba's trick on a Toeplitz matrix; Bini & Pan, *Polynomial and Matrix
-    Computations*, 1994, ch. 2), and likewise ``X M^T`` on column halves.  The sums are
-    grouped otherwise than in ``M Y``: float32 rounding differs (measured and tested in
-    ``tests/test_pyramid.py``).
+    (Karatsuba & Ofman 1962, Dokl. Akad. Nauk SSSR 145, 293, applied to the 2 x 2 blocks
+    of a Toeplitz matrix).  The sums are grouped otherwise than in ``M Y``:
+    float32 rounding differs (measured and tested in ``tests/test_pyramid.py``).
 
     Returns
     -------
-    ``(K00, K00^T, K01, K01^T, K10, K10^T)`` in ``dtype``, contiguous:
+    ``(K00, K01, K10)`` in ``dtype``, contiguous:
     ``K00 = [M_+00; M_-00]``, ``K01 = [M_+01 - M_+00; M_-01 - M_-00]``,
     ``K10 = [M_+10 - M_+00; M_-10 - M_-00]`` (each ``2 h x h``; differences formed in
     float64); None unless ``m`` is two square Toeplitz blocks of even size.
@@ -382,70 +381,44 @@ def karatsuba_blocks(m: np.ndarray, dtype) -> tuple | None:
     out = []
     for k in range(3):
         km = np.ascontiguousarray(np.vstack([blocks[0][k], blocks[1][k]]), dtype=dtype)
-        out += [km, np.ascontiguousarray(km.T)]
+        out.append(km)
     return tuple(out)
 
 
 @njit(cache=True)
-def _kara_sum_halves(x, out, by_rows):
-    """``out = x0 + x1``: the two row halves of ``x`` (``by_rows``) or its two column
-    halves (the input sum of the Karatsuba split)."""
-    if by_rows:
-        h = x.shape[0] // 2
-        for i in range(h):
-            for j in range(x.shape[1]):
-                out[i, j] = x[i, j] + x[h + i, j]
-    else:
-        h = x.shape[1] // 2
-        for i in range(x.shape[0]):
-            for j in range(h):
-                out[i, j] = x[i, j] + x[i, h + j]
+def _kara_sum_halves(y, out):
+    """``out = Y0 + Y1``, the sum of the two row halves of ``y`` (the input of the
+    Karatsuba split's product with ``M00``)."""
+    h = y.shape[0] // 2
+    for i in range(h):
+        for j in range(y.shape[1]):
+            out[i, j] = y[i, j] + y[h + i, j]
 
 
 @njit(cache=True)
-def _kara_combine(p, q0, q1, out, by_rows):
-    """The outputs of the Karatsuba split: for each operator ``s`` (``M_+``, ``M_-``:
-    halves of ``p, q0, q1``) the first half of its output is ``P_s + Q1_s``, the second
-    ``P_s + Q0_s``; halves of rows (``by_rows``: ``M Y``) or of columns (``X M^T``)."""
-    if by_rows:
-        h = p.shape[0] // 2
-        for s in range(2):
-            for i in range(h):
-                for j in range(p.shape[1]):
-                    out[2 * s * h + i, j] = p[s * h + i, j] + q1[s * h + i, j]
-                    out[(2 * s + 1) * h + i, j] = p[s * h + i, j] + q0[s * h + i, j]
-    else:
-        h = p.shape[1] // 2
-        for i in range(p.shape[0]):
-            for s in range(2):
-                for j in range(h):
-                    out[i, 2 * s * h + j] = p[i, s * h + j] + q1[i, s * h + j]
-                    out[i, (2 * s + 1) * h + j] = p[i, s * h + j] + q0[i, s * h + j]
+def _kara_combine(p, q0, q1, out):
+    """The outputs of the Karatsuba split: for each operator ``s`` (``M_+``, ``M_-``: the
+    row halves of ``p, q0, q1``) the first half of its rows is ``P_s + Q1_s``, the
+    second ``P_s + Q0_s``."""
+    h = p.shape[0] // 2
+    for s in range(2):
+        for i in range(h):
+            for j in range(p.shape[1]):
+                out[2 * s * h + i, j] = p[s * h + i, j] + q1[s * h + i, j]
+                out[(2 * s + 1) * h + i, j] = p[s * h + i, j] + q0[s * h + i, j]
 
 
 def _karatsuba_left(kb, y, out, buf_sum, buf_p, buf_q0, buf_q1):
     """``out = [M_+; M_-] @ y`` by the Karatsuba split :func:`karatsuba_blocks` ``kb``
     (``y`` ``2h x m``, ``out`` ``4h x m``; scratch ``buf_sum`` ``h x m``, the others
     ``2h x m``)."""
-    k00, _, k01, _, k10, _ = kb
+    k00, k01, k10 = kb
     h = k00.shape[1]
-    _kara_sum_halves(y, buf_sum, True)
+    _kara_sum_halves(y, buf_sum)
     np.matmul(k00, buf_sum, out=buf_p)
     np.matmul(k01, y[h:], out=buf_q1)
     np.matmul(k10, y[:h], out=buf_q0)
-    _kara_combine(buf_p, buf_q0, buf_q1, out, True)
-
-
-def _karatsuba_right(kb, x, out, buf_sum, buf_p, buf_q0, buf_q1):
-    """``out = x @ [M_+; M_-]^T`` by the Karatsuba split ``kb`` (``x`` ``m x 2h``,
-    ``out`` ``m x 4h``; scratch ``buf_sum`` ``m x h``, the others ``m x 2h``)."""
-    _, k00_t, _, k01_t, _, k10_t = kb
-    h = k00_t.shape[0]
-    _kara_sum_halves(x, buf_sum, False)
-    np.matmul(buf_sum, k00_t, out=buf_p)
-    np.matmul(x[:, h:], k01_t, out=buf_q1)
-    np.matmul(x[:, :h], k10_t, out=buf_q0)
-    _kara_combine(buf_p, buf_q0, buf_q1, out, False)
+    _kara_combine(buf_p, buf_q0, buf_q1, out)
 
 
 def slopes_numpy(frame: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, float]:
@@ -637,8 +610,8 @@ class Pyramid:
         product on the even / odd columns separately, half the multiply-adds; with
         ``karatsuba`` (and :attr:`karatsuba`) the two second products (``R T``, 2/3 of
         the multiply-adds) by their Karatsuba split (:func:`karatsuba_blocks`), 3/4 of
-        theirs.  (The split of the first products, ``_karatsuba_right``, gained nothing
-        measurable with its extra passes and is not used.)"""
+        theirs.  (The same split of the first products, ``S R^T`` on column halves,
+        gained nothing measurable with its extra passes and is not used.)"""
         k = 2.0 * np.pi / self.wavelength_m
         a, a_t, b, b_t = self._split
         se, so, ge, go, te, to, qe, qo = self._split_buf
