@@ -78,6 +78,7 @@ class PeerStage:
     m2c: np.ndarray              # (n_act, n_modes)
     reconstructor: np.ndarray    # (n_modes, n_signal)
     photons_per_subap_frame: float
+    interaction_all: np.ndarray | None = None   # (n_signal, n_kl) every KL mode
 
 
 def _measure(src, tel, wfs, opd_map):
@@ -233,7 +234,7 @@ def build_stage(cfg, stage: int, pupil, cache_dir: Path,
     _measure(src, tel, wfs, np.zeros((n, n)))
     ph = _frame_photons_per_subap(wfs, st.n_subap, kind)
     return PeerStage(tel=tel, src=src, dm=dm, surf=surf, wfs=wfs, m2c=m2c,
-                     reconstructor=R, photons_per_subap_frame=ph)
+                     reconstructor=R, photons_per_subap_frame=ph, interaction_all=D_all)
 
 
 class DelayedIntegrator:
