@@ -46,7 +46,52 @@ class R1Recorder:
         self.frames.append(r1.astype(np.float32))
 
 
-def record_stage1(cfg, calibration, duration_s, burn_s):
+def record_peer_stage1(cfg, pupil, duration_s, burn_s, seed):
+    """The peer's stage 1 (OOPAO's SH, DM1, KL basis, all-mode reconstructor; the loop of
+    ``oopao_model.run_peer``) on OOPAO's turbulence of ``seed``: its residual at every
+    4-kHz step after ``burn_s`` (float32 [m] over the pupil pixels) and its WFE [nm]."""
+    import oopao_model as om
+    from OOPAO.Telescope import Telescope
+
+    from caosweep.engine.calibration import PUSH_PULL_RAD
+    from caosweep.optics.photometry import photons_per_subap_frame
+
+    mask, n = pupil.mask, pupil.n
+    tel = cfg.telescope
+    with om.quiet():
+        atm_tel = Telescope(resolution=n, diameter=tel.diameter_m, samplingTime=cfg.step_s,
+                            centralObstruction=tel.obstruction_m / tel.diameter_m)
+        atm_tel.pupil = mask.astype(float)
+    atm, atm_src = om.build_atmosphere(cfg, atm_tel, seed)
+    s1 = om.build_stage(cfg, 1, pupil, HERE.parents[1] / ".cache" / "peer", PUSH_PULL_RAD,
+                        photons_per_subap_frame(cfg, 1), "all")
+    s1.wfs.cam.photonNoise = bool(cfg.run.noise)
+    s1.wfs.cam.readoutNoise = cfg.stage1.ron_e if cfg.run.noise else 0.0
+    n_sub = cfg.rate_ratio
+    n_steps = int(round((burn_s + duration_s) / cfg.step_s))
+    burn = int(round(burn_s / cfg.step_s))
+    ctl1 = om.DelayedIntegrator(s1.m2c.shape[1], cfg.stage1.gain, cfg.stage1.delay_frames)
+    dm1 = np.zeros((n, n))
+    acc = np.zeros((n, n))
+    frames, w0, w1 = [], [], []
+    for k in range(n_steps):
+        atm.update()
+        atm_src ** atm
+        r1 = np.asarray(atm_src.OPD_no_pupil, dtype=np.float64) + dm1
+        if k >= burn:
+            frames.append(r1[mask].astype(np.float32))
+            w0.append(np.asarray(atm_src.OPD_no_pupil)[mask].std())
+            w1.append(r1[mask].std())
+        acc += r1
+        if k % n_sub == n_sub - 1:
+            u1 = ctl1.step(s1.reconstructor @ om._measure(s1.src, s1.tel, s1.wfs, acc / n_sub))
+            dm1 = s1.surf.surface(s1.m2c @ u1)
+            acc[:] = 0.0
+    return np.array(frames), float(np.sqrt(np.mean(np.square(w0))) * 1e9), \
+        float(np.sqrt(np.mean(np.square(w1))) * 1e9)
+
+
+def record_stage1(cfg, calibration, duration_s, burn_s, disturbance=None):
     from caosweep.config import apply_overrides
     from caosweep.engine.lockstep import run_lockstep
 
@@ -55,7 +100,8 @@ def record_stage1(cfg, calibration, duration_s, burn_s):
                                     "science.psf_every_steps": 100000,
                                     "run.fidelity": "physical"})
     rec = R1Recorder()
-    res = run_lockstep([run_cfg], calibrations=[calibration], observers=[rec])[0]
+    res = run_lockstep([run_cfg], calibrations=[calibration], observers=[rec],
+                       disturbance=disturbance)[0]
     if res.status != "ok":
         raise RuntimeError(f"stage-1 run: {res.status}")
     return np.array(rec.frames), res
@@ -119,6 +165,10 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--edge", type=int, default=20)
     p.add_argument("--no-noise", action="store_true")
+    p.add_argument("--stage1", choices=["ours", "ours-peer-turbulence", "peer"],
+                   default="ours", help="the recorded stage-1 series: our stage 1 on our "
+                   "turbulence, our stage 1 on OOPAO's turbulence (turbulence_swap."
+                   "PeerTurbulence), or the peer's stage 1 on OOPAO's turbulence")
     p.add_argument("--sides", default="ours,peer",
                    help="comma list of: ours, peer, ours-ctrl, peer-ctrl, peerwfs-ourdm, "
                         "ourwfs-peerdm, ours-m<M> (our pyramid on the FFT grid M, "
@@ -137,10 +187,18 @@ def main(argv=None) -> int:
     amp_m = PUSH_PULL_RAD * s2.wavelength_m / (2 * np.pi)
     cam = make_science_camera(pupil, cfg.science.wavelength_m,
                               cfg.science.sampling_px_per_lambda_d, cfg.science.field_lambda_d)
-    r1, res1 = record_stage1(cfg, cal, args.duration, args.burn_in)
-    print(f"stage-1 series: {r1.shape[0]} steps, stage-1 WFE {res1.wfe_stage1_nm:.1f} nm, "
-          f"turbulence {res1.wfe_turbulence_nm:.0f} nm ({time.perf_counter() - t0:.0f} s)",
-          flush=True)
+    if args.stage1 == "peer":
+        r1, wfe0, wfe1 = record_peer_stage1(cfg, pupil, args.duration, args.burn_in,
+                                            args.seed)
+    else:
+        dist = None
+        if args.stage1 == "ours-peer-turbulence":
+            from turbulence_swap import PeerTurbulence
+            dist = PeerTurbulence(cfg, mask, args.seed)
+        r1, res1 = record_stage1(cfg, cal, args.duration, args.burn_in, dist)
+        wfe0, wfe1 = res1.wfe_turbulence_nm, res1.wfe_stage1_nm
+    print(f"stage-1 series ({args.stage1}): {r1.shape[0]} steps, stage-1 WFE {wfe1:.1f} nm, "
+          f"turbulence {wfe0:.0f} nm ({time.perf_counter() - t0:.0f} s)", flush=True)
     rng = np.random.default_rng(args.seed + 100)
 
     def ours_measure(opd2d, noisy):
@@ -202,7 +260,7 @@ def main(argv=None) -> int:
                                           np.linalg.pinv(D, rcond=1e-3), peer_surf)
     burn2 = int(round(args.burn_in2 / cfg.step_s))
     out, images = {"args": {k: str(v) for k, v in vars(args).items()},
-                   "wfe_turbulence_nm": res1.wfe_turbulence_nm}, {}
+                   "wfe_turbulence_nm": wfe0, "wfe_stage1_series_nm": wfe1}, {}
     for name, side in sides.items():
         t1 = time.perf_counter()
         r, psf, coro = replay(side, r1, mask, cam, cfg, burn2, not args.no_noise)
