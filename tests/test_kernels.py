@@ -22,7 +22,7 @@ from caosweep.optics.detector import (
     poisson_buffer_numba,
     poisson_normal_numba,
 )
-from caosweep.optics.dm import make_dm, surface_stencils
+from caosweep.optics.dm import dm_surface_numba, make_dm, surface_stencils
 from caosweep.optics.kernels import (
     SINCOS_MAX_ARG,
     MatVec32,
@@ -274,6 +274,28 @@ def test_stencil_surface_equals_the_sparse_product(npx, n_act, rng):
         dm.surface_m(np.zeros(dm.n_valid + 1))
 
 
+@pytest.mark.parametrize("npx,n_act", [(216, 37), (216, 19), (108, 19), (72, 13), (60, 11)])
+def test_lattice_surface_equals_the_stencil_scatter_bit_for_bit(npx, n_act, rng):
+    """The polyphase convolution (``dm_lattice_numba``, used for a whole-pixel pitch)
+    adds the same products in the same order as the stencil scatter: the same bits,
+    with zero, negative-zero and skipped commands; its surface is the CSR product's to
+    rounding."""
+    dm = make_dm(make_pupil(8.0, 1.16, npx), n_act)
+    st, la = surface_stencils(dm), dm._lattice
+    assert la is not None and la.pitch == round(dm.pitch_m / dm.pixel_m)
+    for trial in range(3):
+        c = rng.normal(size=dm.n_valid) * 10.0 ** rng.uniform(-9, -6)
+        c[rng.random(dm.n_valid) < 0.2 * trial] = 0.0
+        c[::7] *= -0.0 if trial == 2 else 1.0
+        ref = np.empty(dm.influence.shape[0])
+        dm_surface_numba(c, st.stencils, st.col_lo, st.col_hi, st.group, st.origin_y,
+                         st.origin_x, st.pupil_index, st.map_px, np.empty(st.map_px ** 2), ref)
+        got = dm.surface_m(c)
+        assert got.tobytes() == ref.tobytes()
+        csr = dm.influence @ c
+        np.testing.assert_allclose(got, csr, rtol=0, atol=1e-14 * np.abs(csr).max())
+
+
 def test_surface_scratch_map_and_out_reuse(rng):
     """The mirror keeps its scratch map between calls and may write into ``out``: a
     sequence of surfaces equals the same surfaces from fresh mirrors, bit for bit."""
@@ -294,6 +316,7 @@ def test_stencil_groups_for_a_fractional_pitch(rng):
     dm = make_dm(make_pupil(8.0, 1.16, 200), 37)            # pitch 5.56 px: 9 x 9 phases
     st = surface_stencils(dm)
     assert st is not None and st.stencils.shape[0] == 81
+    assert dm._lattice is None                              # the stencil scatter
     c = rng.normal(size=dm.n_valid)
     ref = dm.influence @ c
     np.testing.assert_allclose(dm.surface_m(c), ref, rtol=0, atol=1e-14 * np.abs(ref).max())

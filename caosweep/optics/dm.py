@@ -15,7 +15,9 @@ edge actuators of the Fried geometry and drops the corners, which see almost no 
 
 The mirror surface is linear: ``opd_m = influence @ commands_m`` over the pupil pixels, with
 commands in metres of OPD at the actuator peak (computed from one shared influence stencil
-when the pitch is a whole number of pixels: :func:`surface_stencils`, :func:`dm_surface_numba`).
+when the pitch is a whole number of pixels: :func:`surface_stencils`; as a polyphase
+convolution of the actuator lattice, :func:`lattice_surface`, :func:`dm_lattice_numba`, or
+by scattering the stencils, :func:`dm_surface_numba`).
 """
 
 from __future__ import annotations
@@ -85,6 +87,111 @@ def dm_surface_numba(commands, stencils, col_lo, col_hi, group, origin_y, origin
 
 
 @dataclass(frozen=True)
+class LatticeSurface:
+    """The stencil form of a DM whose actuators sit on a lattice of a whole number ``pitch``
+    of pixels (all default geometries), as a polyphase convolution (see
+    :func:`lattice_surface`).
+
+    The padded map pixel ``(Y, X)`` is written ``Y = base + pitch k + p``, ``X = base +
+    pitch m + q`` (``0 <= p, q < pitch``); for each phase ``(p, q)`` the map at the
+    lattice points ``(k, m)`` is a 2-D convolution of the command lattice with the
+    stencil taps ``stencil[pitch di + p, pitch dj + q]`` (``di, dj < T``).  The
+    commands are placed in the zero-padded lattice ``cpad`` (rows of ``nm``, plus
+    ``T - 1`` zeros and one slot at the end for actuators that reach no pupil pixel) at
+    ``cpad_index``; phase
+    ``(p, q)`` uses the taps ``tap_start[p pitch + q] : tap_start[p pitch + q + 1]``
+    (value ``tap_w``, flat offset ``tap_off`` into ``cpad``), in the order of the
+    actuators they bring (ascending actuator index, as :func:`dm_surface_numba` adds
+    them, so the surfaces are equal to the bit).  The result lattice ``acc`` is laid out
+    ``[p][q][k][m]`` (``nk x nm`` points per phase, ``nm`` with ``T - 1`` columns beyond
+    the pupil's); the pupil pixel ``i`` is ``acc[pupil_index[i]]``."""
+
+    pitch: int
+    nk: int
+    nm: int
+    cpad_size: int
+    cpad_index: np.ndarray     # (n_act_valid,) int64
+    tap_start: np.ndarray      # (pitch**2 + 1,) int64
+    tap_off: np.ndarray        # (n_taps_total,) int64
+    tap_w: np.ndarray          # (n_taps_total,) float64
+    span_lo: np.ndarray        # (pitch**2,) int64
+    span_hi: np.ndarray        # (pitch**2,) int64
+    pupil_index: np.ndarray    # (n_pupil_px,) int64
+
+
+@njit(cache=True, fastmath={"contract"})
+def dm_lattice_numba(commands, cpad_index, tap_start, tap_off, tap_w, span_lo, span_hi,
+                     pitch, nk, nm, pupil_index, cpad, acc, out):
+    """``out = influence @ commands`` from the polyphase form (:class:`LatticeSurface`).
+    ``cpad`` (``cpad_size``, zero except at ``cpad_index``: zeroed by the caller once)
+    and ``acc`` (``pitch**2 nk nm``) are float64 scratch.  For each phase, the lattice
+    points from the first to the last some pupil pixel reads (``span_lo:span_hi``, flat
+    over its rows of ``nm``: a row's last ``T - 1`` points read the next row, points no
+    pupil pixel reads) get its taps four or eight at a time, ``a += w * cpad[offset +
+    point]`` in tap order (the first pass starting from 0.0), one contiguous loop over
+    the points that vectorises; the pupil pixels are then read.  The products and sums
+    per pixel are those of :func:`dm_surface_numba` (which starts from a zeroed
+    map), in the same order and with the same fused multiply-adds, so the two give the
+    same bits (tested; the zero taps that fill a phase up to a multiple of four read
+    zeros and add +0.0); the numpy reference is the CSR product.  Flat unsigned
+    indices, as there."""
+    for j in range(commands.size):
+        cpad[cpad_index[j]] = commands[j]
+    for ph in range(pitch * pitch):
+        b = uint64(ph * nk * nm)
+        lo, hi = uint64(span_lo[ph]), uint64(span_hi[ph])
+        t = tap_start[ph]
+        end = tap_start[ph + 1]
+        if t == end:                          # no taps: zeros
+            for i in range(lo, hi):
+                acc[b + i] = 0.0
+            continue
+        w0, w1, w2, w3 = tap_w[t], tap_w[t + 1], tap_w[t + 2], tap_w[t + 3]
+        s0, s1 = uint64(tap_off[t]), uint64(tap_off[t + 1])
+        s2, s3 = uint64(tap_off[t + 2]), uint64(tap_off[t + 3])
+        for i in range(lo, hi):               # the first four taps, from 0.0
+            a = 0.0
+            a += w0 * cpad[s0 + i]
+            a += w1 * cpad[s1 + i]
+            a += w2 * cpad[s2 + i]
+            a += w3 * cpad[s3 + i]
+            acc[b + i] = a
+        t += 4
+        while t + 8 <= end:                   # eight taps per pass
+            w0, w1, w2, w3 = tap_w[t], tap_w[t + 1], tap_w[t + 2], tap_w[t + 3]
+            w4, w5, w6, w7 = tap_w[t + 4], tap_w[t + 5], tap_w[t + 6], tap_w[t + 7]
+            s0, s1 = uint64(tap_off[t]), uint64(tap_off[t + 1])
+            s2, s3 = uint64(tap_off[t + 2]), uint64(tap_off[t + 3])
+            s4, s5 = uint64(tap_off[t + 4]), uint64(tap_off[t + 5])
+            s6, s7 = uint64(tap_off[t + 6]), uint64(tap_off[t + 7])
+            for i in range(lo, hi):
+                a = acc[b + i]
+                a += w0 * cpad[s0 + i]
+                a += w1 * cpad[s1 + i]
+                a += w2 * cpad[s2 + i]
+                a += w3 * cpad[s3 + i]
+                a += w4 * cpad[s4 + i]
+                a += w5 * cpad[s5 + i]
+                a += w6 * cpad[s6 + i]
+                a += w7 * cpad[s7 + i]
+                acc[b + i] = a
+            t += 8
+        if t < end:                           # four taps left
+            w0, w1, w2, w3 = tap_w[t], tap_w[t + 1], tap_w[t + 2], tap_w[t + 3]
+            s0, s1 = uint64(tap_off[t]), uint64(tap_off[t + 1])
+            s2, s3 = uint64(tap_off[t + 2]), uint64(tap_off[t + 3])
+            for i in range(lo, hi):
+                a = acc[b + i]
+                a += w0 * cpad[s0 + i]
+                a += w1 * cpad[s1 + i]
+                a += w2 * cpad[s2 + i]
+                a += w3 * cpad[s3 + i]
+                acc[b + i] = a
+    for i in range(out.size):
+        out[i] = acc[pupil_index[i]]
+
+
+@dataclass(frozen=True)
 class DeformableMirror:
     """A DM sampled on the pupil.
 
@@ -120,6 +227,20 @@ class DeformableMirror:
         return surface_stencils(self)
 
     @cached_property
+    def _lattice(self) -> LatticeSurface | None:
+        """The polyphase form of the stencil (whole-pixel lattice pitch), or None."""
+        st = self._stencils
+        return lattice_surface(st) if st is not None else None
+
+    @cached_property
+    def _lattice_work(self) -> tuple[np.ndarray, np.ndarray]:
+        """Scratch (``cpad``, zero but at the actuators; ``acc``) of
+        :func:`dm_lattice_numba`, kept between calls (same threading rule as
+        :attr:`_work`)."""
+        la = self._lattice
+        return (np.zeros(la.cpad_size), np.empty(la.pitch ** 2 * la.nk * la.nm))
+
+    @cached_property
     def _work(self) -> np.ndarray:
         """Scratch padded map of :func:`dm_surface_numba`, kept between calls (a fresh
         0.5 MB map per call cost ~10 % of the surface in the loop).  One per mirror, so two
@@ -147,6 +268,13 @@ class DeformableMirror:
             out = np.empty(n_px)
         elif out.shape != (n_px,) or out.dtype != np.float64 or not out.flags.c_contiguous:
             raise ValueError(f"out: must be a C-contiguous ({n_px},) float64 array")
+        la = self._lattice
+        if la is not None:
+            cpad, acc = self._lattice_work
+            dm_lattice_numba(np.ascontiguousarray(c), la.cpad_index, la.tap_start,
+                             la.tap_off, la.tap_w, la.span_lo, la.span_hi, la.pitch, la.nk,
+                             la.nm, la.pupil_index, cpad, acc, out)
+            return out
         dm_surface_numba(np.ascontiguousarray(c), st.stencils, st.col_lo, st.col_hi,
                          st.group, st.origin_y, st.origin_x, st.pupil_index, st.map_px,
                          self._work, out)
@@ -273,6 +401,79 @@ def surface_stencils(dm: DeformableMirror,
         if not np.all(np.abs(out - ref) <= 1e-12 * np.abs(ref).max()):
             return None
     return st
+
+
+def lattice_surface(st: SurfaceStencils) -> LatticeSurface | None:
+    """The polyphase form (:class:`LatticeSurface`) of a one-stencil DM whose actuator
+    boxes start on a lattice of a whole number of pixels, or None (several stencils, or
+    origins not on one lattice).
+
+    Pixel ``(Y, X)`` of the padded map gets, from the actuator at lattice ``(i, j)``
+    (box origin ``(base_y + P i, base_x + P j)``), the stencil entry ``(Y - base_y - P i,
+    X - base_x - P j)``; with ``Y - base_y = P k + p`` that is row ``P (k - i) + p``, so
+    the actuators of one pixel are ``i = k - di``, ``di < ceil(h / P)``, and likewise in
+    ``X``.  The taps of a phase run over ``di`` and then ``dj`` downwards (the actuators
+    in ascending index: rows of the lattice, then columns, as :func:`make_dm` lists
+    them) and keep the non-zero stencil entries (those :func:`dm_surface_numba` adds)."""
+    if st.stencils.shape[0] != 1 or st.pupil_index.size == 0:
+        return None
+    h = st.stencils.shape[1]
+    oy, ox = st.origin_y, st.origin_x
+    by, bx = int(oy.min()), int(ox.min())
+    P = int(np.gcd.reduce(np.concatenate([oy - by, ox - bx])))
+    if P < 1:
+        return None
+    li, lj = (oy - by) // P, (ox - bx) // P
+    order = li * (int(lj.max()) + 1) + lj
+    if np.any(np.diff(order) <= 0):          # the actuators must come in lattice order
+        return None
+    T = -(-h // P)                           # taps per axis
+    Y, X = np.divmod(st.pupil_index, st.map_px)
+    ky, py = np.divmod(Y - by, P)
+    kx, px = np.divmod(X - bx, P)
+    k_lo, m_lo = int(ky.min()), int(kx.min())
+    nk = int(ky.max()) - k_lo + 1
+    m_real = int(kx.max()) - m_lo + 1
+    nm = m_real + T - 1
+    rows = nk + T - 1
+    r, c = li - k_lo + T - 1, lj - m_lo + T - 1
+    inside = (r >= 0) & (r < rows) & (c >= 0) & (c < m_real + T - 1)
+    dump = rows * nm + T - 1                  # slot of actuators reaching no pupil pixel
+    zeros = dump + 1                          # start of the zeros the padding taps read
+    cpad_index = np.where(inside, r * nm + c, dump).astype(np.int64)
+    stencil = st.stencils[0]
+    tap_start, tap_off, tap_w = [0], [], []
+    for p in range(P):
+        for q in range(P):
+            for di in range(T - 1, -1, -1):
+                a = P * di + p
+                if a >= h:
+                    continue
+                for dj in range(T - 1, -1, -1):
+                    b = P * dj + q
+                    if b < h and st.col_lo[0, a] <= b < st.col_hi[0, a]:
+                        tap_off.append((T - 1 - di) * nm + (T - 1 - dj))
+                        tap_w.append(stencil[a, b])
+            while (len(tap_w) - tap_start[-1]) % 4:      # zero taps up to a multiple of 4
+                tap_off.append(zeros)
+                tap_w.append(0.0)
+            tap_start.append(len(tap_w))
+    phase = py * P + px
+    point = (ky - k_lo) * nm + kx - m_lo                # flat lattice point of each pixel
+    span_lo = np.zeros(P * P, np.int64)
+    span_hi = np.zeros(P * P, np.int64)
+    np.maximum.at(span_hi, phase, point + 1)
+    span_lo[:] = span_hi
+    np.minimum.at(span_lo, phase, point)
+    pupil_index = (phase * nk * nm + point).astype(np.int64)
+    arrays = [cpad_index, np.asarray(tap_start, np.int64), np.asarray(tap_off, np.int64),
+              np.asarray(tap_w, np.float64), span_lo, span_hi, pupil_index]
+    for a in arrays:
+        a.setflags(write=False)
+    return LatticeSurface(pitch=P, nk=nk, nm=nm, cpad_size=zeros + nk * nm,
+                          cpad_index=arrays[0], tap_start=arrays[1], tap_off=arrays[2],
+                          tap_w=arrays[3], span_lo=arrays[4], span_hi=arrays[5],
+                          pupil_index=arrays[6])
 
 
 def fit_commands(dm: DeformableMirror, opd_m: np.ndarray, rcond: float = 1e-6) -> np.ndarray:
