@@ -9,6 +9,10 @@ version is the package of ``REV`` (``git archive``) imported under the name
 
 ``--cpu``: the loops' CPU time instead of their wall time (:func:`loops`).
 
+``python benchmarks/ab.py --fast-vs-physical [--cpu] [--quick]``: no revision; this tree's
+CAO loop on the physical and on the fast path, interleaved in one process (issue 21: the
+fast path at least 2x the physical one per CAO job), :func:`fidelities`.
+
 Reports, old and new: the hot kernels (pyramid images, detector noise of a SH frame, SH
 spots, science PSF) and the loops (stage 1 alone with 4 kHz turbulence, the CAO) in ms per
 stage-1 frame, the ratio new / old, and whether the loop's results are identical (they
@@ -216,10 +220,48 @@ def loops(old, duration_s: float, repeat: int, cache: str, cpu: bool = False) ->
     return rows
 
 
+def fidelities(duration_s: float, repeat: int, cache: str, cpu: bool = False) -> tuple:
+    """This tree's CAO loop (mag 5, default configuration) on the physical and the fast
+    path, interleaved run by run: (best ms per stage-1 frame of each, their WFE [nm])."""
+    from caosweep.config import SystemConfig, apply_overrides
+    from caosweep.engine import lockstep
+    from caosweep.engine.calibration import calibrate
+    from caosweep.engine.loop import simulate
+
+    if cpu:
+        import types
+        lockstep.time = types.SimpleNamespace(perf_counter=time.process_time)
+    runs = {}
+    for fid in ("physical", "fast"):
+        cfg = apply_overrides(SystemConfig(), {"run.stages": 2, "run.fidelity": fid,
+                                               "run.duration_s": duration_s,
+                                               "run.burn_in_s": 0.0, "star.mag_I": 5.0})
+        runs[fid] = (simulate, cfg, calibrate(cfg, cache_dir=cache))
+    res = {fid: _run(runs[fid], cache) for fid in runs}             # warm-up
+    best = {fid: float("inf") for fid in runs}
+    for _ in range(repeat):
+        for fid in runs:
+            r = res[fid] = _run(runs[fid], cache)
+            best[fid] = min(best[fid], r.loop_wall_s / r.stage1_frames)
+    return ({f: 1e3 * b for f, b in best.items()}, {f: r.wfe_nm for f, r in res.items()})
+
+
 def main() -> None:
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    if "--fast-vs-physical" in sys.argv:
+        cache = os.environ.get("CAOSWEEP_AB_CACHE")
+        quick = "--quick" in sys.argv
+        with tempfile.TemporaryDirectory() as tmp:
+            best, wfe = fidelities(0.03 if quick else 0.08, 2 if quick else 4,
+                                   cache or os.path.join(tmp, "cache"), "--cpu" in sys.argv)
+        print(f"CAO loop, {'CPU' if '--cpu' in sys.argv else 'wall'} ms per stage-1 frame "
+              f"(mag 5, interleaved, best of runs): physical {best['physical']:.2f}, fast "
+              f"{best['fast']:.2f}, physical / fast x{best['physical'] / best['fast']:.2f}"
+              f" (WFE {wfe['physical']:.1f} / {wfe['fast']:.1f} nm)")
+        return
     if not args:
-        sys.exit("usage: python benchmarks/ab.py REV [--quick] [--kernels-only] [--cpu]")
+        sys.exit("usage: python benchmarks/ab.py REV [--quick] [--kernels-only] [--cpu]\n"
+                 "       python benchmarks/ab.py --fast-vs-physical [--quick] [--cpu]")
     quick = "--quick" in sys.argv
     with tempfile.TemporaryDirectory() as tmp:
         old = import_revision(args[0], tmp)

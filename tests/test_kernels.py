@@ -34,7 +34,13 @@ from caosweep.optics.kernels import (
 )
 from caosweep.optics.pupil import make_pupil
 from caosweep.optics.science import _coro_pupil_field_numba, _coro_pupil_field_numpy
-from caosweep.optics.shack_hartmann import cog_numba, cog_numpy, make_shack_hartmann, mft_quarter
+from caosweep.optics.shack_hartmann import (
+    cog_numba,
+    cog_numpy,
+    make_shack_hartmann,
+    mft_quarter,
+    spots_folded_numba,
+)
 
 LAM_M = 790e-9
 
@@ -136,6 +142,23 @@ def test_folded_spot_kernel_equals_the_numpy_reference(npx, nsub, kw, rng):
         ref = sh.spots_reference(opd)
         np.testing.assert_allclose(sh.spots(opd), ref, rtol=0, atol=1e-14 * ref.max())
         np.testing.assert_allclose(sh.spots_direct(opd), ref, rtol=0, atol=1e-14 * ref.max())
+
+
+@pytest.mark.parametrize("npx,nsub,kw", [
+    (216, 36, {}), (40, 8, {}), (40, 8, {"px_per_subap": 5, "subpixels": 3})])
+def test_folded_spot_kernel_register_form_is_the_general_loop_bit_for_bit(npx, nsub, kw,
+                                                                         rng):
+    """The register form of the folded sums (ceil(m/2) = 3: m = 6, 5; even and odd Q)
+    adds the same products in the same order as the general loops: the same bits."""
+    sh = make_shack_hartmann(make_pupil(8.0, 1.16, npx), nsub, LAM_M, **kw)
+    opd = rng.normal(size=(npx, npx)) * 150e-9
+    assert sh._w_re.shape[1] == 3
+    args = (opd, True, sh._base, sh._row_i0, sh._row_t, sh._col_i0, sh._col_t,
+            sh._amplitude_t, sh._w_re, sh._w_im, 2 * np.pi / LAM_M, sh._mft.shape[0],
+            sh.subpixels)
+    got = spots_folded_numba(*args)
+    assert got.tobytes() == spots_folded_numba(*args, False).tobytes()
+    assert got.tobytes() == sh.spots(opd).tobytes()
 
 
 def test_cog_kernel_equals_the_numpy_reference(rng):

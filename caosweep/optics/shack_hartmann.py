@@ -167,6 +167,17 @@ def spots_numba(opd_m, row_i0, row_t, col_i0, col_t, amplitude, mft_re, mft_im,
     return out
 
 
+@njit(inline="always", fastmath={"contract"})
+def _fold3(f, k, t, w0, w1, w2):
+    """``sum_j w_j f[k, j, t]`` over ``j < 3``, from 0.0 in order (the sums of
+    :func:`spots_folded_numba`'s general loop, term for term, kept in registers)."""
+    s = 0.0
+    s += w0 * f[k, 0, t]
+    s += w1 * f[k, 1, t]
+    s += w2 * f[k, 2, t]
+    return s
+
+
 #: Subapertures processed together by :func:`spots_folded_numba` (structure of arrays:
 #: the innermost loops run over the subapertures of a block and vectorise).
 SPOT_BLOCK = 64
@@ -174,7 +185,7 @@ SPOT_BLOCK = 64
 
 @njit(cache=True, fastmath={"contract"})
 def spots_folded_numba(opd_m, direct, base, row_i0, row_t, col_i0, col_t, amplitude_t,  # noqa: C901
-                       w_re, w_im, k_rad_per_m, n_nodes, subpixels):
+                       w_re, w_im, k_rad_per_m, n_nodes, subpixels, unrolled=True):
     """Fast form of :func:`spots_numba` (same formulas, same output up to rounding),
     using the mirror symmetries of the MFT matrix and vectorising across subapertures.
 
@@ -186,7 +197,11 @@ def spots_folded_numba(opd_m, direct, base, row_i0, row_t, col_i0, col_t, amplit
     Re W[c, j]`` and ``Qo = sum_j (E_j - E_{m-1-j}) Im W[c, j]`` over ``j < ceil(m/2)``,
     ``c < ceil(Q/2)``: a quarter of the real multiply-adds of the direct product.  Both
     transforms (x, then y) are folded so.  Phases go through
-    :func:`caosweep.optics.kernels.sincos` (libm beyond its range).
+    :func:`caosweep.optics.kernels.sincos` (libm beyond its range).  With ``ceil(m/2) =
+    3`` (the default 6-pixel lenslet, and 5) and ``unrolled``, each folded sum is kept in
+    a register (:func:`_fold3`) instead of a block-long accumulator in memory (a load
+    and a store per multiply-add): the same multiply-adds in the same order, the same
+    bits (tested against ``unrolled=False``), x0.7 of the kernel's time.
 
     Parameters
     ----------
@@ -201,6 +216,7 @@ def spots_folded_numba(opd_m, direct, base, row_i0, row_t, col_i0, col_t, amplit
     k_rad_per_m : 2 pi / wavelength [rad/m].
     n_nodes : Q = p s, quadrature nodes per lenslet side.
     subpixels : s, nodes per detector pixel side.
+    unrolled : the register form for ``ceil(m/2) = 3`` (False: the general loops).
 
     Returns
     -------
@@ -272,6 +288,21 @@ def spots_folded_numba(opd_m, direct, base, row_i0, row_t, col_i0, col_t, amplit
                     f[0, mf, t] = e[0, i, mf, t]
                     f[1, mf, t] = e[1, i, mf, t]
             for c in range(qh):
+                c2 = q - 1 - c
+                if mh == 3 and unrolled:        # the default lenslet (m = 5, 6)
+                    wr0, wr1, wr2 = w_re[c, 0], w_re[c, 1], w_re[c, 2]
+                    wi0, wi1, wi2 = w_im[c, 0], w_im[c, 1], w_im[c, 2]
+                    for t in range(nb):
+                        a0 = _fold3(f, 0, t, wr0, wr1, wr2)
+                        a1 = _fold3(f, 1, t, wr0, wr1, wr2)
+                        a2 = _fold3(f, 2, t, wi0, wi1, wi2)
+                        a3 = _fold3(f, 3, t, wi0, wi1, wi2)
+                        tt[0, i, c, t] = a0 - a3
+                        tt[1, i, c, t] = a1 + a2
+                        if c2 != c:
+                            tt[0, i, c2, t] = a0 + a3
+                            tt[1, i, c2, t] = a1 - a2
+                    continue
                 for t in range(nb):
                     a[0, t] = 0.0
                     a[1, t] = 0.0
@@ -288,7 +319,6 @@ def spots_folded_numba(opd_m, direct, base, row_i0, row_t, col_i0, col_t, amplit
                 for t in range(nb):
                     tt[0, i, c, t] = a[0, t] - a[3, t]
                     tt[1, i, c, t] = a[1, t] + a[2, t]
-                c2 = q - 1 - c
                 if c2 != c:
                     for t in range(nb):
                         tt[0, i, c2, t] = a[0, t] + a[3, t]
@@ -313,6 +343,27 @@ def spots_folded_numba(opd_m, direct, base, row_i0, row_t, col_i0, col_t, amplit
                     f[0, mf, t] = tt[0, mf, c, t]
                     f[1, mf, t] = tt[1, mf, c, t]
             for r in range(qh):
+                if mh == 3 and unrolled:        # as in the x transform
+                    wr0, wr1, wr2 = w_re[r, 0], w_re[r, 1], w_re[r, 2]
+                    wi0, wi1, wi2 = w_im[r, 0], w_im[r, 1], w_im[r, 2]
+                    pr = r // subpixels
+                    r2 = q - 1 - r
+                    pr2 = r2 // subpixels
+                    for t in range(nb):
+                        a[0, t] = _fold3(f, 0, t, wr0, wr1, wr2)
+                        a[1, t] = _fold3(f, 1, t, wr0, wr1, wr2)
+                        a[2, t] = _fold3(f, 2, t, wi0, wi1, wi2)
+                        a[3, t] = _fold3(f, 3, t, wi0, wi1, wi2)
+                    for t in range(nb):
+                        u_re = a[0, t] - a[3, t]
+                        u_im = a[1, t] + a[2, t]
+                        acc[pr, pc, t] += u_re * u_re + u_im * u_im
+                    if r2 != r:
+                        for t in range(nb):
+                            u_re = a[0, t] + a[3, t]
+                            u_im = a[1, t] - a[2, t]
+                            acc[pr2, pc, t] += u_re * u_re + u_im * u_im
+                    continue
                 for t in range(nb):
                     a[0, t] = 0.0
                     a[1, t] = 0.0
