@@ -175,6 +175,10 @@ def kernels() -> dict:
     cmd = rng.normal(size=dm.n_valid) * 1e-8
     out["dm_surface_ms"] = 1e3 * _best(lambda: dm.surface_m(cmd))
     out["dm_surface_numpy_ms"] = 1e3 * _best(lambda: dm.influence @ cmd)
+    dm2 = make_dm(p, 19)
+    cmd2 = rng.normal(size=dm2.n_valid) * 1e-8
+    out["dm2_surface_ms"] = 1e3 * _best(lambda: dm2.surface_m(cmd2))
+    out["dm2_surface_numpy_ms"] = 1e3 * _best(lambda: dm2.influence @ cmd2)
     recon = rng.normal(size=(800, 2 * sh.n_valid))
     rec32 = MatVec32(recon)
     slopes = rng.normal(size=2 * sh.n_valid)
@@ -210,15 +214,12 @@ def kernels() -> dict:
     for name in KERNELS:
         out[f"{name}_speedup"] = out[_ref_key(out, name)] / out[_fast_key(out, name)]
     lim = limits()
-    dm2 = make_dm(p, 19)
     fl = floors(lim, sh, pyr, cam, (dm, dm2), len(cfg.atmosphere.altitude_m), p.n_valid,
                 lam.size, recon.shape)
     out["limits"] = lim
     out["floors_ms"] = {k: 1e3 * v for k, v in fl.items()}
     out["pyramid_noise_ms"] = 1e3 * _best(
         lambda: add_detector_noise(500.0 * pyr.flat_images, 0.5, rng))
-    out["dm2_surface_ms"] = 1e3 * _best(lambda: dm2.surface_m(
-        rng.normal(size=dm2.n_valid) * 1e-8))
     return out
 
 
@@ -238,7 +239,7 @@ def frame_floor_ms(k: dict, label: str) -> float:
 
 #: Kernels timed against a numpy reference, in the order printed.
 KERNELS = ("atmosphere", "atmosphere_pupil", "sh_spots", "detector_noise", "dm_surface",
-           "reconstructor", "pyramid_images", "science_images")
+           "dm2_surface", "reconstructor", "pyramid_images", "science_images")
 
 
 def _fast_key(d: dict, name: str) -> str:
