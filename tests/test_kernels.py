@@ -22,7 +22,7 @@ from caosweep.optics.detector import (
     poisson_buffer_numba,
     poisson_normal_numba,
 )
-from caosweep.optics.dm import make_dm, surface_stencils
+from caosweep.optics.dm import dm_surface_numba, make_dm, surface_stencils
 from caosweep.optics.kernels import (
     SINCOS_MAX_ARG,
     MatVec32,
@@ -34,7 +34,13 @@ from caosweep.optics.kernels import (
 )
 from caosweep.optics.pupil import make_pupil
 from caosweep.optics.science import _coro_pupil_field_numba, _coro_pupil_field_numpy
-from caosweep.optics.shack_hartmann import cog_numba, cog_numpy, make_shack_hartmann, mft_quarter
+from caosweep.optics.shack_hartmann import (
+    cog_numba,
+    cog_numpy,
+    make_shack_hartmann,
+    mft_quarter,
+    spots_folded_numba,
+)
 
 LAM_M = 790e-9
 
@@ -136,6 +142,23 @@ def test_folded_spot_kernel_equals_the_numpy_reference(npx, nsub, kw, rng):
         ref = sh.spots_reference(opd)
         np.testing.assert_allclose(sh.spots(opd), ref, rtol=0, atol=1e-14 * ref.max())
         np.testing.assert_allclose(sh.spots_direct(opd), ref, rtol=0, atol=1e-14 * ref.max())
+
+
+@pytest.mark.parametrize("npx,nsub,kw", [
+    (216, 36, {}), (40, 8, {}), (40, 8, {"px_per_subap": 5, "subpixels": 3})])
+def test_folded_spot_kernel_register_form_is_the_general_loop_bit_for_bit(npx, nsub, kw,
+                                                                         rng):
+    """The register form of the folded sums (ceil(m/2) = 3: m = 6, 5; even and odd Q)
+    adds the same products in the same order as the general loops: the same bits."""
+    sh = make_shack_hartmann(make_pupil(8.0, 1.16, npx), nsub, LAM_M, **kw)
+    opd = rng.normal(size=(npx, npx)) * 150e-9
+    assert sh._w_re.shape[1] == 3
+    args = (opd, True, sh._base, sh._row_i0, sh._row_t, sh._col_i0, sh._col_t,
+            sh._amplitude_t, sh._w_re, sh._w_im, 2 * np.pi / LAM_M, sh._mft.shape[0],
+            sh.subpixels)
+    got = spots_folded_numba(*args)
+    assert got.tobytes() == spots_folded_numba(*args, False).tobytes()
+    assert got.tobytes() == sh.spots(opd).tobytes()
 
 
 def test_cog_kernel_equals_the_numpy_reference(rng):
@@ -274,6 +297,28 @@ def test_stencil_surface_equals_the_sparse_product(npx, n_act, rng):
         dm.surface_m(np.zeros(dm.n_valid + 1))
 
 
+@pytest.mark.parametrize("npx,n_act", [(216, 37), (216, 19), (108, 19), (72, 13), (60, 11)])
+def test_lattice_surface_equals_the_stencil_scatter_bit_for_bit(npx, n_act, rng):
+    """The polyphase convolution (``dm_lattice_numba``, used for a whole-pixel pitch)
+    adds the same products in the same order as the stencil scatter: the same bits,
+    with zero, negative-zero and skipped commands; its surface is the CSR product's to
+    rounding."""
+    dm = make_dm(make_pupil(8.0, 1.16, npx), n_act)
+    st, la = surface_stencils(dm), dm._lattice
+    assert la is not None and la.pitch == round(dm.pitch_m / dm.pixel_m)
+    for trial in range(3):
+        c = rng.normal(size=dm.n_valid) * 10.0 ** rng.uniform(-9, -6)
+        c[rng.random(dm.n_valid) < 0.2 * trial] = 0.0
+        c[::7] *= -0.0 if trial == 2 else 1.0
+        ref = np.empty(dm.influence.shape[0])
+        dm_surface_numba(c, st.stencils, st.col_lo, st.col_hi, st.group, st.origin_y,
+                         st.origin_x, st.pupil_index, st.map_px, np.empty(st.map_px ** 2), ref)
+        got = dm.surface_m(c)
+        assert got.tobytes() == ref.tobytes()
+        csr = dm.influence @ c
+        np.testing.assert_allclose(got, csr, rtol=0, atol=1e-14 * np.abs(csr).max())
+
+
 def test_surface_scratch_map_and_out_reuse(rng):
     """The mirror keeps its scratch map between calls and may write into ``out``: a
     sequence of surfaces equals the same surfaces from fresh mirrors, bit for bit."""
@@ -294,6 +339,7 @@ def test_stencil_groups_for_a_fractional_pitch(rng):
     dm = make_dm(make_pupil(8.0, 1.16, 200), 37)            # pitch 5.56 px: 9 x 9 phases
     st = surface_stencils(dm)
     assert st is not None and st.stencils.shape[0] == 81
+    assert dm._lattice is None                              # the stencil scatter
     c = rng.normal(size=dm.n_valid)
     ref = dm.influence @ c
     np.testing.assert_allclose(dm.surface_m(c), ref, rtol=0, atol=1e-14 * np.abs(ref).max())
