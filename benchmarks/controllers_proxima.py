@@ -8,7 +8,8 @@ PRESET "scan" (g1 = 0.6: integrator g2 = 0.4/0.6/0.8, notch, predictor orders 8/
 "gains" (integrator over (g1, g2), predictor and notch at g1 = 0.3/0.45) or "low"
 (lower stage-1 gains) or "table:R0:MAGS" (integrator and predictor at each magnitude
 of the comma-separated MAGS, r0 = R0) or "pair:SEED" (the A1-optimised integrator and the
-best predictor with another seed) or "long" (predictor orders 16 and 64, integrator
+best predictor with another seed) or "best:NAMES" (the named controllers of
+integrator/predictive/lqg at their best settings) or "long" (predictor orders 16 and 64, integrator
 0.3/0.6).  The predictor
 trains on [0.02 s, burn-in - 0.02 s), so its statistics exclude the training.
 """
@@ -57,6 +58,14 @@ def main() -> None:
         variants = [("integrator", {"stage1.gain": 0.3, "stage2.gain": 0.6})]
         variants += [("predictive", {"stage1.gain": 0.3, "stage2.gain": 0.8,
                                      "stage2.predictor_order": q}) for q in (16, 64)]
+    elif preset.startswith("best:"):
+        # the issue's Proxima comparison: each named controller at its best settings of
+        # the tables of docs/CONTROLLERS.md (integrator 0.3 / 0.6 optimised for A1)
+        best = {"integrator": {"stage1.gain": 0.3, "stage2.gain": 0.6},
+                "predictive": {"stage1.gain": 0.3, "stage2.gain": 0.8,
+                               "stage2.predictor_order": 16},
+                "lqg": {"stage1.gain": 0.3, "stage2.gain": 0.6}}
+        variants = [(n, best[n]) for n in preset.split(":")[1].split(",")]
     elif preset == "low":
         variants = [("integrator", {"stage1.gain": g1, "stage2.gain": g2})
                     for g1, g2 in ((0.2, 0.8), (0.2, 0.6), (0.3, 0.6), (0.1, 0.8))]

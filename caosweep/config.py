@@ -169,7 +169,7 @@ SH_CENTROIDS = ("expected-flux", "cog")
 
 #: Stage controllers (stage*.controller; docs/CONTROLLERS.md).  Stage 1 runs the integrator
 #: only: the notch targets the lines at multiples of F1 that stage 2 sees.
-STAGE2_CONTROLLERS = ("integrator", "integrator_notch", "predictive")
+STAGE2_CONTROLLERS = ("integrator", "integrator_notch", "predictive", "lqg")
 
 
 @dataclass(frozen=True)
@@ -268,13 +268,16 @@ class StageConfig:
     # notch_gain and pole radius notch_radius at every multiple of F1 up to F2/2) or
     # "predictive" (integrator until the end of training, then a per-mode Wiener predictor
     # of predictor_order taps identified on the pseudo-open-loop data of
-    # [predictor_train_start_s, predictor_train_start_s + predictor_train_s), then frozen).
+    # [predictor_train_start_s, predictor_train_start_s + predictor_train_s), then frozen)
+    # or "lqg" (integrator during the same training segment, then a per-mode steady-state
+    # Kalman predictor of an AR(lqg_ar_order) + white-noise model identified on it).
     controller: str = "integrator"
     notch_gain: float = 0.01
     notch_radius: float = 0.995
     predictor_order: int = 16
     predictor_train_start_s: float = 0.02
     predictor_train_s: float = 0.06
+    lqg_ar_order: int = 2
     # The sensor's own section: None = the defaults of the sensor of ``wfs`` (filled in
     # here); a section of the other sensor type is refused by validate().
     sh: ShackHartmannConfig | None = None
@@ -328,7 +331,12 @@ class StageConfig:
         _check(section, "predictor_train_start_s", self.predictor_train_start_s, ge=0,
                le=3600)
         _check(section, "predictor_train_s", self.predictor_train_s, gt=0, le=3600)
+        _check(section, "lqg_ar_order", self.lqg_ar_order, ge=1, le=2, integer=True)
         frames = int(round(self.predictor_train_s * self.rate_hz))
+        if self.controller == "lqg" and frames <= 32:
+            raise ConfigError(f"{section}.predictor_train_s: the LQG identification needs "
+                              f"more than 32 frames at {self.rate_hz:g} Hz, got "
+                              f"{self.predictor_train_s:g}")
         need = self.predictor_order + self.delay_frames
         if self.controller == "predictive" and frames <= need:
             raise ConfigError(f"{section}.predictor_train_s: must hold more than "
@@ -510,8 +518,8 @@ class SystemConfig:
                               f"= {self.stage1.rate_hz:g}, got {self.stage2.rate_hz:g}")
         st2 = self.stage2
         train_end = st2.predictor_train_start_s + st2.predictor_train_s
-        if st2.controller == "predictive" and train_end > self.run.burn_in_s:
-            warnings.warn(f"stage2.predictor_train_s: the predictor's training ends at "
+        if st2.controller in ("predictive", "lqg") and train_end > self.run.burn_in_s:
+            warnings.warn(f"stage2.predictor_train_s: the {st2.controller} training ends at "
                           f"{train_end:g} s, after run.burn_in_s = {self.run.burn_in_s:g} s: "
                           f"the statistics include integrator frames", ConfigWarning,
                           stacklevel=3)

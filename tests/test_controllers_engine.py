@@ -37,8 +37,9 @@ def test_integrator_choice_is_bit_for_bit_the_old_loop(small_cfg, cache_dir, mon
 
 
 @pytest.mark.parametrize("key,value,start", [
-    ("stage2.controller", "lqg", "stage2.controller: must be one of integrator, "
-                                 "integrator_notch, predictive, got 'lqg'"),
+    ("stage2.controller", "hinf", "stage2.controller: must be one of integrator, "
+                                  "integrator_notch, predictive, lqg, got 'hinf'"),
+    ("stage2.lqg_ar_order", 3, "stage2.lqg_ar_order: must be <= 2"),
     ("stage1.controller", "predictive", "stage1.controller: must be one of integrator,"),
     ("stage2.notch_radius", 1.0, "stage2.notch_radius: must be < 1"),
 ])
@@ -57,7 +58,7 @@ def test_predictor_training_after_burn_in_warns_and_too_short_is_refused():
                                          "stage2.predictor_train_s": 0.001})
 
 
-@pytest.mark.parametrize("name", ["integrator", "integrator_notch", "predictive"])
+@pytest.mark.parametrize("name", ["integrator", "integrator_notch", "predictive", "lqg"])
 def test_no_controller_diverges_on_the_default_system(name, small_cfg, cache_dir):
     """Reduced default system (conftest.SMALL_SYSTEM, paper gains, I = 7.41, grey 80/20),
     0.15 s with the predictor frozen at 0.08 s: every controller runs to the end and
@@ -88,4 +89,4 @@ def test_sweep_axis_controller2_sets_stage2_controller_and_searches_with_the_bas
     assert {j.config.stage2.controller for j in search2_jobs(spec, 0, {})} == {"integrator"}
     with pytest.raises(SpecError, match=r"axes.controller2: must be a non-empty list of "
                                         r"distinct names among"):
-        parse_spec_text(small_spec_text(axes='controller2 = ["lqg"]'))
+        parse_spec_text(small_spec_text(axes='controller2 = ["hinf"]'))

@@ -113,10 +113,12 @@ def register(app: typer.Typer) -> None:
                                                "object.")] = False,
         controller: Annotated[str | None, typer.Option(
             "--controller", help="Analyse this stage-2 controller instead (integrator, "
-            "integrator_notch, predictive): margins, RTF/NTF, variances.")] = None,
+            "integrator_notch, predictive, lqg): margins, RTF/NTF, variances.")] = None,
         notch_gain: Annotated[float, typer.Option("--notch-gain")] = 0.01,
         notch_radius: Annotated[float, typer.Option("--notch-radius")] = 0.995,
         predictor_order: Annotated[int, typer.Option("--predictor-order")] = 16,
+        lqg_ar_order: Annotated[int, typer.Option(
+            "--lqg-ar-order", help="AR order (1 or 2) of the lqg design.")] = 2,
     ):
         """Modal control analysis of the paper's Section 2: CAO (integrators at F1
         and F2) vs double integrator at F2 on a schematic Zernike temporal spectrum.
@@ -140,7 +142,7 @@ def register(app: typer.Typer) -> None:
         if controller is not None:                   # issue 22: cli/analyze_controller.py
             from caosweep.cli import analyze_controller
             return analyze_controller.run(cascade, psd, controller, notch_gain, notch_radius,
-                                          predictor_order, tune, json_out)
+                                          predictor_order, tune, json_out, lqg_ar_order)
         doc = run_analysis(cascade, di, psd, tune)
         if plot is not None:
             final = (replace(cascade, gain1=doc["gain1"], gain2=doc["gain2"]),

@@ -15,14 +15,16 @@ from caosweep.control.tuning import tune_cascade_gains
 
 
 def controller_report(cascade: CascadeParams, psd, name: str, notch_gain: float,
-                      notch_radius: float, predictor_order: int, tune: bool) -> dict:
+                      notch_radius: float, predictor_order: int, tune: bool,
+                      ar_order: int = 2) -> dict:
     """The document of the command (``designs.analyze_controller`` of the cascade with the
     design ``name`` as its ``controller2``), after tuning g1, g2 for the integrator
     cascade when ``tune``."""
     if tune:
         cascade = tune_cascade_gains(cascade, psd).params
     c2 = designs.design(name, cascade, psd, notch_gain=notch_gain,
-                        notch_radius=notch_radius, order=predictor_order)
+                        notch_radius=notch_radius, order=predictor_order,
+                        ar_order=ar_order)
     doc = designs.analyze_controller(replace(cascade, controller2=c2), psd)
     doc.update(gain1=cascade.gain1, gain2=cascade.gain2, tuned=tune,
                noise_var=cascade.noise_var2)
@@ -55,8 +57,8 @@ def echo_controller_report(doc: dict, json_out: bool) -> None:
 
 
 def run(cascade: CascadeParams, psd, name: str, notch_gain: float, notch_radius: float,
-        predictor_order: int, tune: bool, json_out: bool) -> None:
+        predictor_order: int, tune: bool, json_out: bool, ar_order: int = 2) -> None:
     """The command body (errors are ConfigError, printed in one line by the CLI)."""
     doc = controller_report(cascade, psd, name, notch_gain, notch_radius,
-                            predictor_order, tune)
+                            predictor_order, tune, ar_order)
     echo_controller_report(doc, json_out)

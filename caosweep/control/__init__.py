@@ -44,8 +44,9 @@ depend on the sign; :mod:`~caosweep.control.integrator` and
 :func:`make_controller` from ``stageN.controller``: "integrator"
 (:class:`~caosweep.control.integrator.DelayedIntegrator`, the paper's), and for stage 2
 "integrator_notch" (:mod:`~caosweep.control.notch`, run by the general
-:mod:`~caosweep.control.linear` controller) and "predictive"
-(:mod:`~caosweep.control.predictive`); each design is a
+:mod:`~caosweep.control.linear` controller), "predictive"
+(:mod:`~caosweep.control.predictive`) and "lqg" (:mod:`~caosweep.control.lqg`); each
+design is a
 :class:`~caosweep.control.transfer.DiscreteController` whose Sec. 2 analysis with margins
 is :mod:`~caosweep.control.designs` (docs/CONTROLLERS.md).
 
@@ -68,7 +69,8 @@ def make_controller(cfg, stage: int, n_modes: int) -> Controller:
     :class:`~caosweep.control.base.Controller`.
 
     "integrator" returns exactly the :class:`~caosweep.control.integrator.DelayedIntegrator`
-    the loop has always used (bit for bit).  The frame counts of the predictor's training
+    the loop has always used (bit for bit).  The frame counts of the predictor's (and the
+    LQG's) training
     segment are its times [s] times the stage rate, rounded.
     """
     from caosweep.control.integrator import DelayedIntegrator
@@ -86,4 +88,10 @@ def make_controller(cfg, stage: int, n_modes: int) -> Controller:
                                     int(round(st.predictor_train_start_s * st.rate_hz)),
                                     int(round(st.predictor_train_s * st.rate_hz)),
                                     st.delay_frames)
+    if st.controller == "lqg":
+        from caosweep.control.lqg import LQGController
+        return LQGController(n_modes, st.gain, st.lqg_ar_order,
+                             int(round(st.predictor_train_start_s * st.rate_hz)),
+                             int(round(st.predictor_train_s * st.rate_hz)),
+                             st.delay_frames)
     raise ValueError(f"stage{stage}.controller: unknown controller {st.controller!r}")

@@ -5,7 +5,9 @@ Sec. 2 analysis in the cascade (``cao-sweep analyze --controller NAME``).
 ``C = B / A`` at F2: "integrator" (``B = g``, ``A = 1 - z^-1``), "integrator_notch"
 (:func:`~caosweep.control.notch.notch_integrator`) and "predictive", the Wiener predictor
 H of the model stage-2 POL spectrum (:func:`~caosweep.control.predictive.model_predictor`),
-``C = H / (1 - z^-d H)``.  The analysis is the one multi-rate code path: the design goes
+``C = H / (1 - z^-d H)``, and "lqg", the steady-state Kalman predictor H_K of an AR model of
+the model stage-2 input (:func:`~caosweep.control.lqg.model_lqg`), ``C = H_K / (1 - z^-d
+H_K)``.  The analysis is the one multi-rate code path: the design goes
 into :class:`~caosweep.control.loops.CascadeParams` as ``controller2`` and
 :func:`~caosweep.control.multirate.cascade_psds` gives the exact LPTV residual with the new
 ``R2 = A / (A + z^-d B)`` and ``N2 = z^-d B / (A + z^-d B)`` (the stage-2 input does not
@@ -21,6 +23,7 @@ import numpy as np
 
 from caosweep.config import STAGE2_CONTROLLERS, ConfigError
 from caosweep.control.loops import CascadeParams
+from caosweep.control.lqg import model_lqg
 from caosweep.control.margins import Margins, loop_margins
 from caosweep.control.multirate import cascade_psds
 from caosweep.control.notch import notch_integrator
@@ -33,10 +36,12 @@ CONTROLLERS = STAGE2_CONTROLLERS
 
 
 def design(name: str, params: CascadeParams, psd=None, notch_gain: float = 0.05,
-           notch_radius: float = 0.99, order: int = 6, f_hz=None) -> DiscreteController:
+           notch_radius: float = 0.99, order: int = 6, f_hz=None,
+           ar_order: int = 2) -> DiscreteController:
     """The stage-2 controller ``name`` (one of :data:`CONTROLLERS`) for the loops ``params``
-    (g2 = ``params.gain2``); "predictive" needs the input ``psd`` (its predictor is the
-    Wiener predictor of the model POL spectrum, on ``f_hz`` if given)."""
+    (g2 = ``params.gain2``); "predictive" and "lqg" need the input ``psd`` (the Wiener
+    predictor of the model POL spectrum, on ``f_hz`` if given; the Kalman predictor of its
+    AR(``ar_order``) model)."""
     p = params
     if name == "integrator":
         return DiscreteController.integrator(p.gain2)
@@ -47,6 +52,10 @@ def design(name: str, params: CascadeParams, psd=None, notch_gain: float = 0.05,
         if psd is None:
             raise ValueError("predictive: the design needs the input PSD")
         return model_predictor(p, psd, order, f_hz)
+    if name == "lqg":
+        if psd is None:
+            raise ValueError("lqg: the design needs the input PSD")
+        return model_lqg(p, psd, ar_order, f_hz)
     raise ConfigError(f"--controller: must be one of {', '.join(CONTROLLERS)}, got {name!r}")
 
 
