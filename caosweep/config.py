@@ -270,7 +270,9 @@ class StageConfig:
     # of predictor_order taps identified on the pseudo-open-loop data of
     # [predictor_train_start_s, predictor_train_start_s + predictor_train_s), then frozen)
     # or "lqg" (integrator during the same training segment, then a per-mode steady-state
-    # Kalman predictor of an AR(lqg_ar_order) + white-noise model identified on it).
+    # Kalman predictor of an AR(lqg_ar_order) + white-noise model identified on it, its
+    # noise variance inflated until the loop is stable for WFS optical gains down to
+    # lqg_min_optical_gain).
     controller: str = "integrator"
     notch_gain: float = 0.01
     notch_radius: float = 0.995
@@ -278,6 +280,7 @@ class StageConfig:
     predictor_train_start_s: float = 0.02
     predictor_train_s: float = 0.06
     lqg_ar_order: int = 2
+    lqg_min_optical_gain: float = 0.3
     # The sensor's own section: None = the defaults of the sensor of ``wfs`` (filled in
     # here); a section of the other sensor type is refused by validate().
     sh: ShackHartmannConfig | None = None
@@ -332,10 +335,11 @@ class StageConfig:
                le=3600)
         _check(section, "predictor_train_s", self.predictor_train_s, gt=0, le=3600)
         _check(section, "lqg_ar_order", self.lqg_ar_order, ge=1, le=2, integer=True)
+        _check(section, "lqg_min_optical_gain", self.lqg_min_optical_gain, gt=0, le=1)
         frames = int(round(self.predictor_train_s * self.rate_hz))
-        if self.controller == "lqg" and frames <= 32:
+        if self.controller == "lqg" and frames <= 64:
             raise ConfigError(f"{section}.predictor_train_s: the LQG identification needs "
-                              f"more than 32 frames at {self.rate_hz:g} Hz, got "
+                              f"more than 64 frames at {self.rate_hz:g} Hz, got "
                               f"{self.predictor_train_s:g}")
         need = self.predictor_order + self.delay_frames
         if self.controller == "predictive" and frames <= need:

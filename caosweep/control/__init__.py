@@ -93,5 +93,5 @@ def make_controller(cfg, stage: int, n_modes: int) -> Controller:
         return LQGController(n_modes, st.gain, st.lqg_ar_order,
                              int(round(st.predictor_train_start_s * st.rate_hz)),
                              int(round(st.predictor_train_s * st.rate_hz)),
-                             st.delay_frames)
+                             st.delay_frames, kappa_min=st.lqg_min_optical_gain)
     raise ValueError(f"stage{stage}.controller: unknown controller {st.controller!r}")

@@ -51,13 +51,14 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
+from scipy.signal import lfilter
 
 from caosweep.control.base import FrameDelay
 from caosweep.control.loops import CascadeParams
 from caosweep.control.multirate import gain_free_spectra, stage2_input_parts
 from caosweep.control.predictive import autocovariance, psd_autocovariance
 from caosweep.control.spectra import default_grid
-from caosweep.control.transfer import DiscreteController
+from caosweep.control.transfer import DiscreteController, spectral_radius
 
 #: Largest pole modulus of an identified AR model (a fit outside is pulled in to it).
 MAX_POLE = 0.999
@@ -135,6 +136,20 @@ def fit_ar_noise(r: np.ndarray, ar_order: int = 2, n_lags: int = 4) -> ARNoiseMo
     return ARNoiseModel(tuple(float(x) for x in a), innov, float(noise))
 
 
+def _riccati_iteration(f, q, rw, tol=1e-13, max_iter=200_000):
+    """The DARE of :class:`LQGDesign` by its fixed-point (Kalman covariance) recursion from
+    P = Q: the fallback when the Schur solver of :func:`solve_discrete_are` reports an
+    ill-conditioned pencil (a pole near the unit circle with very little noise)."""
+    p = q.copy()
+    for _ in range(max_iter):
+        pf = p - np.outer(p[:, 0], p[0]) / (p[0, 0] + rw)
+        nxt = f @ pf @ f.T + q
+        if np.max(np.abs(nxt - p)) <= tol * max(np.max(np.abs(nxt)), 1e-300):
+            return nxt
+        p = nxt
+    return p
+
+
 @dataclass(frozen=True)
 class LQGDesign:
     """The steady-state Kalman predictor of one mode's :class:`ARNoiseModel` with a
@@ -160,10 +175,16 @@ class LQGDesign:
         n = f.shape[0]
         h = np.zeros((1, n))
         h[0, 0] = 1.0
+        scale = model.innovation_var + model.noise_var      # P is solved for in units of it
         q = np.zeros((n, n))
-        q[0, 0] = model.innovation_var
-        p = solve_discrete_are(f.T, h.T, q, np.array([[model.noise_var]]))
-        k = (p @ h.T)[:, 0] / (p[0, 0] + model.noise_var)
+        q[0, 0] = model.innovation_var / scale
+        rw = model.noise_var / scale
+        try:
+            p = solve_discrete_are(f.T, h.T, q, np.array([[rw]]))
+        except (ValueError, np.linalg.LinAlgError):
+            p = _riccati_iteration(f, q, rw)
+        k = (p @ h.T)[:, 0] / (p[0, 0] + rw)
+        p = p * scale
         pf = (np.eye(n) - np.outer(k, h[0])) @ p
         return cls(model, int(delay_frames), f, k, p, pf)
 
@@ -221,36 +242,121 @@ class LQGDesign:
                                    "noise_var": m.noise_var})
 
 
+def loop_is_robust(design: LQGDesign, kappa_min: float, n_kappa: int = 8) -> bool:
+    """Closed loop stable for every optical gain kappa in [``kappa_min``, 1] (a grid of
+    ``n_kappa``): the roots of ``A + kappa z^-d B`` of :meth:`LQGDesign.transfer`, i.e. of
+    ``D - (1 - kappa) z^-d N`` (the loop on a WFS of gain kappa,
+    docs/CONTROLLERS.md Sec. 3)."""
+    c = design.transfer()
+    return all(spectral_radius(c.characteristic_polynomial(design.delay_frames, k)) < 1.0
+               for k in np.linspace(kappa_min, 1.0, n_kappa))
+
+
+def robust_design(model: ARNoiseModel, delay_frames: int = 2, kappa_min: float = 0.3,
+                  max_doublings: int = 60) -> tuple[LQGDesign, float]:
+    """The Kalman design of ``model``, with its noise variance doubled until the loop is
+    stable for every optical gain in [``kappa_min``, 1] (:func:`loop_is_robust`); returns
+    the design and the factor applied to the noise variance (1 if none was needed).  A
+    larger assumed noise lowers the Kalman gain and the predictor's high-frequency gain
+    (as noise -> inf, H_K -> 0 and the loop is open), a standard robustification
+    (noise inflation) of a Kalman design; ``kappa_min = 1`` checks only the nominal loop."""
+    factor = 1.0
+    for _ in range(max_doublings):
+        m = ARNoiseModel(model.ar, model.innovation_var, model.noise_var * factor)
+        dz = LQGDesign.from_model(m, delay_frames)
+        if loop_is_robust(dz, kappa_min):
+            return dz, factor
+        factor *= 2.0
+    raise ValueError(f"lqg: no stable design for optical gains >= {kappa_min:g} "
+                     f"(model {model})")
+
+
+#: Identification candidates of :func:`identify`: (AR order, modified Yule-Walker lags J).
+CANDIDATE_FITS = ((2, 4), (2, 8), (2, 16), (1, 8))
+#: ... and factors on their fitted noise variance.
+CANDIDATE_NOISE_FACTORS = (1.0, 4.0, 16.0)
+
+
+def prediction_error(design: LQGDesign, pol: np.ndarray) -> float:
+    """Mean square d-step prediction error ``<(p_{k+d} - y_k)^2>`` of the design's
+    predictor run on the POL sequence ``pol`` (first 10 % dropped as transient).  With
+    white noise it is the residual variance the loop would have plus sigma_w^2, the same
+    for every design, so it ranks designs by their residual (prediction-error method,
+    Ljung, *System Identification*, 1999, Ch. 7)."""
+    num, den = design.prediction_filter()
+    y = lfilter(num, den, pol)
+    d = design.delay_frames
+    e = pol[d:] - y[:-d]
+    return float(np.mean(e[e.size // 10:] ** 2))
+
+
+def identify(pol: np.ndarray, ar_order: int = 2, delay_frames: int = 2,
+             kappa_min: float = 0.3, n_lags: int | None = None) -> tuple[LQGDesign, float]:
+    """The LQG design of one mode's POL sequence ``pol``: among the models of
+    :func:`fit_ar_noise` with the AR orders <= ``ar_order`` and lags of
+    :data:`CANDIDATE_FITS` (only ``n_lags`` if given) and the noise factors
+    :data:`CANDIDATE_NOISE_FACTORS`, the one of least :func:`prediction_error` on ``pol``
+    itself, then made robust (:func:`robust_design`); an AR(1) candidate is written as
+    AR(``ar_order``) with zero coefficients (all modes share one state size).  Returns it
+    and the factor on the fitted noise variance.  Why a choice: the stage-2 input is not an AR process (the
+    stage-1 hold makes it periodic at F1, docs/CONTROLLERS.md Sec. 6), so which lags fit
+    it best for a d-step prediction is decided by the data."""
+    pol = np.asarray(pol, dtype=float)
+    r = autocovariance(pol, 16)[0]
+    fits = [(p, j) for p, j in CANDIDATE_FITS if p <= ar_order and (n_lags in (None, j))]
+    if not fits:
+        fits = [(ar_order, n_lags)]
+    best = None
+    for p, j in fits:
+        m = fit_ar_noise(r if j <= 16 else autocovariance(pol, j)[0], p, j)
+        m = ARNoiseModel(m.ar + (0.0,) * (ar_order - p), m.innovation_var, m.noise_var)
+        for f in CANDIDATE_NOISE_FACTORS:
+            dz = LQGDesign.from_model(ARNoiseModel(m.ar, m.innovation_var,
+                                                   m.noise_var * f), delay_frames)
+            err = prediction_error(dz, pol)
+            if best is None or err < best[0]:
+                best = (err, m, f)
+    _, m, f = best
+    dz, extra = robust_design(ARNoiseModel(m.ar, m.innovation_var, m.noise_var * f),
+                              delay_frames, kappa_min)
+    return dz, f * extra
+
+
 def model_lqg(params: CascadeParams, psd, ar_order: int = 2, f_hz=None,
-              n_lags: int = 4) -> DiscreteController:
+              n_lags: int = 4, kappa_min: float = 1.0) -> DiscreteController:
     """The LQG design for the Sec. 2 analysis: the model of :func:`fit_ar_noise` (the
     estimator the loop uses) on the autocovariance of the model stage-2 POL sequence, the
     exact multi-rate PSD of the stage-2 input (:mod:`~caosweep.control.multirate`,
-    turbulence + stage-1 noise) plus the white stage-2 noise ``params.noise_var2``."""
+    turbulence + stage-1 noise) plus the white stage-2 noise ``params.noise_var2``, made
+    robust to optical gains down to ``kappa_min`` (:func:`robust_design`; 1: nominal)."""
     p = params
     f = default_grid(p.f1_hz, p.f2_hz, psd, 1500) if f_hz is None else f_hz
     s_psi, s_n1 = stage2_input_parts(gain_free_spectra(f, p, psd), p)
     r = psd_autocovariance(f, s_psi + s_n1, p.f2_hz, n_lags)
     r[0] += p.noise_var2
     model = fit_ar_noise(r, ar_order, n_lags)
-    return LQGDesign.from_model(model, p.delay_frames).transfer()
+    return robust_design(model, p.delay_frames, kappa_min)[0].transfer()
 
 
 class LQGController(FrameDelay):
     """Integrator during training, then the per-mode steady-state Kalman predictor of
     the AR + noise model identified on the training POL data (module docstring); the
-    Controller protocol (:mod:`caosweep.control.base`).
+    Controller protocol (:mod:`caosweep.control.base`).  The model of each mode is
+    chosen by :func:`identify` on the training POL.
 
     Parameters
     ----------
     n_modes : modes; gain : integrator gain before the switch; ar_order : p (1 or 2);
     train_start_frames, train_frames : the training segment [frames of this stage];
-    delay_frames : d.  After the switch :attr:`designs` holds one :class:`LQGDesign`
-    per mode.
+    delay_frames : d; kappa_min : every mode's loop is made stable for WFS optical gains
+    in [kappa_min, 1] (:func:`robust_design`; the pyramid's are 0.35-0.5 here and the POL
+    is then biased, docs/CONTROLLERS.md).  After the switch :attr:`designs` holds one
+    :class:`LQGDesign` per mode and :attr:`noise_inflation` the factors applied.
     """
 
     def __init__(self, n_modes: int, gain: float, ar_order: int, train_start_frames: int,
-                 train_frames: int, delay_frames: int = 2, n_lags: int = 4):
+                 train_frames: int, delay_frames: int = 2, n_lags: int = 16,
+                 kappa_min: float = 0.3):
         self._init_delay(n_modes, delay_frames)
         if train_frames <= 4 * n_lags:
             raise ValueError(f"train_frames: must exceed 4 n_lags = {4 * n_lags}, "
@@ -260,6 +366,8 @@ class LQGController(FrameDelay):
         self.gain = float(gain)
         self.ar_order = int(ar_order)
         self.n_lags = int(n_lags)
+        self.kappa_min = float(kappa_min)
+        self.noise_inflation: np.ndarray | None = None
         self.train_start = int(train_start_frames)
         self.train_frames = int(train_frames)
         self.state = np.zeros(self.n_modes)
@@ -273,9 +381,10 @@ class LQGController(FrameDelay):
         return self.designs is not None
 
     def _identify(self) -> None:
-        r = autocovariance(self._train, self.n_lags)
-        self.designs = [LQGDesign.from_model(fit_ar_noise(row, self.ar_order, self.n_lags),
-                                             self.delay_frames) for row in r]
+        out = [identify(row, self.ar_order, self.delay_frames, self.kappa_min)
+               for row in self._train]
+        self.designs = [o[0] for o in out]
+        self.noise_inflation = np.array([o[1] for o in out])
         parts = [dz.state_space() for dz in self.designs]
         self._a = np.stack([p[0] for p in parts])            # (n_modes, p, p)
         self._b = np.stack([p[1] for p in parts])            # (n_modes, p)

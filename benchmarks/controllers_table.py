@@ -1,0 +1,109 @@
+"""Issue 22: one case (r0, I, dichroic) of the controllers table: the integrator over a
+small grid of (g1, g2) and the predictive and lqg controllers at the first pair's g1, in
+one batch (same turbulence step for step), with the stage-2 modal data kept.
+
+Usage: python benchmarks/controllers_table.py OUT_PREFIX DURATION_S BURN_IN_S R0_M MAG_I
+       G1:G2,G1:G2,... [CONTROLLERS]
+CONTROLLERS (default "predictive,lqg") run at the first pair's g1 (and its g2 before their
+switch); they train on [0.02 s, burn-in - 0.02 s).  Writes OUT_PREFIX.jsonl (one line per
+job: WFE, raw contrast in A1-A3 and at 40 mas) and OUT_PREFIX.npz: per job j the stage-2
+measurements ``meas_j`` and pseudo-open-loop data ``pol_j`` (measurement - applied command,
+float32, modes x frames after the burn-in) and, for an lqg job, its identified models
+(``lqg_ar_j``, ``lqg_noise_j``, ``lqg_innov_j``).  The data are taken by wrapping the
+stage-2 controller the engine builds (``caosweep.engine.stage.make_controller``): the loop
+itself is not changed.  ``benchmarks/controllers_bound.py`` computes the bound from them.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+
+import caosweep.engine.stage as stage_mod
+from caosweep.config import SystemConfig, apply_overrides
+from caosweep.control import make_controller
+from caosweep.engine.loop import simulate_batch
+
+
+class Recorder:
+    """Delegates to a stage-2 controller; keeps m_k and m_k - u_k after ``start`` frames."""
+
+    def __init__(self, inner, start: int, n_frames: int):
+        self.inner, self.start, self.k = inner, start, 0
+        self.n_modes, self.delay_frames = inner.n_modes, inner.delay_frames
+        self.meas = np.zeros((inner.n_modes, max(n_frames - start, 0)), np.float32)
+        self.pol = np.zeros_like(self.meas)
+
+    @property
+    def applied(self):
+        return self.inner.applied
+
+    def step(self, m):
+        i = self.k - self.start
+        if 0 <= i < self.meas.shape[1]:
+            self.meas[:, i] = m
+            self.pol[:, i] = m - self.inner.applied
+        self.k += 1
+        return self.inner.step(m)
+
+
+def main() -> None:
+    out, duration, burn = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
+    r0, mag = float(sys.argv[4]), float(sys.argv[5])
+    pairs = [tuple(float(x) for x in p.split(":")) for p in sys.argv[6].split(",")]
+    others = sys.argv[7].split(",") if len(sys.argv) > 7 and sys.argv[7] else \
+        ["predictive", "lqg"]
+    base = {"beam.mode": "dichroic", "star.mag_I": mag, "atmosphere.r0_m": r0,
+            "run.duration_s": duration, "run.burn_in_s": burn,
+            "stage2.predictor_train_start_s": 0.02, "stage2.predictor_train_s": burn - 0.04}
+    variants = [("integrator", {"stage1.gain": g1, "stage2.gain": g2}) for g1, g2 in pairs]
+    variants += [(n, {"stage1.gain": pairs[0][0], "stage2.gain": pairs[0][1]})
+                 for n in others]
+    cfgs = [apply_overrides(SystemConfig(), dict(base, **{"stage2.controller": n}, **o))
+            for n, o in variants]
+    recorders = []
+
+    def wrapped(cfg, stage, n_modes):
+        ctl = make_controller(cfg, stage, n_modes)
+        if stage != 2:
+            return ctl
+        rate = cfg.stage2.rate_hz
+        rec = Recorder(ctl, int(round(burn * rate)), int(round(duration * rate)))
+        recorders.append(rec)
+        return rec
+
+    stage_mod.make_controller = wrapped
+    t0 = time.perf_counter()
+    results = simulate_batch(cfgs)
+    wall = time.perf_counter() - t0
+    arrays = {}
+    with open(out + ".jsonl", "w") as fh:
+        for j, ((name, o), r, rec) in enumerate(zip(variants, results, recorders)):
+            doc = {"job": j, "controller": name, **o, "r0_m": r0, "mag_I": mag,
+                   "duration_s": duration, "burn_in_s": burn, "status": r.status,
+                   "message": r.message, "wfe_nm": r.wfe_nm,
+                   "wfe_stage1_nm": r.wfe_stage1_nm,
+                   "contrast_A1": r.annulus_mean_contrast.get("A1"),
+                   "contrast_A2": r.annulus_mean_contrast.get("A2"),
+                   "contrast_A3": r.annulus_mean_contrast.get("A3"),
+                   "contrast_40mas": r.contrast_40mas, "n_psf": r.n_psf,
+                   "batch_wall_s": wall}
+            arrays[f"meas_{j}"], arrays[f"pol_{j}"] = rec.meas, rec.pol
+            designs = getattr(rec.inner, "designs", None)
+            if designs:
+                arrays[f"lqg_ar_{j}"] = np.array([list(d.model.ar) for d in designs])
+                arrays[f"lqg_noise_{j}"] = np.array([d.model.noise_var for d in designs])
+                arrays[f"lqg_innov_{j}"] = np.array([d.model.innovation_var
+                                                     for d in designs])
+                arrays[f"lqg_riccati_{j}"] = np.array([d.residual_var for d in designs])
+            line = json.dumps(doc)
+            fh.write(line + "\n")
+            print(line, flush=True)
+    np.savez_compressed(out + ".npz", **arrays)
+
+
+if __name__ == "__main__":
+    main()
