@@ -145,3 +145,42 @@ def test_cli_analyze_controller_lqg_prints_margins():
                                    "--lqg-ar-order", "1"])
     assert out.exit_code == 0, out.output
     assert "stage-2 controller lqg" in out.output and "gain margin" in out.output
+
+
+def test_kolmogorov_bound_of_known_processes_and_of_the_kalman_design():
+    """The d-step bound from the log spectrum: AR(1) without noise ``s_e^2 (1 + a^2)``
+    (d = 2) and ``s_e^2`` (d = 1); for AR(2) + white noise it is the Kalman predictor's
+    Riccati residual plus sigma_w^2 (the Kalman filter is the optimal linear predictor
+    of a Gaussian ARMA sequence), to 1e-6."""
+    n = 4096
+    w = 2 * np.pi * np.arange(n) / n
+    s_ar1 = 1.0 / np.abs(1 - 0.9 * np.exp(-1j * w)) ** 2
+    assert lqg.kolmogorov_prediction_error(np.log(s_ar1), 2)[0] == pytest.approx(1.81)
+    assert lqg.kolmogorov_prediction_error(np.log(s_ar1), 1)[0] == pytest.approx(1.0)
+    m = AR2
+    s = m.innovation_var / np.abs(1 - 1.2 * np.exp(-1j * w) + 0.5 * np.exp(-2j * w)) ** 2
+    bound = lqg.kolmogorov_prediction_error(np.log(s + m.noise_var), 2)[0] - m.noise_var
+    assert bound == pytest.approx(lqg.LQGDesign.from_model(m, 2).residual_var, rel=1e-6)
+
+
+def test_identify_picks_a_design_no_worse_than_the_true_model_on_fresh_data():
+    """:func:`identify` on 20000 samples of AR(2) + noise, evaluated on an independent
+    segment: its residual (prediction error minus sigma_w^2) is within 3 % of the true
+    model's Riccati residual, and the loop is stable for optical gains in [0.3, 1]."""
+    _, train = _ar_with_noise(AR2, 20_000, 21)
+    psi, test = _ar_with_noise(AR2, 100_000, 22)
+    dz, factor = lqg.identify(train, 2, 2, 0.3)
+    assert lqg.loop_is_robust(dz, 0.3)
+    res = lqg.prediction_error(dz, test) - AR2.noise_var
+    assert res == pytest.approx(lqg.LQGDesign.from_model(AR2, 2).residual_var, rel=0.03)
+
+
+def test_robust_design_inflates_the_noise_until_low_optical_gains_are_stable():
+    """A near-double-integrator model with almost no noise: its nominal Kalman loop is
+    unstable with a WFS gain of 0.3 (``1 - 0.7 z^-2 H_K`` has a root outside); the robust
+    design inflates the noise and is stable for every gain in [0.3, 1]."""
+    m = lqg.ARNoiseModel((1.99, -0.9901), 1e-4, 1e-4)
+    nominal = lqg.LQGDesign.from_model(m, 2)
+    assert not lqg.loop_is_robust(nominal, 0.3)
+    dz, factor = lqg.robust_design(m, 2, 0.3)
+    assert factor > 1 and lqg.loop_is_robust(dz, 0.3)

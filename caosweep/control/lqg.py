@@ -298,9 +298,9 @@ def identify(pol: np.ndarray, ar_order: int = 2, delay_frames: int = 2,
     :data:`CANDIDATE_NOISE_FACTORS`, the one of least :func:`prediction_error` on ``pol``
     itself, then made robust (:func:`robust_design`); an AR(1) candidate is written as
     AR(``ar_order``) with zero coefficients (all modes share one state size).  Returns it
-    and the factor on the fitted noise variance.  Why a choice: the stage-2 input is not an AR process (the
-    stage-1 hold makes it periodic at F1, docs/CONTROLLERS.md Sec. 6), so which lags fit
-    it best for a d-step prediction is decided by the data."""
+    and the factor on the fitted noise variance.  Why a choice: the stage-2 input is not
+    an AR process (the stage-1 hold makes it periodic at F1, docs/CONTROLLERS.md Sec. 6),
+    so which lags fit it best for a d-step prediction is decided by the data."""
     pol = np.asarray(pol, dtype=float)
     r = autocovariance(pol, 16)[0]
     fits = [(p, j) for p, j in CANDIDATE_FITS if p <= ar_order and (n_lags in (None, j))]
@@ -320,6 +320,26 @@ def identify(pol: np.ndarray, ar_order: int = 2, delay_frames: int = 2,
     dz, extra = robust_design(ARNoiseModel(m.ar, m.innovation_var, m.noise_var * f),
                               delay_frames, kappa_min)
     return dz, f * extra
+
+
+def kolmogorov_prediction_error(log_spectrum, delay_frames: int = 2) -> np.ndarray:
+    """The error variance of the best linear ``delay_frames``-step predictor of a
+    stationary sequence from its whole past, from its log spectrum on the FFT grid
+    (``log S(nu_j)``, nu_j = j / n cycles per frame, S two-sided per frame; rows: series).
+
+    Kolmogorov-Szego: ``S = sigma^2 |C(e^{iw})|^2`` with C monic and minimum phase,
+    ``sigma^2 = exp(mean log S)``, ``C = exp(sum_{n >= 1} c^_n z^-n)`` from the cepstrum
+    c^ of log S, and the d-step error is ``sigma^2 sum_{j<d} c_j^2`` (Papoulis, *Probability,
+    Random Variables and Stochastic Processes*, 1991, Sec. 13-3).  It is the bound no linear
+    predictor (FIR of any length, Kalman) beats; for AR(1) it is ``s_e^2 (1 + a^2)``
+    (d = 2)."""
+    logs = np.atleast_2d(np.asarray(log_spectrum, dtype=float))
+    n = logs.shape[-1]
+    cep = np.fft.ifft(logs, axis=-1).real
+    causal = np.zeros_like(cep)
+    causal[:, 1:n // 2] = cep[:, 1:n // 2]
+    c = np.fft.ifft(np.exp(np.fft.fft(causal, axis=-1)), axis=-1).real
+    return np.exp(cep[:, 0]) * np.sum(c[:, :delay_frames] ** 2, axis=1)
 
 
 def model_lqg(params: CascadeParams, psd, ar_order: int = 2, f_hz=None,
