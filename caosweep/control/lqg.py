@@ -57,7 +57,7 @@ from caosweep.control.base import FrameDelay
 from caosweep.control.loops import CascadeParams
 from caosweep.control.multirate import gain_free_spectra, stage2_input_parts
 from caosweep.control.predictive import autocovariance, psd_autocovariance
-from caosweep.control.spectra import default_grid
+from caosweep.control.spectra import default_grid, integrate_psd
 from caosweep.control.transfer import DiscreteController, spectral_radius
 
 #: Largest pole modulus of an identified AR model (a fit outside is pulled in to it).
@@ -343,19 +343,35 @@ def kolmogorov_prediction_error(log_spectrum, delay_frames: int = 2) -> np.ndarr
 
 
 def model_lqg(params: CascadeParams, psd, ar_order: int = 2, f_hz=None,
-              n_lags: int = 4, kappa_min: float = 1.0) -> DiscreteController:
-    """The LQG design for the Sec. 2 analysis: the model of :func:`fit_ar_noise` (the
-    estimator the loop uses) on the autocovariance of the model stage-2 POL sequence, the
-    exact multi-rate PSD of the stage-2 input (:mod:`~caosweep.control.multirate`,
-    turbulence + stage-1 noise) plus the white stage-2 noise ``params.noise_var2``, made
-    robust to optical gains down to ``kappa_min`` (:func:`robust_design`; 1: nominal)."""
+              kappa_min: float = 1.0) -> DiscreteController:
+    """The LQG design for the Sec. 2 analysis, by the rule of :func:`identify` with the
+    model in place of data: the models of :func:`fit_ar_noise` (the estimator the loop
+    uses) on the autocovariance of the model stage-2 POL sequence (the exact multi-rate PSD
+    of the stage-2 input, :mod:`~caosweep.control.multirate`, turbulence + stage-1 noise,
+    plus the white stage-2 noise ``params.noise_var2``), the candidate of least d-step
+    prediction error ``int |1 - z^-d H_K|^2 S_pol df`` kept, made robust to optical gains
+    down to ``kappa_min`` (:func:`robust_design`; 1: nominal only)."""
     p = params
     f = default_grid(p.f1_hz, p.f2_hz, psd, 1500) if f_hz is None else f_hz
     s_psi, s_n1 = stage2_input_parts(gain_free_spectra(f, p, psd), p)
-    r = psd_autocovariance(f, s_psi + s_n1, p.f2_hz, n_lags)
+    s_pol = s_psi + s_n1 + p.noise_var2 * p.t2_s
+    r = psd_autocovariance(f, s_psi + s_n1, p.f2_hz, 16)
     r[0] += p.noise_var2
-    model = fit_ar_noise(r, ar_order, n_lags)
-    return robust_design(model, p.delay_frames, kappa_min)[0].transfer()
+    zi = np.exp(-2j * np.pi * f / p.f2_hz)
+    best = None
+    for order, lags in CANDIDATE_FITS:
+        if order > ar_order:
+            continue
+        m = fit_ar_noise(r, order, lags)
+        for fac in CANDIDATE_NOISE_FACTORS:
+            dz = LQGDesign.from_model(ARNoiseModel(m.ar, m.innovation_var,
+                                                   m.noise_var * fac), p.delay_frames)
+            num, den = dz.prediction_filter()
+            h = np.polyval(num[::-1], zi) / np.polyval(den[::-1], zi)
+            err = integrate_psd(f, np.abs(1 - zi ** p.delay_frames * h) ** 2 * s_pol)
+            if best is None or err < best[0]:
+                best = (err, dz.model)
+    return robust_design(best[1], p.delay_frames, kappa_min)[0].transfer()
 
 
 class LQGController(FrameDelay):
