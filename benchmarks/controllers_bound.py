@@ -33,6 +33,9 @@ segments.  Mode groups: all 200 KL modes, and the modes 12-79 (the KL modes are 
 turbulence variance, i.e. about by spatial frequency; n modes reach about sqrt(n / pi)
 cycles per pupil, so 12-79 is about 2-5 cycles per pupil, the A1 annulus; a hypothesis of
 this script, checked against the measured A1 ratios of the same batch).
+
+A1 of the bound (:func:`a1_of_bound`): A1 = floor + alpha M, fitted on the jobs of one g1.
+Output: JSON on stdout.
 """
 
 from __future__ import annotations
@@ -113,7 +116,43 @@ def main() -> None:
                     np.percentile(ratio, [50, 90, 100]).tolist()
             doc[label]["noise_sum_A1"] = float(np.sum(sw[A1_MODES]))
         out["g1"][str(g1)] = doc
+    out["A1"] = {label: a1_of_bound(jobs, out["g1"], label) for label in
+                 out["g1"][next(iter(out["g1"]))]}
     print(json.dumps(out, indent=1))
+
+
+def a1_of_bound(jobs, per_g1, label) -> dict:
+    """The raw contrast in A1 of the bound: ``A1 = F + alpha M`` (M: sum of the sensed
+    residual variances of the A1 modes) fitted by least squares on the jobs of the g1 with
+    the most jobs (same turbulence, same stage 1: the floor F, what A1 holds beyond the
+    sensed residual of those modes, is common to them), then at every g1
+    ``A1_bound = A1_integrator - alpha (M_integrator - M_bound)`` (alpha assumed independent
+    of g1, F not: a hypothesis)."""
+    g1s = sorted({j["stage1.gain"] for j in jobs})
+    cal = max(g1s, key=lambda g: sum(j["stage1.gain"] == g for j in jobs))
+    rows = per_g1[str(cal)][label]
+    pts = [(rows[f"{j['controller']} {j['stage1.gain']}/{j['stage2.gain']}"]["sum_A1"],
+            j["contrast_A1"]) for j in jobs if j["stage1.gain"] == cal]
+    m, a1 = np.array(pts).T
+    scale = m.mean()
+    (floor, alpha), *_ = np.linalg.lstsq(np.vstack([np.ones_like(m), m / scale]).T, a1,
+                                         rcond=None)
+    alpha /= scale
+    misfit = float(np.sqrt(np.mean((floor + alpha * m - a1) ** 2)))
+    best = min((j for j in jobs if j["controller"] == "integrator"),
+               key=lambda j: j["contrast_A1"])
+    doc = {"calibration_g1": cal, "floor": float(floor), "alpha": float(alpha),
+           "rms_misfit": misfit, "n_points": int(m.size),
+           "best_integrator": f"{best['stage1.gain']}/{best['stage2.gain']}",
+           "best_integrator_A1": best["contrast_A1"], "bound_A1": {}, "ratio": {}}
+    for g in g1s:
+        r = per_g1[str(g)][label]
+        ref = next(j for j in jobs if j["stage1.gain"] == g and j["controller"] == "integrator")
+        name = f"integrator {ref['stage1.gain']}/{ref['stage2.gain']}"
+        a1b = ref["contrast_A1"] - alpha * (r[name]["sum_A1"] - r["bound"]["sum_A1"])
+        doc["bound_A1"][str(g)] = float(a1b)
+        doc["ratio"][str(g)] = float(best["contrast_A1"] / a1b)
+    return doc
 
 
 if __name__ == "__main__":
