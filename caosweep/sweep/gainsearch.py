@@ -35,9 +35,13 @@ points are in /optima/evaluations with search "analytic1" / "analytic2" and key 
 3. optionally (``joint_gains = true``, with both factor axes), the joint optimum by one
    pass of coordinate descent from the individual optimum: the stage-1 gain minimising the
    CAO's ``wfe_nm`` (stage-2 gain and rate fixed), then the stage-2 gain with that stage-1
-   gain, each by the same search (kind "joint").  The paper's Fig. "OptiGainCheck" compares
-   the two optima; the grid stays on the individual optimum (its factors are relative to
-   it) and /optima gains gain1_joint, gain2_joint, wfe_joint_nm.
+   gain, each by the same search (kind "joint"; with gain_optimizer "analytic" each line
+   is analytic-seeded: the analytic CAO WFE along the line proposes the gain, the physical
+   golden section refines it on +-gain_bracket, :func:`_joint`).  The paper's Fig.
+   "OptiGainCheck" compares the two optima; the grid stays on the individual optimum (its
+   factors are relative to it) and /optima gains gain1_joint, gain2_joint, wfe_joint_nm,
+   n_eval_joint (physical jobs of the joint search; "analytic": also
+   gain1/2_joint_analytic, joint1/2_status, joint1/2_lo/hi, n_analytic_joint).
 
 Each round sends one job per search still running (a golden section asks one gain at a time;
 a grid all its gains at once), waits for them, and tells each search its value (a diverged
@@ -134,15 +138,16 @@ def _optimizer(spec: SweepSpec, stage: int, proposal: Proposal | None = None):
 
 
 def analytic_proposal(spec: SweepSpec, params, stage: int, with_off: bool,
-                      cache_dir=None, record=None) -> Proposal:
+                      cache_dir=None, record=None, metric: str | None = None) -> Proposal:
     """The analytic optimum of one stage's gain (module docstring): a golden section on
     ``[0, gain_max]`` to ``min(gain_xtol, ANALYTIC_XTOL)`` of the analytic tier's
     ``wfe_stage1_nm`` (stage 1) or ``wfe_nm`` (stage 2; with ``with_off`` gain 0 is a
     candidate at the analytic stage-1 WFE).  ``params(g)``: the job parameters at gain
-    ``g``; ``record(g, wfe_nm)`` is called for every point evaluated."""
+    ``g``; ``record(g, wfe_nm)`` is called for every point evaluated; ``metric``: the
+    analytic objective instead (the joint search's stage-1 line: ``wfe_nm`` of the CAO)."""
     from caosweep.analytic import simulate
 
-    metric = "wfe_stage1_nm" if stage == 1 else "wfe_nm"
+    metric = metric or ("wfe_stage1_nm" if stage == 1 else "wfe_nm")
     opt = GoldenSection(0.0, getattr(spec, f"gain_max{stage}"),
                         min(spec.gain_xtol, ANALYTIC_XTOL))
     off = math.nan
@@ -283,14 +288,15 @@ def run_gain_searches(runner, spec: SweepSpec, start: int, finished: set,
                 out.wfe2[fp] = f
                 if spec.rate_search2:            # the CAO grid jobs' rate (job parameter)
                     out.rate2[fp] = rate
-    joint = _joint(spec, rounds, points, out) if spec.joint_gains and out.opt2 else {}
+    jprops: dict = {}
+    joint = _joint(spec, rounds, points, out, analytic, runner.cache_dir,
+                   jprops) if spec.joint_gains and out.opt2 else {}
     out.jobs = rounds.jobs
     out.optima = _optima_columns(points, s1, s2, out, base_rate)
     if analytic:
         out.optima.update(_analytic_columns(spec, points, prop1, prop2, out))
     if spec.joint_gains:
-        for k, i in (("gain1_joint", 0), ("gain2_joint", 1), ("wfe_joint_nm", 2)):
-            out.optima[k] = np.array([joint.get(fp, (math.nan,) * 3)[i] for fp, _ in points])
+        out.optima.update(_joint_columns(points, joint, jprops if analytic else None))
     out.evaluations = {k: [r[k] for r in rounds.rows] for k in
                        ("mag", "r0", "beam", "split", "search", "stage", "rate2_hz", "gain",
                         "wfe_nm", "wfe_nm_stderr", "key", "order")} if rounds.rows else {}
@@ -307,14 +313,25 @@ def _off_rate(searched: tuple, base_rate: float):
     return searched[0]
 
 
-def _joint(spec: SweepSpec, rounds: _Rounds, points, out: SearchOutcome) -> dict:
+def _joint(spec: SweepSpec, rounds: _Rounds, points, out: SearchOutcome,
+           analytic: bool = False, cache_dir=None, props: dict | None = None) -> dict:
     """Coordinate descent from the individual optimum (module docstring, 3): flux point
-    -> (gain1, gain2, wfe_nm) of the joint optimum (the individual one unless a point
-    of lower WFE is found)."""
+    -> (gain1, gain2, wfe_nm, physical jobs) of the joint optimum (the individual one
+    unless a point of lower WFE is found).
+
+    With ``analytic`` (gain_optimizer "analytic"; ``cache_dir``: the calibration cache
+    folder, None for the default) each line search is analytic-seeded like the individual
+    ones: the
+    analytic tier's CAO ``wfe_nm`` along the line (the other gain and the rate fixed at
+    the current point) proposes the gain, the physical golden section runs on the
+    proposal +- gain_bracket (the full range where the analytic model diverges or
+    fails).  ``props[(fp, stage)]`` receives each :class:`Proposal`; the analytic points
+    go to /optima/evaluations as search "analytic_joint" (key "")."""
     result = {}
     todo = [(fp, p) for fp, p in points if fp in out.opt2]
     cur = {fp: (out.opt1.get(fp, p["gain1"]), out.opt2[fp]) for fp, p in todo}
     best_f = {fp: out.wfe2.get(fp, math.inf) for fp, _ in todo}   # accept improvements only
+    n_phys = dict.fromkeys(cur, 0)
     for stage in (1, 2):
         searches = {}
         for fp, p in todo:
@@ -325,16 +342,46 @@ def _joint(spec: SweepSpec, rounds: _Rounds, points, out: SearchOutcome) -> dict
                             stages=2, rate2=out.rate2.get(fp), gain1_factor=math.nan,
                             gain2_factor=math.nan)
 
-            searches[fp] = (_optimizer(spec, stage), params, fp, out.rate2.get(fp))
+            prop = None
+            if analytic:                     # props is given with analytic
+                rate = out.rate2.get(fp)
+                prop = props[(fp, stage)] = analytic_proposal(
+                    spec, params, stage, False, cache_dir,
+                    lambda g, v, fp=fp, stage=stage, rate=rate: rounds._eval(
+                        "analytic_joint", fp, stage, rate, g, v, None, "", "analytic"),
+                    metric="wfe_nm")
+            searches[fp] = (_optimizer(spec, stage, prop), params, fp, out.rate2.get(fp))
         rounds.run(searches, "joint", "wfe_nm", stage)
         for fp, (opt, *_) in searches.items():
+            n_phys[fp] += len(opt.points)
             g, f = opt.best()
             if math.isfinite(f) and f < best_f[fp]:
                 best_f[fp] = f
                 cur[fp] = (g, cur[fp][1]) if stage == 1 else (cur[fp][0], g)
     for fp, _ in todo:
-        result[fp] = (*cur[fp], best_f[fp] if math.isfinite(best_f[fp]) else math.nan)
+        result[fp] = (*cur[fp], best_f[fp] if math.isfinite(best_f[fp]) else math.nan,
+                      n_phys[fp])
     return result
+
+
+def _joint_columns(points, joint: dict, props: dict | None) -> dict:
+    """/optima columns of the joint search (:func:`_joint`); with ``props`` (analytic-
+    seeded) also per line (1: stage-1 gain, 2: stage-2 gain) the proposal, its status and
+    the physical bracket, and the analytic evaluations of both lines."""
+    cols: dict = {k: np.array([joint.get(fp, (math.nan,) * 3 + (0,))[i] for fp, _ in points])
+                  for i, k in enumerate(("gain1_joint", "gain2_joint", "wfe_joint_nm",
+                                         "n_eval_joint"))}
+    if props is None:
+        return cols
+    for stage in (1, 2):
+        prs = [props.get((fp, stage)) or Proposal("", math.nan, 0) for fp, _ in points]
+        cols[f"gain{stage}_joint_analytic"] = np.array([p.gain for p in prs])
+        cols[f"joint{stage}_status"] = [p.status for p in prs]
+        cols[f"joint{stage}_lo"] = np.array([p.lo for p in prs])
+        cols[f"joint{stage}_hi"] = np.array([p.hi for p in prs])
+    cols["n_analytic_joint"] = np.array([sum(props[k].n_eval for k in ((fp, 1), (fp, 2))
+                                             if k in props) for fp, _ in points])
+    return cols
 
 
 def _optima_columns(points, s1: dict, s2: dict, out: SearchOutcome, base_rate: float) -> dict:

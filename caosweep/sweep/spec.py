@@ -13,9 +13,11 @@ keys are documented in docs/SWEEPS.md; summary:
               it), search_duration_s (> 0: the gain-search jobs run this long, at most
               duration_s; default: DEFAULT_SEARCH_DURATION_S of the fidelity, else
               duration_s),
-              gain_optimizer ("grid": the gain_search lists,
-              default; "bounded": golden-section search on [0, gain_max1/2] to gain_xtol,
-              sweep.optimize), gain_max1 / gain_max2 (> 0, <= 2; default 1.0), gain_xtol
+              gain_optimizer ("grid": the gain_search lists; "bounded": golden-section
+              search on [0, gain_max1/2] to gain_xtol, sweep.optimize; "analytic": see
+              below; default DEFAULT_GAIN_OPTIMIZER = "analytic", or "grid" when the spec
+              gives gain_search1 or gain_search2: default_gain_optimizer),
+              gain_max1 / gain_max2 (> 0, <= 2; default 1.0), gain_xtol
               (default 0.05), rate_search2 (stage-2 frame rates [Hz] searched per flux
               point, e.g. [4000, 2000, 1000]; default: the configured rate only),
               joint_gains (bool: also the joint optimum, coordinate descent; default false),
@@ -69,6 +71,9 @@ DEFAULT_SEARCH_DURATION_S = {"fast": 2.0}
 #: Keys of [system] that moved to [sweep] (read from [system] with a ConfigWarning).
 MOVED_TO_SWEEP = {"run.fidelity": "fidelity", "fast.search_duration_s": "search_duration_s"}
 GAIN_OPTIMIZERS = ("grid", "bounded", "analytic")
+#: The gain optimiser of a spec that names none and gives no gain_search1/2 list (issue 19:
+#: the analytic tier proposes each optimum, a physical golden section refines it).
+DEFAULT_GAIN_OPTIMIZER = "analytic"
 OUTPUTS = {"speckle", "optical_gains", "budget"}
 DEFAULT_GAIN_SEARCH1 = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 DEFAULT_GAIN_SEARCH2 = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
@@ -97,7 +102,7 @@ class SweepSpec:
     fidelity: str = "physical"
     base: SystemConfig = field(default_factory=SystemConfig)
     search_duration_s: float | None = None     # as given in [sweep]; None = the default
-    gain_optimizer: str = "grid"
+    gain_optimizer: str = DEFAULT_GAIN_OPTIMIZER
     gain_max1: float = 1.0
     gain_max2: float = 1.0
     gain_xtol: float = 0.05
@@ -112,7 +117,9 @@ class SweepSpec:
 
     def search_options(self) -> dict:
         """The gain-search keys that differ from their defaults (for the fingerprint:
-        specs without them keep their fingerprint)."""
+        specs without them keep their fingerprint).  The reference optimiser is "grid",
+        the default of earlier versions, not DEFAULT_GAIN_OPTIMIZER: a grid spec keeps its
+        fingerprint, and a spec that now runs another search than before gets a new one."""
         out = {}
         for k, d in (("gain_optimizer", "grid"), ("gain_max1", 1.0), ("gain_max2", 1.0),
                      ("gain_xtol", 0.05), ("rate_search2", ()), ("joint_gains", False),
@@ -361,10 +368,17 @@ def parse_spec_text(text: str, where: str = "<spec>") -> SweepSpec:  # noqa: C90
                      **_checked_rates(where, search, base))
 
 
+def default_gain_optimizer(sw: dict) -> str:
+    """The optimiser of a [sweep] table without gain_optimizer: "grid" if it gives a
+    gain_search1 or gain_search2 list (the lists are the grid it asks for; specs of earlier
+    versions keep their searches and fingerprints), else DEFAULT_GAIN_OPTIMIZER."""
+    return "grid" if "gain_search1" in sw or "gain_search2" in sw else DEFAULT_GAIN_OPTIMIZER
+
+
 def _search_keys(where: str, sw: dict) -> dict:
     """The gain-optimiser keys of [sweep] (validated; rates checked later on the base)."""
     out: dict[str, Any] = {}
-    opt = sw.get("gain_optimizer", "grid")
+    opt = sw.get("gain_optimizer", default_gain_optimizer(sw))
     if opt not in GAIN_OPTIMIZERS:
         raise SpecError(f"{where}: sweep.gain_optimizer: must be one of "
                         f"{', '.join(repr(o) for o in GAIN_OPTIMIZERS)}, got {opt!r}")
