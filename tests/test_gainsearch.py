@@ -31,9 +31,21 @@ def test_spec_keys_and_errors():
                                                     'gain_max2 = 0.8\nrate_search2 = [4000, 2000]'))
     assert s.gain_optimizer == "bounded" and s.gain_max2 == 0.8
     assert s.rate_search2 == (4000.0, 2000.0)
+    # the default optimiser (issue 19): "analytic", or "grid" when the spec gives the lists
     plain = parse_spec_text(small_spec_text())
-    assert plain.search_options() == {}            # old specs keep their fingerprint
-    assert spec_fingerprint(plain) != spec_fingerprint(s)
+    assert plain.gain_optimizer == "analytic"
+    assert plain.search_options() == {"gain_optimizer": "analytic"}
+    explicit = parse_spec_text(small_spec_text(extra_sweep='gain_optimizer = "analytic"'))
+    assert spec_fingerprint(explicit) == spec_fingerprint(plain)
+    for lists in ("gain_search1 = [0.2, 0.4]", "gain_search2 = [0.3]",
+                  'gain_search1 = [0.2]\ngain_search2 = [0.3]\ngain_optimizer = "grid"'):
+        grid = parse_spec_text(small_spec_text(extra_sweep=lists))
+        assert grid.gain_optimizer == "grid"
+        assert grid.search_options() == {}        # grid specs keep their fingerprint
+        assert spec_fingerprint(grid) != spec_fingerprint(s)
+    both = parse_spec_text(small_spec_text(extra_sweep='gain_search1 = [0.2]\n'
+                                                       'gain_optimizer = "bounded"'))
+    assert both.gain_optimizer == "bounded"
     for bad, key in (('gain_optimizer = "nelder"', "sweep.gain_optimizer"),
                      ("gain_max1 = 0", "sweep.gain_max1"), ("gain_xtol = 1.0", "sweep.gain_xtol"),
                      ("rate_search2 = [2500]", "sweep.rate_search2")):
@@ -89,14 +101,18 @@ def test_bounded_search_with_rates(tmp_path, env_cache):
     assert prog.skipped == prog.done and len(read_table(out)) == n_rows
 
 
-@pytest.mark.parametrize("mag", [3.0, 7.0, 10.0, 12.0])
-def test_optimised_cao_never_worse_than_stage1_alone(tmp_path, env_cache, mag):
+@pytest.mark.parametrize("mag,optimizer", [(3.0, None), (7.0, None), (10.0, None),
+                                           (12.0, None), (10.0, "bounded"),
+                                           (12.0, "bounded")])
+def test_optimised_cao_never_worse_than_stage1_alone(tmp_path, env_cache, mag, optimizer):
     """At the same split, the CAO with its searched gains is at or below stage 1 alone
-    within the stated error (gain 0 = stage 2 off is one of the candidates)."""
+    within the stated error (gain 0 = stage 2 off is one of the candidates), with the
+    default optimiser (None: no gain_optimizer, i.e. "analytic") and the bounded one."""
+    opt = f'gain_optimizer = "{optimizer}"\n' if optimizer else ""
     spec = parse_spec_text(small_spec_text(
         axes=f"mag = [{mag}]\ngain1_factor = [1.0]\ngain2_factor = [1.0]\nstages = [1, 2]",
-        duration=0.06, extra_sweep='gain_optimizer = "bounded"\ngain_xtol = 0.15'),
-        str(tmp_path / "s.toml"))
+        duration=0.06, extra_sweep=f'{opt}gain_xtol = 0.15'), str(tmp_path / "s.toml"))
+    assert spec.gain_optimizer == (optimizer or "analytic")
     out = tmp_path / "r.h5"
     SweepRunner(spec, out, n_jobs=1).run()
     t = read_table(out)
@@ -128,11 +144,11 @@ def test_joint_optimum_by_coordinate_descent(tmp_path, env_cache):
     assert row["wfe_joint_nm"] == pytest.approx(min(joint["wfe_nm"].min(), row["wfe_opt_nm"]))
 
 
-def _run_fp(tmp_path, name, optimizer, mag=10.0, duration=0.06, xtol=0.05):
+def _run_fp(tmp_path, name, optimizer, mag=10.0, duration=0.06, xtol=0.05, extra=""):
     spec = parse_spec_text(small_spec_text(
         axes=f"mag = [{mag}]\ngain1_factor = [1.0]\ngain2_factor = [1.0]\nstages = [2]",
-        duration=duration, extra_sweep=f'gain_optimizer = "{optimizer}"\ngain_xtol = {xtol}'),
-        str(tmp_path / f"{name}.toml"))
+        duration=duration, extra_sweep=f'gain_optimizer = "{optimizer}"\ngain_xtol = {xtol}'
+        f'\n{extra}'), str(tmp_path / f"{name}.toml"))
     out = tmp_path / f"{name}.h5"
     SweepRunner(spec, out, n_jobs=1).run()
     t = read_table(out)
@@ -210,3 +226,46 @@ def test_spec_gain_bracket():
     for bad in ("gain_bracket = 0", "gain_bracket = 1.5", 'gain_bracket = "x"'):
         with pytest.raises(SpecError, match="sweep.gain_bracket"):
             parse_spec_text(small_spec_text(extra_sweep=bad), "s.toml")
+
+
+def test_joint_search_is_analytic_seeded(tmp_path, env_cache):
+    """gain_optimizer = "analytic" with joint_gains: each line of the coordinate descent
+    starts from the refined individual optimum, the analytic CAO WFE along the line
+    proposes the gain and the physical golden section refines it on +-gain_bracket (the
+    full bounded search of each line would take n_evaluations(0, 1, xtol) jobs)."""
+    xtol = 0.05
+    a, ev, t, spec, out = _run_fp(tmp_path, "ja", "analytic", mag=10.0, xtol=xtol,
+                                  extra="joint_gains = true")
+    joint = ev[ev["search"] == "joint"]
+    n_joint = int((t["kind"] == "joint").sum())
+    assert a["n_eval_joint"] == len(joint) == n_joint
+    for s in (1, 2):
+        st = a[f"joint{s}_status"]
+        lo, hi = a[f"joint{s}_lo"], a[f"joint{s}_hi"]
+        phys = joint[joint["stage"] == s]
+        assert ((phys["gain"] >= lo - 1e-9) & (phys["gain"] <= hi + 1e-9)).all()
+        an = ev[(ev["search"] == "analytic_joint") & (ev["stage"] == s)]
+        assert (an["key"] == "").all()
+        if st == "ok":
+            g = a[f"gain{s}_joint_analytic"]
+            assert lo == pytest.approx(max(0.0, g - spec.gain_bracket), abs=1e-4)
+            assert hi == pytest.approx(min(1.0, g + spec.gain_bracket), abs=1e-4)
+            assert len(phys) == n_evaluations(lo, hi, xtol) < n_evaluations(0, 1, xtol)
+            assert g in set(an["gain"])
+        else:
+            assert st.endswith("full bounded search") and (lo, hi) == (0.0, 1.0)
+    # the stage-1 line searches the CAO at the individual stage-2 optimum, the stage-2
+    # line at the joint stage-1 gain
+    assert a["n_analytic_joint"] == len(ev[ev["search"] == "analytic_joint"])
+    assert a["wfe_joint_nm"] <= a["wfe_opt_nm"]
+    assert a["wfe_joint_nm"] == pytest.approx(min(joint["wfe_nm"].min(), a["wfe_opt_nm"]))
+    n_ind = a["n_eval1"] + a["n_eval2"]
+    print(f"\nI = 10, physical jobs per flux point: individual {n_ind} + joint {n_joint} "
+          f"(statuses {a['joint1_status']} / {a['joint2_status']}; analytic "
+          f"{a['n_analytic1'] + a['n_analytic2']} + {a['n_analytic_joint']}); a full "
+          f"bounded joint pass {2 * n_evaluations(0, 1, xtol)}; individual "
+          f"{a['gain1_opt']:.3f} / {a['gain2_opt']:.3f} ({a['wfe_opt_nm']:.1f} nm), joint "
+          f"{a['gain1_joint']:.3f} / {a['gain2_joint']:.3f} ({a['wfe_joint_nm']:.1f} nm)")
+    n_rows = len(t)                       # resumed: the joint replays on finished jobs
+    prog = SweepRunner(spec, out, n_jobs=1).run()
+    assert prog.skipped == prog.done and len(read_table(out)) == n_rows

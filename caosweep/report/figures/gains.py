@@ -260,6 +260,7 @@ def fig_gains(data: SweepData, out_dir: Path, notes: list[str]) -> list[FigureOu
                 for name, m in markers.items():
                     rows.append({"r0": r0_label, "beam": var_label, "mag": mag,
                                  "gain1": m["gain1"], "gain2": m["gain2"], "wfe_nm": m["wfe_nm"],
+                                 "individual_optimum": False, "joint_optimum": False,
                                  "marker": f"{name} (/optima)", "marker_y": m["y"],
                                  "marker_x": m["x"], "marker_inside": m["inside"]})
             for ax in axs[len(mags):]:
