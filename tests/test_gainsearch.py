@@ -269,3 +269,30 @@ def test_joint_search_is_analytic_seeded(tmp_path, env_cache):
     n_rows = len(t)                       # resumed: the joint replays on finished jobs
     prog = SweepRunner(spec, out, n_jobs=1).run()
     assert prog.skipped == prog.done and len(read_table(out)) == n_rows
+
+
+def test_joint_over_the_grid_lists(tmp_path, env_cache):
+    """joint_gains with gain_optimizer = "grid" (sweeps/paper-joint-gains.toml): each line
+    of the coordinate descent tries the list of its stage; a point of the individual
+    search (same configuration) is its job again, not a new simulation."""
+    spec = parse_spec_text(small_spec_text(
+        axes="mag = [6.0]\ngain1_factor = [1.0]\ngain2_factor = [1.0]\nstages = [2]",
+        duration=0.04, extra_sweep='gain_search1 = [0.3, 0.5]\ngain_search2 = [0.2, 0.4]\n'
+                                   'joint_gains = true'), str(tmp_path / "s.toml"))
+    assert spec.gain_optimizer == "grid"
+    out = tmp_path / "g.h5"
+    SweepRunner(spec, out, n_jobs=1).run()
+    t = read_table(out)
+    row = read_optima(out).iloc[0]
+    ev = read_optima_evaluations(out)
+    joint = ev[ev["search"] == "joint"]
+    assert row["n_eval_joint"] == len(joint) == 4
+    assert sorted(joint[joint["stage"] == 1]["gain"]) == [0.3, 0.5]
+    assert sorted(joint[joint["stage"] == 2]["gain"]) == [0.2, 0.4]
+    assert row["wfe_joint_nm"] <= row["wfe_opt_nm"]
+    assert row["wfe_joint_nm"] == pytest.approx(min(joint["wfe_nm"].min(), row["wfe_opt_nm"]))
+    # the stage-2 line at an unchanged stage-1 gain repeats the search2 jobs (same keys)
+    s2 = set(t[t["kind"] == "search2"]["key"])
+    if row["gain1_joint"] == row["gain1_opt"]:
+        assert set(joint[joint["stage"] == 2]["key"]) <= s2
+    assert "gain1_joint_analytic" not in row
