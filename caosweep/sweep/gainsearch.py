@@ -321,9 +321,8 @@ def _joint(spec: SweepSpec, rounds: _Rounds, points, out: SearchOutcome,
 
     With ``analytic`` (gain_optimizer "analytic"; ``cache_dir``: the calibration cache
     folder, None for the default) each line search is analytic-seeded like the individual
-    ones: the
-    analytic tier's CAO ``wfe_nm`` along the line (the other gain and the rate fixed at
-    the current point) proposes the gain, the physical golden section runs on the
+    ones: the analytic tier's CAO ``wfe_nm`` along the line (the other gain and the rate
+    fixed at the current point) proposes the gain, the physical golden section runs on the
     proposal +- gain_bracket (the full range where the analytic model diverges or
     fails).  ``props[(fp, stage)]`` receives each :class:`Proposal`; the analytic points
     go to /optima/evaluations as search "analytic_joint" (key "")."""
