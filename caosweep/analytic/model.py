@@ -137,9 +137,18 @@ def _loops(cfg: SystemConfig, og: float, og1: float = 1.0) -> Loops:
                  delay1=s1.delay_frames, delay2=s2.delay_frames, stages=cfg.run.stages)
 
 
-def _lines(tab: Tables, name: str, fx, fy, vel, weights) -> np.ndarray:
-    """``sum_l w_l tab(name)(f . v_l)`` per layer, shape (L, ...)."""
-    return np.stack([w * tab(name, fx * v[0] + fy * v[1]) for v, w in zip(vel, weights)])
+def _lines(tab: Tables, name: str, fx, fy, vel, weights, key: tuple | None = None
+           ) -> np.ndarray:
+    """``w_l tab(name)(f . v_l)`` per layer, shape (L, ...).  With ``key`` (naming the
+    frequencies ``fx, fy``: a :func:`_memo` key) where each ``f . v_l`` falls on the
+    tables' grid is kept (:meth:`Tables.index`: the same for every table and pass of a
+    configuration with these winds and this grid); the numbers are the same."""
+    if key is None:
+        return np.stack([w * tab(name, fx * v[0] + fy * v[1]) for v, w in zip(vel, weights)])
+    grid = (float(tab.f_hz[0]), float(tab.f_hz[-1]), tab.f_hz.size)
+    idx = _memo(key + ("lines", grid, np.asarray(vel, float).tobytes()),
+                lambda: [tab.index(fx * v[0] + fy * v[1]) for v in vel])
+    return np.stack([w * tab.at(name, ix) for ix, w in zip(idx, weights)])
 
 
 @dataclass
@@ -193,14 +202,16 @@ def _stage1(cfg, geo, g: _Grid, tab: Tables, vel, wl, noise_psd1) -> _Stage1:
     w_sub = _von_karman(cfg, geo, "sub", lambda: np.hypot(g.sx, g.sy))
     c1s, c2s, c1, c2 = _regions(cfg, geo, g)
     res1 = wl[:, None, None, None] * w_sub[None]
-    res1[:, c1s] = _lines(tab, "h_stage1", g.sx[c1s], g.sy[c1s], vel, wl) * w_sub[c1s]
+    res1[:, c1s] = _lines(tab, "h_stage1", g.sx[c1s], g.sy[c1s], vel, wl,
+                          key=_spatial_key(cfg, geo) + ("c1s",)) * w_sub[c1s]
     alias1 = np.zeros(g.fx.shape)
     sh_alias = None
     if not cfg.run.anti_aliasing and cfg.stage1.wfs == "shack-hartmann":
         idx, gx, gy, wgt = _sh_alias_geometry(cfg, geo, g, c1)
         src = wgt * _von_karman(cfg, geo, "sh_alias", lambda: np.hypot(gx, gy))
-        meas = _lines(tab, "m1", gx, gy, vel, wl) * _lines(tab, "q1_alone", gx, gy, vel,
-                                                            np.ones_like(wl))
+        key = _spatial_key(cfg, geo) + ("sh_alias",)
+        meas = _lines(tab, "m1", gx, gy, vel, wl, key=key) * _lines(
+            tab, "q1_alone", gx, gy, vel, np.ones_like(wl), key=key)
         alias1.ravel()[idx] = np.sum(src[None] * meas, axis=(0, 1))
         sh_alias = (idx, gx, gy, src)
     return _Stage1(c1=c1, c2=c2, w_turb=w_sub.mean(-1), res1_layers=res1.mean(-1),
@@ -245,7 +256,8 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
     ng1_alone, ng1_cao, ng2 = noise_gains(loops)
     m = s1.sub_c2
     sub = s1.res1_sub.copy()
-    sub[:, m] = _lines(tab, "h_cao", g.sx[m], g.sy[m], vel, wl) * atm.von_karman_psd(
+    sub[:, m] = _lines(tab, "h_cao", g.sx[m], g.sy[m], vel, wl,
+                       key=_spatial_key(cfg, geo) + ("c2s",)) * atm.von_karman_psd(
         np.hypot(g.sx[m], g.sy[m]), a.r0_m, a.L0_m)
     res_layers = sub.mean(-1)
     # stage-1 aliasing through the cascade inside stage 2's region
@@ -254,8 +266,9 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
         idx, gx, gy, src = s1.sh_alias
         in2 = s1.c2.ravel()[idx]
         gx, gy, src = gx[:, in2], gy[:, in2], src[:, in2]
-        meas = _lines(tab, "m1", gx, gy, vel, wl) * _lines(tab, "q1_cao", gx, gy, vel,
-                                                            np.ones_like(wl))
+        key = _spatial_key(cfg, geo) + ("sh_alias_c2",)
+        meas = _lines(tab, "m1", gx, gy, vel, wl, key=key) * _lines(
+            tab, "q1_cao", gx, gy, vel, np.ones_like(wl), key=key)
         alias1.ravel()[idx[in2]] = np.sum(src[None] * meas, axis=(0, 1))
     noise1 = s1.noise1 * np.where(s1.c2, ng1_cao, ng1_alone)
     alias2 = _pyramid_aliasing(cfg, geo, g, s1, tab, vel, wl, ng1_alone, ng2)
@@ -290,8 +303,9 @@ def _pyramid_aliasing(cfg, geo, g: _Grid, s1: _Stage1, tab, vel, wl, ng1_alone, 
         return out
     idx, gx, gy, wgt, in1, ix, iy, inside = _pyramid_alias_geometry(cfg, geo, g, s1.c2)
     w_g = _von_karman(cfg, geo, "pyr_alias", lambda: np.hypot(gx, gy))
-    h1 = _lines(tab, "h_stage1", gx, gy, vel, wl)
-    q2 = _lines(tab, "q2", gx, gy, vel, np.ones_like(wl))
+    key = _spatial_key(cfg, geo) + ("pyr_alias",)
+    h1 = _lines(tab, "h_stage1", gx, gy, vel, wl, key=key)
+    q2 = _lines(tab, "q2", gx, gy, vel, np.ones_like(wl), key=key)
     turb = w_g * np.sum(np.where(in1[None], h1, wl[:, None, None]) * q2, axis=0)
     # non-turbulent stage-1 residual at g: nearest crop cell (ix, iy)
     h = g.k[-1]

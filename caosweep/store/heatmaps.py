@@ -1,8 +1,9 @@
 """Heatmap tables: the sweep's scalar metrics as N-D arrays over its axes (``/heatmaps``).
 
 Rebuilt from ``/grid``, ``/jobs``, ``/results`` and ``/optima`` by :func:`write_heatmaps`
-(the sweep executor calls it after every appended batch, so the tables always match the
-results).  Layout::
+(the sweep executor calls it after appended records, at most every
+``sweep.executor.HEATMAPS_INTERVAL_S``, and at the end of every phase, so the tables of a
+finished file match its results).  Layout::
 
     /heatmaps               attrs: axes (JSON list, spec order), metrics (JSON list),
                             codes (JSON), n_jobs, n_results, source_signature, version

@@ -72,6 +72,10 @@ from caosweep.sweep.spec import SpecError, SweepSpec
 
 #: Room kept free beyond the expected growth of the .h5 by one write [bytes].
 WRITE_MARGIN_BYTES = 128 * 1024
+#: Within a phase /heatmaps is rewritten at most this often [s], and at the phase's end:
+#: readers compute stale tables in memory (store.heatmaps), and for fast jobs (the analytic
+#: tier's tenths of a second) rebuilding them after every record cost more than the jobs.
+HEATMAPS_INTERVAL_S = 2.0
 
 
 class SweepStopped(Exception):
@@ -424,13 +428,6 @@ class SweepRunner:
         """Build each distinct calibration once in the parent, before any worker starts
         (workers then load it from the cache): both stages, and the coarse stage 2 of
         fast-path CAO jobs.  Announced once per calibration and run, whatever the phases."""
-        from caosweep.engine.calibration import (
-            cache_files,
-            calibrate,
-            calibrate_coarse_stage2,
-            calibration_key,
-        )
-
         root = cache_root(self.cache_dir)
         for j in jobs:
             if j.config.run.fidelity == "analytic":     # its own per-geometry set-up
@@ -439,6 +436,13 @@ class SweepRunner:
                 with contextlib.suppress(Exception):    # else the jobs fail one by one
                     geometry(j.config, cache_dir=self.cache_dir)
                 continue
+            from caosweep.engine.calibration import (  # not imported for analytic sweeps
+                cache_files,
+                calibrate,
+                calibrate_coarse_stage2,
+                calibration_key,
+            )
+
             for k, name in cache_files(j.config).items():
                 if k in self._calibrated:
                     continue
@@ -472,18 +476,23 @@ class SweepRunner:
         if adaptive and self.spec.target_rel_stderr is not None and worker is run_batch:
             worker = run_adaptive_batch
             args = [(*a, self.spec.target_rel_stderr) for a in args]
-        records = (rec for recs in self._pool.imap_unordered(worker, args)  # as they finish
-                   for rec in recs)
-        for rec in records:
-            self._write_part(rec)
-            with self._writing(record_nbytes(rec)):
-                hdf5.append_records(self.out, [rec])
-                write_heatmaps(self.out)
-            finished.add(rec["key"])
-            prog.done += 1
-            prog.failed += rec["status"] == "failed"
-            prog.diverged += rec["status"] == "diverged"
-            self.on_event("job", {"record": rec, "progress": prog})
+        last = time.perf_counter()
+        for recs in self._pool.imap_unordered(worker, args):   # a task's records, as it ends
+            for rec in recs:
+                self._write_part(rec)
+            with self._writing(sum(record_nbytes(r) for r in recs)):
+                hdf5.append_records(self.out, recs)
+                if time.perf_counter() - last >= HEATMAPS_INTERVAL_S:
+                    write_heatmaps(self.out)
+                    last = time.perf_counter()
+            for rec in recs:
+                finished.add(rec["key"])
+                prog.done += 1
+                prog.failed += rec["status"] == "failed"
+                prog.diverged += rec["status"] == "diverged"
+                self.on_event("job", {"record": rec, "progress": prog})
+        with self._writing(self._max_growth):
+            write_heatmaps(self.out)          # the phase's end: /heatmaps current
 
     def planned_jobs(self) -> list[Job]:
         """Jobs known without running anything (for --dry-run and the first /jobs table)."""
