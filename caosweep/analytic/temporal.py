@@ -38,7 +38,7 @@ import numpy as np
 
 from caosweep.control.multirate import hold_response
 from caosweep.control.spectra import wrap_frequency
-from caosweep.control.transfer import integrator_ntf, integrator_rtf
+from caosweep.control.transfer import z_inverse
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,60 @@ class Loops:
                    for g, d in gains)
 
 
+#: Gain-independent responses kept between calls (:func:`_kept`): the z^-1 and hold
+#: responses at the tables' frequencies, the same for every gain of a configuration.
+#: Arrays of more points than this are not kept.
+KEPT_SIZE = 64
+KEPT_MAX_POINTS = 20_000
+_KEPT: dict = {}
+
+
+def _kept(kind: str, f: np.ndarray, build, *params):
+    """``build()`` once per (``kind``, ``params``, the exact values of ``f``); the result
+    is shared: callers do not modify it."""
+    if f.size > KEPT_MAX_POINTS:
+        return build()
+    key = (kind, params, f.shape, f.tobytes())
+    if key not in _KEPT:
+        if len(_KEPT) >= KEPT_SIZE:
+            _KEPT.clear()
+        _KEPT[key] = build()
+    return _KEPT[key]
+
+
+def _zi(f, rate_hz: float) -> np.ndarray:
+    """:func:`caosweep.control.transfer.z_inverse`, kept."""
+    return _kept("zi", f, lambda: z_inverse(f, rate_hz), rate_hz)
+
+
+def _zid(f, rate_hz: float, d: int) -> np.ndarray:
+    """``z^-d``, kept."""
+    return _kept("zid", f, lambda: _zi(f, rate_hz) ** d, rate_hz, d)
+
+
+def _hold(f, f1_hz: float, f2_hz: float) -> np.ndarray:
+    """:func:`caosweep.control.multirate.hold_response`, kept."""
+    return _kept("hold", f, lambda: hold_response(f, f1_hz, f2_hz), f1_hz, f2_hz)
+
+
+def _ntf(f, rate_hz: float, gain: float, d: int) -> np.ndarray:
+    """:func:`caosweep.control.transfer.integrator_ntf` with the kept ``z^-1`` (the same
+    arithmetic, so the same numbers)."""
+    zi = _zi(f, rate_hz)
+    if gain == 0:
+        return np.zeros_like(zi)
+    zid = _zid(f, rate_hz, d)
+    return gain * zid / (1.0 - zi + gain * zid)
+
+
+def _rtf(f, rate_hz: float, gain: float, d: int) -> np.ndarray:
+    """:func:`caosweep.control.transfer.integrator_rtf` with the kept ``z^-1``."""
+    zi = _zi(f, rate_hz)
+    if gain == 0:
+        return np.ones_like(zi)
+    return (1.0 - zi) / (1.0 - zi + gain * _zid(f, rate_hz, d))
+
+
 def _t2_factor(f0, loops: Loops, t2_average: bool):
     return np.sinc(f0 / loops.f2_hz) ** 2 if t2_average else np.ones_like(f0)
 
@@ -77,16 +131,16 @@ def turbulence_line_power(f0_hz, loops: Loops, t2_average: bool = False,
     (module docstring: ``H_cao``; ``with_stage2=False``: the stage-1 residual at F2)."""
     f0 = np.asarray(f0_hz, dtype=float)
     n, f1, f2 = loops.ratio, loops.f1_hz, loops.f2_hz
-    t1 = integrator_ntf(f0, f1, loops.gain1, loops.delay1)
-    d0 = hold_response(f0, f1, f2)
-    phase = np.exp(2j * np.pi * f0 * (n - 1) / f2)
+    t1 = _ntf(f0, f1, loops.gain1, loops.delay1)
+    d0 = _hold(f0, f1, f2)
+    phase = _kept("phase", f0, lambda: np.exp(2j * np.pi * f0 * (n - 1) / f2), n, f2)
     out = np.zeros(f0.shape)
     for m in range(n):
         fo = f0 - m * f1
-        g = (1.0 if m == 0 else 0.0) - t1 * hold_response(fo, f1, f2) * phase * d0
+        g = (1.0 if m == 0 else 0.0) - t1 * _hold(fo, f1, f2) * phase * d0
         p = np.abs(g) ** 2
         if with_stage2:
-            p = p * np.abs(integrator_rtf(fo, f2, loops.gain2, loops.delay2)) ** 2
+            p = p * np.abs(_rtf(fo, f2, loops.gain2, loops.delay2)) ** 2
         out += p
     return out * _t2_factor(f0, loops, t2_average)
 
@@ -95,21 +149,21 @@ def stage1_error_power(fa_hz, loops: Loops, with_stage2: bool = True) -> np.ndar
     """``Q1(fa)``: residual power left by a unit line at ``fa`` in the stage-1 measurement
     sequence (module docstring); ``with_stage2=False``: ``|N1(fa)|^2``."""
     fa = np.asarray(fa_hz, dtype=float)
-    n1 = np.abs(integrator_ntf(fa, loops.f1_hz, loops.gain1, loops.delay1)) ** 2
+    n1 = np.abs(_ntf(fa, loops.f1_hz, loops.gain1, loops.delay1)) ** 2
     if not with_stage2:
         return n1
     acc = np.zeros(fa.shape)
     for m in range(loops.ratio):
         fo = fa - m * loops.f1_hz
-        acc += np.abs(hold_response(fo, loops.f1_hz, loops.f2_hz)) ** 2 \
-            * np.abs(integrator_rtf(fo, loops.f2_hz, loops.gain2, loops.delay2)) ** 2
+        acc += np.abs(_hold(fo, loops.f1_hz, loops.f2_hz)) ** 2 \
+            * np.abs(_rtf(fo, loops.f2_hz, loops.gain2, loops.delay2)) ** 2
     return n1 * acc
 
 
 def stage2_error_power(fa_hz, loops: Loops) -> np.ndarray:
     """``|N2(fa)|^2``: residual power of a unit line in the stage-2 measurements."""
-    return np.abs(integrator_ntf(np.asarray(fa_hz, dtype=float), loops.f2_hz, loops.gain2,
-                                 loops.delay2)) ** 2
+    return np.abs(_ntf(np.asarray(fa_hz, dtype=float), loops.f2_hz, loops.gain2,
+                       loops.delay2)) ** 2
 
 
 def stage1_measurement_line(fa_hz, loops: Loops, t2_average: bool = False) -> np.ndarray:
@@ -117,7 +171,7 @@ def stage1_measurement_line(fa_hz, loops: Loops, t2_average: bool = False) -> np
     T2 samples of a frame): ``|D(fa)|^2`` (times ``sinc^2(pi fa T2)`` if averaged over
     T2)."""
     fa = np.asarray(fa_hz, dtype=float)
-    return np.abs(hold_response(fa, loops.f1_hz, loops.f2_hz)) ** 2 \
+    return np.abs(_hold(fa, loops.f1_hz, loops.f2_hz)) ** 2 \
         * _t2_factor(fa, loops, t2_average)
 
 
