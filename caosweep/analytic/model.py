@@ -77,6 +77,11 @@ class _Grid:
 #: kept between the configurations of a sweep (:func:`_memo`); cleared beyond this size.
 MEMO_SIZE = 128
 _MEMO: dict = {}
+#: Results of :func:`_lines` kept with the table they interpolate (shared: not modified
+#: by the callers), for tables that do not change between the passes of the fixed points
+#: (``m1`` at the SH aliases, ``h_stage1`` at the pyramid aliases).
+LINES_SIZE = 32
+_LINES: dict = {}
 #: Stage-1 parts kept (:func:`_stage1_key`; the most recently used, about 13 MB each at
 #: full size: a gain search runs the jobs of one flux point one after the other).
 STAGE1_MEMO_SIZE = 4
@@ -146,9 +151,20 @@ def _lines(tab: Tables, name: str, fx, fy, vel, weights, key: tuple | None = Non
     if key is None:
         return np.stack([w * tab(name, fx * v[0] + fy * v[1]) for v, w in zip(vel, weights)])
     grid = (float(tab.f_hz[0]), float(tab.f_hz[-1]), tab.f_hz.size)
-    idx = _memo(key + ("lines", grid, np.asarray(vel, float).tobytes()),
-                lambda: [tab.index(fx * v[0] + fy * v[1]) for v in vel])
-    return np.stack([w * tab.at(name, ix) for ix, w in zip(idx, weights)])
+    key = key + ("lines", grid, np.asarray(vel, float).tobytes())
+    idx = _memo(key, lambda: [tab.index(fx * v[0] + fy * v[1]) for v in vel])
+    y = getattr(tab, name)
+    rkey = key + (name, np.asarray(weights, float).tobytes())
+    hit = _LINES.get(rkey)             # the same table values: the same lines
+    if hit is not None and (hit[0] is y or np.array_equal(hit[0], y)):
+        return hit[1]
+    out = np.empty((len(idx),) + idx[0][0].shape)
+    for lay, (ix, w) in enumerate(zip(idx, weights)):
+        np.multiply(w, tab.at(name, ix), out=out[lay])
+    if len(_LINES) >= LINES_SIZE:
+        _LINES.clear()
+    _LINES[rkey] = (y, out)
+    return out
 
 
 @dataclass
