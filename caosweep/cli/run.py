@@ -105,7 +105,8 @@ def register(app: typer.Typer) -> None:
         batch: int = typer.Option(4, "--batch", min=1, help="Jobs sharing a turbulence (same "
                                   "r0, seed, duration) run together in one worker, up to "
                                   "this many: the atmosphere is computed once for them; "
-                                  "their numbers do not change (1: one job per task)."),
+                                  "their numbers do not change (1: one job per task; "
+                                  "analytic jobs: at least 16 per task)."),
         dry_run: bool = typer.Option(False, "--dry-run", help="List the jobs; run nothing."),
         select: str = typer.Option(None, "--select", help="Run only grid jobs matching a "
                                    "pandas query, e.g. 'mag < 5 and stages == 2'."),

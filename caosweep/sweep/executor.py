@@ -72,6 +72,11 @@ from caosweep.sweep.spec import SpecError, SweepSpec
 
 #: Room kept free beyond the expected growth of the .h5 by one write [bytes].
 WRITE_MARGIN_BYTES = 128 * 1024
+#: Analytic jobs (tenths of a second each) go to a worker at least this many at a time:
+#: one task and one HDF5 append per 16 jobs instead of per 4, and the jobs of a flux point
+#: (consecutive in a gain search) mostly in one worker, which then computes their shared
+#: stage-1 part once (caosweep.analytic.model); their numbers do not change.
+ANALYTIC_BATCH_SIZE = 16
 #: Within a phase /heatmaps is rewritten at most this often [s], and at the phase's end:
 #: readers compute stale tables in memory (store.heatmaps), and for fast jobs (the analytic
 #: tier's tenths of a second) rebuilding them after every record cost more than the jobs.
@@ -470,7 +475,10 @@ class SweepRunner:
         if not todo:
             return
         self._precalibrate(todo)
-        batches = make_batches(todo, batch_size or self.batch_size, self.n_jobs)
+        size = batch_size or self.batch_size
+        if all(j.config.run.fidelity == "analytic" for j in todo):
+            size = max(size, ANALYTIC_BATCH_SIZE)
+        batches = make_batches(todo, size, self.n_jobs)
         args = [(tuple(j.config.to_json() for j in b), tuple(j.key for j in b),
                  self.cache_dir, tuple(self.spec.outputs)) for b in batches]
         if adaptive and self.spec.target_rel_stderr is not None and worker is run_batch:
