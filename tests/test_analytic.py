@@ -421,6 +421,40 @@ def test_tables_interpolate_the_direct_evaluation():
     assert np.allclose(tab("h_cao", f), direct, rtol=2e-3, atol=1e-6 * direct.max())
 
 
+def test_kept_responses_are_the_control_transfer_functions_bit_for_bit():
+    """The tables' kept z^-1 / hold responses (temporal._ntf, _rtf, _hold) give exactly the
+    numbers of control.transfer and control.multirate, on a first and a repeated call."""
+    from caosweep.analytic import temporal as tm
+    from caosweep.control.multirate import hold_response
+    from caosweep.control.transfer import integrator_ntf
+
+    f = np.linspace(-1700.0, 1700.0, 801)
+    for _ in range(2):
+        for g, d in ((0.0, 2), (0.4, 2), (0.7, 3)):
+            assert np.array_equal(tm._ntf(f, 1000.0, g, d), integrator_ntf(f, 1000.0, g, d))
+            assert np.array_equal(tm._rtf(f, 4000.0, g, d), integrator_rtf(f, 4000.0, g, d))
+        assert np.array_equal(tm._hold(f - 1000.0, 1000.0, 4000.0),
+                              hold_response(f - 1000.0, 1000.0, 4000.0))
+
+
+def test_kept_lines_follow_the_table():
+    """model._lines with a key (interpolation points and results kept) equals the direct
+    interpolation bit for bit, and a table of other values (another gain) is not served
+    the kept result."""
+    from caosweep.analytic import model
+
+    rng = np.random.default_rng(5)
+    fx, fy = rng.uniform(-30, 30, (2, 500))
+    vel = np.array([[10.0, 3.0], [-5.0, 12.0]])
+    wl = np.array([0.7, 0.3])
+    key = ("test_kept_lines", rng.random())
+    for gain2 in (0.3, 0.5, 0.3):
+        tab = make_tables(Loops(1000.0, 4000.0, 0.4, gain2, 2, 2), 800.0)
+        for name in ("h_cao", "q2", "m1"):
+            kept = model._lines(tab, name, fx, fy, vel, wl, key=key)
+            assert np.array_equal(kept, model._lines(tab, name, fx, fy, vel, wl))
+
+
 # ---- image --------------------------------------------------------------------------------
 
 def test_single_sinusoid_gives_two_speckles(cache):
@@ -524,6 +558,9 @@ def test_sweep_with_analytic_fidelity_and_gain_searches(tmp_path, cache, monkeyp
     SweepRunner(spec, out, n_jobs=1, cache_dir=str(cache)).run()
     table = hdf5.read_table(out)
     assert len(table) >= 4 + 6 and set(table["status"]) == {"ok"}
+    from caosweep.store.heatmaps import _fresh
+    with hdf5.open_read(out) as f:      # /heatmaps written at the end (not every record)
+        assert "heatmaps" in f and _fresh(f)
     grid = table[table["kind"] == "grid"]
     searched1 = table[table["kind"] == "search1"]
     for mag in (5.0, 9.0):

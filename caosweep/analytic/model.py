@@ -268,14 +268,19 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
     """The terms of the CAO residual PSD on the crop (turbulence per layer, SH aliasing
     and noise, pyramid aliasing and noise); outside stage 2's region the stage-1
     residual."""
-    a = cfg.atmosphere
     ng1_alone, ng1_cao, ng2 = noise_gains(loops)
     m = s1.sub_c2
-    sub = s1.res1_sub.copy()
-    sub[:, m] = _lines(tab, "h_cao", g.sx[m], g.sy[m], vel, wl,
-                       key=_spatial_key(cfg, geo) + ("c2s",)) * atm.von_karman_psd(
-        np.hypot(g.sx[m], g.sy[m]), a.r0_m, a.L0_m)
-    res_layers = sub.mean(-1)
+    key = _spatial_key(cfg, geo) + ("c2s",)
+    # only the cells with a sub-point in stage 2's region change (the same numbers as
+    # the whole crop's sub-points copied, replaced there and averaged)
+    cells = _memo(key + ("cells",), lambda: np.flatnonzero(m.any(-1)))
+    n_s = m.shape[-1]
+    sub = s1.res1_sub.reshape(len(wl), -1, n_s)[:, cells]
+    sub[:, m.reshape(-1, n_s)[cells]] = _lines(tab, "h_cao", g.sx[m], g.sy[m], vel, wl,
+                                               key=key) * _von_karman(
+        cfg, geo, "c2s", lambda: np.hypot(g.sx[m], g.sy[m]))
+    res_layers = s1.res1_layers.copy()
+    res_layers.reshape(len(wl), -1)[:, cells] = sub.mean(-1)
     # stage-1 aliasing through the cascade inside stage 2's region
     alias1 = s1.alias1.copy()
     if s1.sh_alias is not None:

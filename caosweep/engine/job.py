@@ -25,7 +25,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from caosweep.config import SystemConfig
-from caosweep.engine import loop
 from caosweep.engine.result import JobResult
 
 
@@ -67,6 +66,8 @@ def _results(cfgs: list[SystemConfig], observers: list, cache_dir) -> list[JobRe
 
             results[i] = analytic_simulate(c, cache_dir=cache_dir)
     if loop_jobs:
+        from caosweep.engine import loop  # not imported by workers of analytic jobs
+
         batch = loop.simulate_batch([cfgs[i] for i in loop_jobs], cache_dir=cache_dir,
                                     observers=[observers[i] for i in loop_jobs])
         for i, r in zip(loop_jobs, batch):
