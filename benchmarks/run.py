@@ -334,6 +334,41 @@ def paper_sweep_jobs() -> dict:
     return out
 
 
+def paper_sweeps(cache: str, n_jobs: int = 2) -> dict:
+    """Every sweeps/paper-*.toml run for real under ``--fidelity analytic`` (without its
+    ``outputs``, which the tier refuses) on ``n_jobs`` loky workers into a temporary
+    folder, after the per-geometry set-ups (built first, timed apart: the issue's target
+    is "after a one-off set-up per geometry"): wall time of each spec's
+    ``SweepRunner.run`` (gain searches, grid, HDF5 writes, worker start), its jobs, and
+    the load average before and after (the machine may be shared)."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    from caosweep.analytic.setup import geometry
+    from caosweep.sweep.executor import SweepRunner
+    from caosweep.sweep.expand import grid_jobs, search1_jobs
+    from caosweep.sweep.spec import load_spec, with_fidelity
+
+    specs = {p.stem: with_fidelity(replace(load_spec(p), outputs=()), "analytic")
+             for p in sorted(Path("sweeps").glob("paper-*.toml"))}
+    t0 = time.perf_counter()
+    for spec in specs.values():
+        jobs = search1_jobs(spec, 0) if spec.uses_factors else grid_jobs(spec)
+        for j in jobs:
+            geometry(j.config, cache_dir=cache)
+    out = {"setup_s": time.perf_counter() - t0, "load_before": os.getloadavg()[0],
+           "specs": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, spec in specs.items():
+            t0 = time.perf_counter()
+            prog = SweepRunner(spec, Path(tmp) / f"{name}.h5", n_jobs=n_jobs,
+                               cache_dir=cache).run()
+            out["specs"][name] = {"wall_s": time.perf_counter() - t0, "jobs": prog.done,
+                                  "diverged": prog.diverged, "failed": prog.failed}
+    out["load_after"] = os.getloadavg()[0]
+    return out
+
+
 def calibration(cache: str) -> dict:
     from caosweep.config import SystemConfig
     from caosweep.engine.calibration import calibrate
@@ -419,6 +454,18 @@ def main() -> None:
                   f"{cpu / 2:5.0f} s on two cores (projected from the CPU per configuration)")
         print(f"  every paper sweep: {total / 2:.0f} s on two cores, projected; issue 18 "
               f"target 120 s: {'met' if total / 2 <= 120 else 'NOT met'}")
+        if not quick:
+            p = _child("paper_sweeps", cache)
+            print(f"  run for real (--fidelity analytic, 2 loky workers, load average "
+                  f"{p['load_before']:.1f} -> {p['load_after']:.1f}; geometry set-ups "
+                  f"{p['setup_s']:.0f} s before):")
+            for name, r in p["specs"].items():
+                print(f"  {name:28s} {r['jobs']:4d} jobs: {r['wall_s']:5.0f} s wall "
+                      f"({r['diverged']} diverged, {r['failed']} failed)")
+            wall = sum(r["wall_s"] for r in p["specs"].values())
+            print(f"  every paper sweep: {wall:.0f} s wall on two cores; issue 18 target "
+                  f"120 s: {'met' if wall <= 120 else 'NOT met'}"
+                  f"{' (machine loaded)' if p['load_before'] > 2.5 else ''}")
     print(f"(peak RSS of this driver: "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)")
 

@@ -160,7 +160,10 @@ def _lines(tab: Tables, name: str, fx, fy, vel, weights, key: tuple | None = Non
         return hit[1]
     out = np.empty((len(idx),) + idx[0][0].shape)
     for lay, (ix, w) in enumerate(zip(idx, weights)):
-        np.multiply(w, tab.at(name, ix), out=out[lay])
+        if w == 1.0:                    # w * x is x exactly
+            out[lay] = tab.at(name, ix)
+        else:
+            np.multiply(w, tab.at(name, ix), out=out[lay])
     if len(_LINES) >= LINES_SIZE:
         _LINES.clear()
     _LINES[rkey] = (y, out)
@@ -536,8 +539,9 @@ def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> 
     prod = psfm.contrast_products(coro, psf, kappa, sci, geo.radius_lambda_d,
                                   geo.lambda_over_d_mas)
     nyq = 0.5 / tel.pixel_m
-    wfe_t = math.sqrt(atm.piston_removed_variance(a.r0_m, a.L0_m, tel.diameter_m,
-                                                  tel.obstruction_m, nyq)) * 1e9
+    wfe_t = math.sqrt(_memo(("piston_removed", a.r0_m, a.L0_m, tel.diameter_m,
+                             tel.obstruction_m, nyq), lambda: atm.piston_removed_variance(
+        a.r0_m, a.L0_m, tel.diameter_m, tel.obstruction_m, nyq))) * 1e9
     wfe1 = math.sqrt(res.variance_m2(res.w_stage1)) * 1e9
     wfe2 = math.sqrt(res.variance_m2(res.w_final)) * 1e9 if two else float("nan")
     worst = max(wfe1, wfe2) if two else wfe1

@@ -207,21 +207,25 @@ class Tables:
         to its ends)."""
         return self.at(name, self.index(f_hz))
 
-    def index(self, f_hz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Where ``f_hz`` falls on the grid: (i, i + 1, t) of :meth:`at`; the same for every
-        table of this grid (kept by callers that interpolate many tables at the same
-        frequencies)."""
+    def index(self, f_hz) -> tuple[np.ndarray, ...]:
+        """Where ``f_hz`` falls on the grid: (i, i + 1, 1 - t, t) of :meth:`at`; the same
+        for every table of this grid (kept by callers that interpolate many tables at the
+        same frequencies)."""
         f0, step = self.f_hz[0], self.f_hz[1] - self.f_hz[0]
         x = np.clip((np.asarray(f_hz, dtype=float) - f0) / step, 0.0,
                     self.f_hz.size - 1.000001)
         i = x.astype(np.intp)
-        return i, i + 1, x - i
+        t = x - i
+        return i, i + 1, 1.0 - t, t
 
-    def at(self, name: str, index: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    def at(self, name: str, index: tuple[np.ndarray, ...]) -> np.ndarray:
         """The table ``name`` linearly interpolated at an :meth:`index` of its grid."""
         y = getattr(self, name)
-        i, j, t = index
-        return y[i] * (1.0 - t) + y[j] * t
+        i, j, u, t = index
+        out = np.take(y, i)
+        out *= u
+        out += np.take(y, j) * t
+        return out
 
 
 def make_tables(loops: Loops, f_max_hz: float, points: int = 8001,
