@@ -455,6 +455,33 @@ def test_kept_lines_follow_the_table():
             assert np.array_equal(kept, model._lines(tab, name, fx, fy, vel, wl))
 
 
+def test_a_result_does_not_depend_on_what_ran_before(cache):
+    """The values kept between configurations (model._MEMO, _LINES, _STAGE1_MEMO,
+    temporal._KEPT) change no number: a CAO job run first in a fresh state and after other
+    jobs (other gains, r0, flux, stage 1 alone) gives the same result."""
+    from caosweep.analytic import model
+    from caosweep.analytic import temporal as tm
+
+    def fresh():
+        for d in (model._MEMO, model._LINES, model._STAGE1_MEMO, tm._KEPT):
+            d.clear()
+
+    cfg = small(**{"run.stages": 2, "star.mag_I": 8.0, "stage1.gain": 0.4,
+                   "stage2.gain": 0.3})
+    fresh()
+    first = simulate(cfg, cache_dir=cache)
+    fresh()                              # the others first, then cfg
+    for over in ({"stage2.gain": 0.6}, {"atmosphere.r0_m": 0.1}, {"run.stages": 1},
+                 {"star.mag_I": 5.0}, {"stage1.gain": 0.2}):
+        simulate(apply_overrides(cfg, over), cache_dir=cache)
+    after = simulate(cfg, cache_dir=cache)
+    assert first.status == after.status == "ok"
+    for name in ("wfe_stage1_nm", "wfe_nm", "strehl", "contrast_40mas"):
+        assert getattr(after, name) == pytest.approx(getattr(first, name), rel=1e-12)
+    np.testing.assert_allclose(after.coronagraphic_psf, first.coronagraphic_psf, rtol=0,
+                               atol=1e-12 * first.coronagraphic_psf.max())
+
+
 # ---- image --------------------------------------------------------------------------------
 
 def test_single_sinusoid_gives_two_speckles(cache):
