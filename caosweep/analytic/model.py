@@ -77,6 +77,11 @@ class _Grid:
 #: kept between the configurations of a sweep (:func:`_memo`); cleared beyond this size.
 MEMO_SIZE = 128
 _MEMO: dict = {}
+#: Results of :func:`_lines` kept with the table they interpolate (shared: not modified
+#: by the callers), for tables that do not change between the passes of the fixed points
+#: (``m1`` at the SH aliases, ``h_stage1`` at the pyramid aliases).
+LINES_SIZE = 32
+_LINES: dict = {}
 #: Stage-1 parts kept (:func:`_stage1_key`; the most recently used, about 13 MB each at
 #: full size: a gain search runs the jobs of one flux point one after the other).
 STAGE1_MEMO_SIZE = 4
@@ -137,9 +142,32 @@ def _loops(cfg: SystemConfig, og: float, og1: float = 1.0) -> Loops:
                  delay1=s1.delay_frames, delay2=s2.delay_frames, stages=cfg.run.stages)
 
 
-def _lines(tab: Tables, name: str, fx, fy, vel, weights) -> np.ndarray:
-    """``sum_l w_l tab(name)(f . v_l)`` per layer, shape (L, ...)."""
-    return np.stack([w * tab(name, fx * v[0] + fy * v[1]) for v, w in zip(vel, weights)])
+def _lines(tab: Tables, name: str, fx, fy, vel, weights, key: tuple | None = None
+           ) -> np.ndarray:
+    """``w_l tab(name)(f . v_l)`` per layer, shape (L, ...).  With ``key`` (naming the
+    frequencies ``fx, fy``: a :func:`_memo` key) where each ``f . v_l`` falls on the
+    tables' grid is kept (:meth:`Tables.index`: the same for every table and pass of a
+    configuration with these winds and this grid); the numbers are the same."""
+    if key is None:
+        return np.stack([w * tab(name, fx * v[0] + fy * v[1]) for v, w in zip(vel, weights)])
+    grid = (float(tab.f_hz[0]), float(tab.f_hz[-1]), tab.f_hz.size)
+    key = key + ("lines", grid, np.asarray(vel, float).tobytes())
+    idx = _memo(key, lambda: [tab.index(fx * v[0] + fy * v[1]) for v in vel])
+    y = getattr(tab, name)
+    rkey = key + (name, np.asarray(weights, float).tobytes())
+    hit = _LINES.get(rkey)             # the same table values: the same lines
+    if hit is not None and (hit[0] is y or np.array_equal(hit[0], y)):
+        return hit[1]
+    out = np.empty((len(idx),) + idx[0][0].shape)
+    for lay, (ix, w) in enumerate(zip(idx, weights)):
+        if w == 1.0:                    # w * x is x exactly
+            out[lay] = tab.at(name, ix)
+        else:
+            np.multiply(w, tab.at(name, ix), out=out[lay])
+    if len(_LINES) >= LINES_SIZE:
+        _LINES.clear()
+    _LINES[rkey] = (y, out)
+    return out
 
 
 @dataclass
@@ -193,14 +221,16 @@ def _stage1(cfg, geo, g: _Grid, tab: Tables, vel, wl, noise_psd1) -> _Stage1:
     w_sub = _von_karman(cfg, geo, "sub", lambda: np.hypot(g.sx, g.sy))
     c1s, c2s, c1, c2 = _regions(cfg, geo, g)
     res1 = wl[:, None, None, None] * w_sub[None]
-    res1[:, c1s] = _lines(tab, "h_stage1", g.sx[c1s], g.sy[c1s], vel, wl) * w_sub[c1s]
+    res1[:, c1s] = _lines(tab, "h_stage1", g.sx[c1s], g.sy[c1s], vel, wl,
+                          key=_spatial_key(cfg, geo) + ("c1s",)) * w_sub[c1s]
     alias1 = np.zeros(g.fx.shape)
     sh_alias = None
     if not cfg.run.anti_aliasing and cfg.stage1.wfs == "shack-hartmann":
         idx, gx, gy, wgt = _sh_alias_geometry(cfg, geo, g, c1)
         src = wgt * _von_karman(cfg, geo, "sh_alias", lambda: np.hypot(gx, gy))
-        meas = _lines(tab, "m1", gx, gy, vel, wl) * _lines(tab, "q1_alone", gx, gy, vel,
-                                                            np.ones_like(wl))
+        key = _spatial_key(cfg, geo) + ("sh_alias",)
+        meas = _lines(tab, "m1", gx, gy, vel, wl, key=key) * _lines(
+            tab, "q1_alone", gx, gy, vel, np.ones_like(wl), key=key)
         alias1.ravel()[idx] = np.sum(src[None] * meas, axis=(0, 1))
         sh_alias = (idx, gx, gy, src)
     return _Stage1(c1=c1, c2=c2, w_turb=w_sub.mean(-1), res1_layers=res1.mean(-1),
@@ -241,21 +271,28 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
     """The terms of the CAO residual PSD on the crop (turbulence per layer, SH aliasing
     and noise, pyramid aliasing and noise); outside stage 2's region the stage-1
     residual."""
-    a = cfg.atmosphere
     ng1_alone, ng1_cao, ng2 = noise_gains(loops)
     m = s1.sub_c2
-    sub = s1.res1_sub.copy()
-    sub[:, m] = _lines(tab, "h_cao", g.sx[m], g.sy[m], vel, wl) * atm.von_karman_psd(
-        np.hypot(g.sx[m], g.sy[m]), a.r0_m, a.L0_m)
-    res_layers = sub.mean(-1)
+    key = _spatial_key(cfg, geo) + ("c2s",)
+    # only the cells with a sub-point in stage 2's region change (the same numbers as
+    # the whole crop's sub-points copied, replaced there and averaged)
+    cells = _memo(key + ("cells",), lambda: np.flatnonzero(m.any(-1)))
+    n_s = m.shape[-1]
+    sub = s1.res1_sub.reshape(len(wl), -1, n_s)[:, cells]
+    sub[:, m.reshape(-1, n_s)[cells]] = _lines(tab, "h_cao", g.sx[m], g.sy[m], vel, wl,
+                                               key=key) * _von_karman(
+        cfg, geo, "c2s", lambda: np.hypot(g.sx[m], g.sy[m]))
+    res_layers = s1.res1_layers.copy()
+    res_layers.reshape(len(wl), -1)[:, cells] = sub.mean(-1)
     # stage-1 aliasing through the cascade inside stage 2's region
     alias1 = s1.alias1.copy()
     if s1.sh_alias is not None:
         idx, gx, gy, src = s1.sh_alias
         in2 = s1.c2.ravel()[idx]
         gx, gy, src = gx[:, in2], gy[:, in2], src[:, in2]
-        meas = _lines(tab, "m1", gx, gy, vel, wl) * _lines(tab, "q1_cao", gx, gy, vel,
-                                                            np.ones_like(wl))
+        key = _spatial_key(cfg, geo) + ("sh_alias_c2",)
+        meas = _lines(tab, "m1", gx, gy, vel, wl, key=key) * _lines(
+            tab, "q1_cao", gx, gy, vel, np.ones_like(wl), key=key)
         alias1.ravel()[idx[in2]] = np.sum(src[None] * meas, axis=(0, 1))
     noise1 = s1.noise1 * np.where(s1.c2, ng1_cao, ng1_alone)
     alias2 = _pyramid_aliasing(cfg, geo, g, s1, tab, vel, wl, ng1_alone, ng2)
@@ -290,8 +327,9 @@ def _pyramid_aliasing(cfg, geo, g: _Grid, s1: _Stage1, tab, vel, wl, ng1_alone, 
         return out
     idx, gx, gy, wgt, in1, ix, iy, inside = _pyramid_alias_geometry(cfg, geo, g, s1.c2)
     w_g = _von_karman(cfg, geo, "pyr_alias", lambda: np.hypot(gx, gy))
-    h1 = _lines(tab, "h_stage1", gx, gy, vel, wl)
-    q2 = _lines(tab, "q2", gx, gy, vel, np.ones_like(wl))
+    key = _spatial_key(cfg, geo) + ("pyr_alias",)
+    h1 = _lines(tab, "h_stage1", gx, gy, vel, wl, key=key)
+    q2 = _lines(tab, "q2", gx, gy, vel, np.ones_like(wl), key=key)
     turb = w_g * np.sum(np.where(in1[None], h1, wl[:, None, None]) * q2, axis=0)
     # non-turbulent stage-1 residual at g: nearest crop cell (ix, iy)
     h = g.k[-1]
@@ -501,8 +539,9 @@ def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> 
     prod = psfm.contrast_products(coro, psf, kappa, sci, geo.radius_lambda_d,
                                   geo.lambda_over_d_mas)
     nyq = 0.5 / tel.pixel_m
-    wfe_t = math.sqrt(atm.piston_removed_variance(a.r0_m, a.L0_m, tel.diameter_m,
-                                                  tel.obstruction_m, nyq)) * 1e9
+    wfe_t = math.sqrt(_memo(("piston_removed", a.r0_m, a.L0_m, tel.diameter_m,
+                             tel.obstruction_m, nyq), lambda: atm.piston_removed_variance(
+        a.r0_m, a.L0_m, tel.diameter_m, tel.obstruction_m, nyq))) * 1e9
     wfe1 = math.sqrt(res.variance_m2(res.w_stage1)) * 1e9
     wfe2 = math.sqrt(res.variance_m2(res.w_final)) * 1e9 if two else float("nan")
     worst = max(wfe1, wfe2) if two else wfe1
