@@ -135,8 +135,9 @@ def test_random_configurations_run_or_are_refused_in_one_line(tmp_path, monkeypa
 
 def test_sampler_covers_every_key():
     seen = {k for o in samples(20260617, 40) for k in o}
-    # keys are drawn 1-5 at a time: 40 samples cover most of them; over a few seeds, all
-    seen |= {k for s in range(1, 6) for o in samples(s, 40) for k in o}
+    # keys are drawn 1-5 at a time: 40 samples cover most of them; over a dozen seeds, all
+    # (with 89 keys, seeds 1-9 are needed: the draw is random, so keep a margin)
+    seen |= {k for s in range(1, 13) for o in samples(s, 40) for k in o}
     assert seen >= set(KEYS)
     flat = {f"{s.name}.{f.name}" for s in fields(SystemConfig)
             for f in fields(getattr(_DEFAULT, s.name))}
