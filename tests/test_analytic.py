@@ -163,6 +163,72 @@ def test_sh_centroid_gain_table(cache):
     assert geo.sh_optical_gain(0.0) == pytest.approx(geo.sh_og[0])
 
 
+def test_centroid_noise_moments_closed_form():
+    """centroid_noise_moments gives noise.sh_centroid_variance_px2 as a / N + b ron^2 /
+    N^2, for both estimators, on a displaced Gaussian spot."""
+    from caosweep.analytic.setup import centroid_noise_moments
+
+    x = np.arange(6) - 2.5
+    spot = np.exp(-((x[None, :] - 0.7) ** 2 + (x[:, None] + 0.3) ** 2) / 1.7)
+    spot = spot / spot.sum() * 0.9
+    energy = 0.9
+    for est, expected in (("expected-flux", np.array([energy])), ("cog", None)):
+        a, b = centroid_noise_moments(spot[None], expected)
+        for n, ron in ((30.0, 0.0), (30.0, 1.5), (400.0, 3.0)):
+            # the closed form per axis, averaged over x and y (the y axis is the transpose)
+            ref = 0.5 * (nz.sh_centroid_variance_px2(spot, n, ron, est, energy)
+                         + nz.sh_centroid_variance_px2(spot.T, n, ron, est, energy))
+            assert a / n + b * ron ** 2 / n ** 2 == pytest.approx(ref, rel=1e-12)
+
+
+def test_sh_centroid_noise_table_matches_monte_carlo(cache, rng):
+    """The SH centroid noise variance around a residual, relative to the flat spot's
+    (setup.sh_gain_table): 1 with no residual, growing with a small one (photons farther
+    from the window centre; read-out part unchanged for the expected-flux centroid); and the
+    model's factor (model.sh_noise_factor) at the residual of a stage-1 loop against a
+    Monte Carlo of the physical SH's noisy minus noise-free slopes around random screens of
+    that residual PSD, full lenslets, within 5 %."""
+    from caosweep.analytic.model import sh_noise_factor
+    from caosweep.analytic.setup import lenslet_variance_m2
+    from caosweep.engine.calibration import _build_wfs
+    from caosweep.optics.photometry import photons_per_subap_frame
+    from caosweep.optics.pupil import make_pupil
+
+    cfg = small(**{"run.stages": 1, "atmosphere.r0_m": 0.10, "stage1.gain": 0.5,
+                   "star.mag_I": 6.0})
+    geo = geometry(cfg, cache)
+    assert geo.sh_nv_photon[0] == pytest.approx(1.0) and geo.sh_nv_ron[0] == pytest.approx(1.0)
+    # rises with a small residual; at the largest ones light leaves the field stop (the
+    # expected-flux denominator is fixed), so it need not keep rising
+    assert geo.sh_nv_photon[1] > 1.05 and geo.sh_nv_photon.max() > 1.2
+    assert np.allclose(geo.sh_nv_ron, 1.0)                     # expected-flux: fixed
+    res = residual(cfg, geo)
+    d = cfg.telescope.diameter_m / cfg.stage1.n_subap
+    lv = lenslet_variance_m2(res.w_stage1, geo.freq_cpm, d, res.df_cpm)
+    assert res.sh_noise_factor == pytest.approx(sh_noise_factor(cfg, geo, lv), rel=0.02)
+    assert res.sh_noise_factor > 1.05
+    tel = cfg.telescope
+    pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px)
+    sh, _ = _build_wfs(cfg, pupil, 1)
+    n, nf = pupil.n, geo.n_fft
+    ph, ron = photons_per_subap_frame(cfg, 1), cfg.stage1.ron_e
+    full = np.isclose(sh.illumination[np.nonzero(sh.valid)], 1.0)
+    full = np.concatenate([full, full])
+
+    def noise_var(opd, k):
+        clean = sh.slopes(sh.frame(opd, ph), ph)
+        return np.mean([np.mean((sh.slopes(sh.frame(opd, ph, rng, ron), ph) - clean)[full]
+                                ** 2) for _ in range(k)])
+    flat = noise_var(np.zeros((n, n)), 400)
+    around = []
+    for _ in range(40):
+        c = (rng.standard_normal((nf, nf)) + 1j * rng.standard_normal((nf, nf))) \
+            * np.sqrt(res.w_stage1) * res.df_cpm
+        around.append(noise_var(np.real(np.fft.ifft2(c))[:n, :n] * nf * nf, 10))
+    assert float(np.mean(around)) / flat == pytest.approx(
+        sh_noise_factor(cfg, geo, lv), rel=0.05)
+
+
 def test_pyramid_optical_gain_table(cache):
     """The pyramid's optical gain around a residual, measured on the physical pyramid
     against the phase variances inside and outside stage 1's band: 1 for no residual,
@@ -346,7 +412,8 @@ def test_noise_gains_closed_forms():
 def test_sh_noise_term_in_the_pipeline(cache):
     """Stage 1 alone, static screens, no aliasing: the noise term is
     sigma_c^2 d^2 ng1 int_C1 d^2f / |K(f)|^2 (Rigaut et al. 1998 with the measured lenslet
-    response K; sigma_c the centroid noise over the SH centroid gain og1 around the residual,
+    response K; sigma_c the centroid noise around the residual (the flat spot's times the
+    noise factor) over the SH centroid gain og1 around the residual,
     ng1 at the gain 0.4 og1) with the piston filter, by polar integration (the piston cell
     excluded)."""
     from caosweep.analytic.model import _sh_sigma_px
@@ -356,8 +423,9 @@ def test_sh_noise_term_in_the_pipeline(cache):
     cfg = small(**base)
     got = _var_nm2(cfg, cache) - _var_nm2(small(**base, **{"run.noise": False}), cache)
     geo = geometry(cfg, cache)
-    og1 = residual(cfg, geo).sh_optical_gain
-    sig = _sh_sigma_px(cfg, geo) / og1
+    res = residual(cfg, geo)
+    og1 = res.sh_optical_gain
+    sig = _sh_sigma_px(cfg, geo) * math.sqrt(res.sh_noise_factor) / og1
     ng = noise_gains(Loops(1000.0, 4000.0, 0.4 * og1, 0.5, 2, 2, stages=1))[0]
     d = cfg.telescope.diameter_m / cfg.stage1.n_subap
     df = float(geo.freq_cpm[1])

@@ -17,7 +17,9 @@ inside the corrected field, cell centres elsewhere) the residual OPD PSD is
 The SH centroid gain falls when the residual broadens the spots: its ratio to the flat
 spot's, ``og1`` (measured once per geometry on the physical SH, :func:`setup.sh_gain_table`,
 against the residual's within-lenslet variance), multiplies the stage-1 loop gain and
-divides the SH noise (the reconstructor is calibrated on the flat spot); fixed point on the
+divides the SH noise (the reconstructor is calibrated on the flat spot); the broadened and
+displaced spots also raise the centroid noise variance (photons farther from the window
+centre: :func:`sh_noise_factor`, measured with the same screens); fixed point on the
 stage-1 residual.  The pyramid's optical gain OG multiplies the stage-2 loop gain (unless
 ``stage2.optical_gain_compensation``) and divides the pyramid noise: measured once per
 geometry on the physical pyramid against the residual phase variances at its wavelength
@@ -210,11 +212,29 @@ def _stage1(cfg, geo, g: _Grid, tab: Tables, vel, wl, noise_psd1) -> _Stage1:
 
 
 def _sh_sigma_px(cfg, geo) -> float:
-    """Centroid noise of one full lenslet [px RMS per frame and axis]."""
+    """Centroid noise of one full lenslet [px RMS per frame and axis] (flat spot)."""
     st = cfg.stage1
     n1 = photons_per_subap_frame(cfg, 1)
     return math.sqrt(nz.sh_centroid_variance_px2(geo.sh_spot, n1, st.ron_e,
                                                  st.sh.centroid, geo.sh_energy))
+
+
+def sh_noise_factor(cfg, geo, lenslet_var_m2: float) -> float:
+    """The SH centroid noise variance around a residual of within-lenslet OPD variance
+    ``lenslet_var_m2`` [m^2] relative to the flat spot's: ``(v_ph r_ph + v_ron r_ron) /
+    (v_ph + v_ron)`` with ``v_ph``, ``v_ron`` the photon and read-out parts of the flat
+    spot's variance (noise.sh_centroid_variance_px2 without and with the read-out noise)
+    and ``r_ph``, ``r_ron`` their ratios measured on the physical SH
+    (:meth:`setup.Geometry.sh_noise_ratio`)."""
+    st = cfg.stage1
+    n1 = photons_per_subap_frame(cfg, 1)
+    v_ph = nz.sh_centroid_variance_px2(geo.sh_spot, n1, 0.0, st.sh.centroid, geo.sh_energy)
+    v_all = nz.sh_centroid_variance_px2(geo.sh_spot, n1, st.ron_e, st.sh.centroid,
+                                        geo.sh_energy)
+    if not (math.isfinite(v_all) and v_all > 0):
+        return 1.0
+    r_ph, r_ron = geo.sh_noise_ratio(lenslet_var_m2)
+    return (v_ph * r_ph + (v_all - v_ph) * r_ron) / v_all
 
 
 def sh_noise_psd(cfg, geo, fx, fy, k2=None) -> np.ndarray:
@@ -334,7 +354,9 @@ class Residual:
     ``aliasing2``, ``noise2``), for stage 1 and the final residual; optical_gain : the
     pyramid OG used; sh_optical_gain : the SH centroid gain around the stage-1 residual
     relative to the flat spot's (multiplies the stage-1 loop gain; the noise divided by
-    its square); df_cpm : grid pitch; piston_weight : ``1 - piston_filter``;
+    its square); sh_noise_factor : the SH centroid noise variance around the stage-1
+    residual relative to the flat spot's (:func:`sh_noise_factor`); df_cpm : grid pitch;
+    piston_weight : ``1 - piston_filter``;
     w_turbulence : the turbulence PSD on the full grid.
     """
 
@@ -348,6 +370,7 @@ class Residual:
     piston_weight: np.ndarray
     half_width_px: int
     w_turbulence: np.ndarray
+    sh_noise_factor: float = 1.0
 
     def variance_m2(self, w_full: np.ndarray) -> float:
         """Piston-removed variance of a full-grid PSD [m^2]."""
@@ -386,28 +409,31 @@ def _stage1_key(cfg: SystemConfig, geo: Geometry) -> tuple:
 
 
 def _stage1_part(cfg, geo, g: _Grid, vel, wl, f_max, n_psd1, full_turb, h):
-    """The stage-1 residual at the fixed point of the SH centroid gain: (og1, the
-    _Stage1, its terms, its PSD on the full grid), or None if the loop is unstable."""
+    """The stage-1 residual at the fixed point of the SH centroid gain and noise around
+    it: (og1, the _Stage1, its terms, its PSD on the full grid, the noise factor
+    :func:`sh_noise_factor`), or None if the loop is unstable."""
     tel = cfg.telescope
-    og1 = 1.0
+    og1 = nf1 = 1.0
     sh = cfg.stage1.wfs == "shack-hartmann"
     for _ in range(SH_OG_ITERATIONS if sh else 1):   # fixed point of the SH centroid gain
         loops = _loops(cfg, 1.0, og1)
         if not loops.stable():
             return None
         tab = make_tables(loops, f_max)
-        s1 = _stage1(cfg, geo, g, tab, vel, wl, n_psd1 / og1 ** 2)
+        s1 = _stage1(cfg, geo, g, tab, vel, wl, n_psd1 * nf1 / og1 ** 2)
         terms1 = {"turbulence": s1.res1_layers, "fitting": s1.fitting,
                   "aliasing1": s1.alias1, "noise1": s1.noise1 * noise_gains(loops)[0]}
         w1_full = _embed(full_turb, terms1["turbulence"].sum(0) + _fast(terms1), h)
         if not sh:
             break
-        new = geo.sh_optical_gain(lenslet_variance_m2(
-            w1_full, geo.freq_cpm, tel.diameter_m / cfg.stage1.n_subap, g.df))
-        done, og1 = abs(new - og1) < OG_TOL, new
+        lv = lenslet_variance_m2(w1_full, geo.freq_cpm, tel.diameter_m / cfg.stage1.n_subap,
+                                 g.df)
+        new, new_nf = geo.sh_optical_gain(lv), sh_noise_factor(cfg, geo, lv)
+        done = abs(new - og1) < OG_TOL and abs(new_nf - nf1) < OG_TOL
+        og1, nf1 = new, new_nf
         if done:
             break
-    return og1, s1, terms1, w1_full
+    return og1, s1, terms1, w1_full, nf1
 
 
 def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
@@ -438,7 +464,7 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
         cfg, geo, g, vel, wl, f_max, n_psd1, full_turb, h))
     if st1 is None:
         return None
-    og1, s1, terms1, w1_full = st1
+    og1, s1, terms1, w1_full, nf1 = st1
     og, terms, w_full = 1.0, terms1, w1_full
     if cfg.run.stages == 2:
         lam2 = BANDS_M[cfg.beam.band(2)][0]
@@ -471,7 +497,7 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
                 if done:
                     break
     return Residual(w_stage1=w1_full, w_final=w_full, terms1=terms1, terms=terms,
-                    optical_gain=og, sh_optical_gain=og1, df_cpm=g.df,
+                    optical_gain=og, sh_optical_gain=og1, sh_noise_factor=nf1, df_cpm=g.df,
                     piston_weight=piston_w, half_width_px=h, w_turbulence=full_turb)
 
 

@@ -24,7 +24,7 @@ from caosweep.optics.pupil import make_pupil
 from caosweep.optics.science import make_science_camera
 
 #: Bump when the set-up changes, to invalidate old caches.
-SETUP_VERSION = 5
+SETUP_VERSION = 6
 #: Step of the grid of spatial frequencies on which the SH lenslet response is measured
 #: [cycles per lenslet].
 SH_PROBE_STEP = 0.125
@@ -69,7 +69,9 @@ class Geometry:
     within-lenslet variance (:meth:`sh_optical_gain`); pyr_og_var_rad2, pyr_og : the
     pyramid's optical gain (pyr_og[i, j]) against the residual phase variances at its
     wavelength inside (pyr_og_var_rad2[i]) and outside (pyr_og_high_rad2[j]) stage 1's
-    band (:meth:`pyramid_optical_gain`).
+    band (:meth:`pyramid_optical_gain`); sh_nv_photon, sh_nv_ron : the photon and
+    read-out parts of the SH centroid noise variance around a residual, relative to the
+    flat spot's, on the same abscissa (:meth:`sh_noise_ratio`).
     """
 
     n_fft: int
@@ -96,6 +98,8 @@ class Geometry:
     pyr_og_var_rad2: np.ndarray
     pyr_og_high_rad2: np.ndarray
     pyr_og: np.ndarray
+    sh_nv_photon: np.ndarray
+    sh_nv_ron: np.ndarray
     key: str = ""
 
     def pyramid_optical_gain(self, var_in_rad2: float, var_out_rad2: float = 0.0) -> float:
@@ -121,6 +125,13 @@ class Geometry:
         OPD variance ``lenslet_var_m2`` [m^2] (:func:`lenslet_variance_m2`), interpolated
         in the table measured by :func:`sh_gain_table`."""
         return float(np.interp(lenslet_var_m2, self.sh_og_var_m2, self.sh_og))
+
+    def sh_noise_ratio(self, lenslet_var_m2: float) -> tuple[float, float]:
+        """(photon, read-out) parts of the SH centroid noise variance around a residual
+        of within-lenslet OPD variance ``lenslet_var_m2`` [m^2], each relative to the flat
+        spot's (interpolated in the table of :func:`sh_gain_table`)."""
+        return (float(np.interp(lenslet_var_m2, self.sh_og_var_m2, self.sh_nv_photon)),
+                float(np.interp(lenslet_var_m2, self.sh_og_var_m2, self.sh_nv_ron)))
 
     def sh_response(self, fx, fy) -> tuple[np.ndarray, np.ndarray]:
         """The measured lenslet response ``(Kx, Ky)`` [px per m of OPD amplitude] at
@@ -245,7 +256,15 @@ def sh_gain_table(cfg: SystemConfig, sh, pupil, freq_cpm, df_cpm, gain_flat: flo
     full lenslets, divided by the flat spot's gain) for residual screens of the reference
     shape ``W_ref`` (von Karman, r0 = 0.157 m, L0 = 25 m, outside the SH band; 0.1 of it
     inside) scaled by :data:`SH_GAIN_SCALES`; :data:`SH_GAIN_SCREENS` random screens per
-    scale.  Returns (within-lenslet variance [m^2], relative gain), increasing variance."""
+    scale.  Returns (within-lenslet variance [m^2], relative gain), increasing variance.
+
+    Also the centroid *noise* around the residual, from the same noise-free frames: the
+    photon and read-out parts of the first-order variance of the configured estimator
+    (:func:`centroid_noise_moments`) averaged over the full lenslets and both axes,
+    relative to the flat spot's.  A broadened or displaced spot puts its photons on pixels
+    farther from the window centre, so the photon part grows (the variance of
+    ``sum v_i x_i`` is ``sum N s_i x_i^2`` for Poisson pixels); returned as two more
+    arrays, (var, gain, photon ratio, read-out ratio)."""
     from caosweep.analytic.atmosphere import von_karman_psd
 
     d = cfg.telescope.diameter_m / cfg.stage1.n_subap
@@ -260,19 +279,53 @@ def sh_gain_table(cfg: SystemConfig, sh, pupil, freq_cpm, df_cpm, gain_flat: flo
     ramp = np.broadcast_to(x[None, :] * tilt, (n, n))
     full = np.isclose(sh.illumination[np.nonzero(sh.valid)], 1.0)
     rng = np.random.default_rng(rng_seed)
-    var, gain = [], []
+    expected = None
+    if cfg.stage1.sh.centroid == "expected-flux" and sh.expected_flux is not None:
+        expected = np.asarray(sh.expected_flux)[full]
+    var, gain, nv = [], [], []
     for alpha in SH_GAIN_SCALES:
         amp = np.sqrt(alpha * w_ref) * df_cpm
-        vals = []
+        vals, moms = [], []
         for _ in range(SH_GAIN_SCREENS if alpha > 0 else 1):
             c = (rng.standard_normal((nf, nf)) + 1j * rng.standard_normal((nf, nf))) * amp
             opd = np.real(np.fft.ifft2(c))[:n, :n] * nf * nf
             sp = sh.slopes(sh.frame(opd + ramp, 1.0), 1.0)
             sm = sh.slopes(sh.frame(opd - ramp, 1.0), 1.0)
             vals.append(np.mean(((sp - sm)[:sh.n_valid] / 2)[full]) / sh.tilt_to_pixels(tilt))
+            moms.append(centroid_noise_moments(sh.frame(opd, 1.0)[full], expected))
         var.append(lenslet_variance_m2(alpha * w_ref, freq_cpm, d, df_cpm))
         gain.append(float(np.mean(vals)) / gain_flat)
-    return np.array(var), np.array(gain)
+        nv.append(np.mean(moms, axis=0))
+    nv = np.array(nv)
+    return np.array(var), np.array(gain), nv[:, 0] / nv[0, 0], nv[:, 1] / nv[0, 1]
+
+
+def centroid_noise_moments(spots: np.ndarray, expected_flux: np.ndarray | None = None
+                           ) -> tuple[float, float]:
+    """The photon and read-out coefficients ``(a, b)`` of the first-order centroid noise
+    variance ``Var c = a / N + b ron^2 / N^2`` [px^2] (N photons per lenslet), averaged
+    over the lenslets ``spots`` (k, p, p) (per photon) and both axes: for the
+    expected-flux centroid ``c = sum v_i x_i / (N E)`` (``E`` = ``expected_flux``, the
+    flat spot's window energy per photon), ``a = sum s_i x_i^2 / E^2``, ``b = sum x_i^2 /
+    E^2`` with ``x_i`` from the window centre (:func:`noise.sh_centroid_variance_px2`);
+    for the centre of gravity (``expected_flux`` None) the same with ``x_i - xbar`` and
+    ``sum s_i`` (first order; Rousset 1999)."""
+    k, p, _ = spots.shape
+    x = np.arange(p) - (p - 1) / 2.0
+    a = b = 0.0
+    for s, w in ((spots, x[None, None, :]), (spots, x[None, :, None])):   # x then y
+        xx = np.broadcast_to(w, s.shape)
+        if expected_flux is not None:
+            e2 = np.asarray(expected_flux, float) ** 2
+            a += float(np.mean(np.sum(s * xx ** 2, axis=(1, 2)) / e2))
+            b += float(np.mean(np.sum(xx ** 2, axis=(1, 2)) / e2))
+        else:
+            tot = s.sum(axis=(1, 2))
+            xbar = np.sum(s * xx, axis=(1, 2)) / tot
+            dx = xx - xbar[:, None, None]
+            a += float(np.mean(np.sum(s * dx ** 2, axis=(1, 2)) / tot ** 2))
+            b += float(np.mean(np.sum(dx ** 2, axis=(1, 2)) / tot ** 2))
+    return a / 2.0, b / 2.0
 
 
 def stage1_band(cfg: SystemConfig, freq_cpm) -> np.ndarray:
@@ -400,16 +453,18 @@ def build_geometry(cfg: SystemConfig) -> Geometry:
         sh, _ = _build_wfs(cfg, pupil, 1)
         spot, energy, gain = _sh_constants(sh, pupil)
         axis, kx, ky = sh_lenslet_response(cfg)
-        og_var, og = sh_gain_table(cfg, sh, pupil, np.fft.fftfreq(nf, pupil.pixel_m),
-                                   1.0 / (nf * pupil.pixel_m), gain)
+        og_var, og, nv_ph, nv_ron = sh_gain_table(cfg, sh, pupil,
+                                                  np.fft.fftfreq(nf, pupil.pixel_m),
+                                                  1.0 / (nf * pupil.pixel_m), gain)
         arrays.update(sh_spot=spot, sh_energy=energy, sh_gain=gain,
                       sh_pixel_rad=sh.pixel_scale_rad, sh_k_cpm=axis, sh_kx=kx, sh_ky=ky,
-                      sh_og_var_m2=og_var, sh_og=og)
+                      sh_og_var_m2=og_var, sh_og=og, sh_nv_photon=nv_ph, sh_nv_ron=nv_ron)
     else:
         arrays.update(sh_spot=np.zeros((1, 1)), sh_energy=np.nan, sh_gain=np.nan,
                       sh_pixel_rad=np.nan, sh_k_cpm=np.array([-1.0, 1.0]),
                       sh_kx=np.zeros((2, 2), complex), sh_ky=np.zeros((2, 2), complex),
-                      sh_og_var_m2=np.array([0.0, 1.0]), sh_og=np.ones(2))
+                      sh_og_var_m2=np.array([0.0, 1.0]), sh_og=np.ones(2),
+                      sh_nv_photon=np.ones(2), sh_nv_ron=np.ones(2))
     if cfg.stage2.wfs == "pyramid":
         pyr, _ = _build_wfs(cfg, pupil, 2)
         t, probes, s2a, s2d = _pyramid_constants(pyr, pupil)
