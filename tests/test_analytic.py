@@ -520,6 +520,53 @@ def test_single_sinusoid_gives_two_speckles(cache):
 
 # ---- the job ------------------------------------------------------------------------------
 
+def test_coronagraph_matches_a_monte_carlo_of_the_physical_camera(cache):
+    """psf.images' perfect coronagraph (the per-frame projection of Cavarroc et al. 2006,
+    exact for Gaussian phase) against the mean of the physical camera's
+    (optics.science.reference_images) coronagraphic images of 400 random screens of the same
+    discrete PSD (a steep ``|f|^-11/3`` one, 0.3 rad^2): within 4 % at 2-8 lambda/D, where
+    the mean-field subtraction ``DFT[acorr (G - exp(-B(0)))]`` is 30-40 % high at 4-6."""
+    from caosweep.optics.pupil import make_pupil
+    from caosweep.optics.science import contrast_curve, make_science_camera
+
+    cfg = small()
+    geo = geometry(cfg, cache)
+    tel, sci = cfg.telescope, cfg.science
+    pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px)
+    cam = make_science_camera(pupil, sci.wavelength_m, sci.sampling_px_per_lambda_d,
+                              sci.field_lambda_d)
+    nf, n, f = geo.n_fft, pupil.n, geo.freq_cpm
+    df = float(f[1])
+    fy, fx = np.meshgrid(f, f, indexing="ij")
+    r = np.hypot(fx, fy)
+    k2 = (2 * np.pi / sci.wavelength_m) ** 2
+    shape = np.where(r > 0, np.where(r > 0, r, 1.0) ** (-11 / 3), 0.0)
+    w = shape / (shape.sum() * df ** 2 * k2) * 0.3
+    _, coro, b0 = psfm.images(w, df, sci.wavelength_m, geo)
+    assert b0 == pytest.approx(0.3, rel=1e-9)
+    rng = np.random.default_rng(2)
+    acc = 0.0
+    for _ in range(400):
+        c = (rng.standard_normal((nf, nf)) + 1j * rng.standard_normal((nf, nf))) \
+            * np.sqrt(w) * df
+        acc = acc + cam.reference_images(np.real(np.fft.ifft2(c))[:n, :n] * nf * nf)[1]
+    seps = (2.0, 3.0, 4.0, 6.0, 8.0)
+
+    def curve(img):
+        sep, _, mean = contrast_curve(img, 1.0, geo.radius_lambda_d,
+                                      width_lambda_d=sci.annulus_width_lambda_d,
+                                      r_max_lambda_d=sci.field_lambda_d)
+        return np.interp(seps, sep, mean)
+    mc = curve(acc / 400)
+    assert np.allclose(curve(coro) / mc, 1.0, atol=0.04)
+    b = np.fft.ifft2(w).real * nf * nf * df * df * k2
+    h = geo.half_width_px
+    idx = np.arange(-h, h + 1) % nf
+    mean_field = (np.fft.fft2(geo.acorr * (np.exp(b - b0) - np.exp(-b0))).real
+                  / geo.n_valid ** 2)[np.ix_(idx, idx)]
+    assert np.max(curve(mean_field) / mc) > 1.25
+
+
 def test_simulate_returns_the_physical_json_keys(cache):
     from caosweep.engine.result import JobResult
 

@@ -5,13 +5,24 @@ For a stationary Gaussian residual phase of covariance ``B(r)`` (``B(r) = int W(
 exp(2 pi i f.r) d^2f (2 pi / lambda)^2``) the long-exposure field correlation over the
 pupil ``A`` is ``<E(x + r) E*(x)> = A(x + r) A(x) exp(B(r) - B(0))`` (Roddier 1981), so
 
-    PSF(k)  = DFT[ acorr_A(r) exp(B(r) - B(0)) ](k) / (sum A)^2
-    coro(k) = DFT[ acorr_A(r) (exp(B(r) - B(0)) - exp(-B(0))) ](k) / (sum A)^2
+    PSF(k)  = DFT[ acorr_A(r) G(r) ](k) / (sum A)^2,    G = exp(B(r) - B(0)).
 
-the second with the perfect coronagraph of Cavarroc et al. (2006) removing the coherent
-field ``c A``, ``|c|^2 = exp(-B(0))`` taken at its mean (module ``optics.science``: same
-pixels, same normalisation to the diffraction-limited peak).  To first order coro is the
-pupil-convolved PSD, ``W(f) / S`` in units of the peak (Guyon 2005).
+The perfect coronagraph of Cavarroc et al. (2006) removes, in every short exposure, the
+field's projection on the pupil, ``E_c = E - c A`` with ``c = sum A E / S2`` (``S2 = sum
+A^2``; module ``optics.science``, the physical camera: same pixels, same normalisation to
+the diffraction-limited peak).  Its long exposure ``<|E^ - c A^|^2>`` is, for the same
+Gaussian phase, exactly (``<exp(i(phi(r') - phi(r)))> = G(r' - r)``)
+
+    coro(k) = [ DFT[acorr_A G] - 2 Re(conj(V) A^) / S2 + (sum A^2 u / S2^2) |A^|^2 ] / (sum A)^2
+    u = A^2 * G  (convolution over the pupil),   V = DFT[A u],   A^ = DFT[A],
+
+the per-frame projection (to first order it removes the piston of each frame: the image
+is ``int W(f) |A^(k - f) - A^(k) A^(-f) / S|^2 df`` over ``S^2``, the pupil-convolved PSD
+``W / S`` far from the core, Guyon 2005).  The mean-field subtraction ``DFT[acorr_A (G -
+exp(-B(0)))]`` (removing only ``|<c>|^2 |A^|^2``) would leave each frame's piston and the
+fluctuation of ``c`` in the image: 5 % above this at 2 lambda/D for a noise-like
+``|f|^-2`` PSD, up to 13 % at 4 lambda/D for a steep servo-lag one (tested against a
+Monte Carlo of the physical camera).
 
 Speckle noise of a finite exposure T (the annulus standard deviation of the physical path
 contains it): the halo is a circular Gaussian field, so a short-exposure pixel has
@@ -55,9 +66,16 @@ def images(w_opd: np.ndarray, df_cpm: float, wavelength_m: float, geo
     b = np.fft.ifft2(w_opd).real * (n * n * df_cpm * df_cpm * k2)
     b0 = float(b[0, 0])
     e = np.exp(b - b0)
-    norm = float(geo.n_valid) ** 2
-    psf = np.fft.fft2(geo.acorr * e).real / norm
-    coro = np.fft.fft2(geo.acorr * (e - np.exp(-b0))).real / norm
+    a = geo.amplitude
+    norm = float(np.sum(a)) ** 2
+    s2 = float(np.sum(a * a))
+    full = np.fft.fft2(geo.acorr * e).real
+    psf = full / norm
+    fa = np.fft.fft2(a)
+    u = np.fft.ifft2(np.fft.fft2(a * a) * np.fft.fft2(e)).real     # (A^2 * G)(r)
+    v = np.fft.fft2(a * u)
+    coro = (full - 2.0 * np.real(np.conj(v) * fa) / s2
+            + float(np.sum(a * a * u)) / s2 ** 2 * np.abs(fa) ** 2) / norm
     idx = np.arange(-geo.half_width_px, geo.half_width_px + 1) % n
     sel = np.ix_(idx, idx)
     return psf[sel], np.maximum(coro[sel], 0.0), b0

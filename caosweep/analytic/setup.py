@@ -24,7 +24,7 @@ from caosweep.optics.pupil import make_pupil
 from caosweep.optics.science import make_science_camera
 
 #: Bump when the set-up changes, to invalidate old caches.
-SETUP_VERSION = 6
+SETUP_VERSION = 7
 #: Step of the grid of spatial frequencies on which the SH lenslet response is measured
 #: [cycles per lenslet].
 SH_PROBE_STEP = 0.125
@@ -71,7 +71,9 @@ class Geometry:
     wavelength inside (pyr_og_var_rad2[i]) and outside (pyr_og_high_rad2[j]) stage 1's
     band (:meth:`pyramid_optical_gain`); sh_nv_photon, sh_nv_ron : the photon and
     read-out parts of the SH centroid noise variance around a residual, relative to the
-    flat spot's, on the same abscissa (:meth:`sh_noise_ratio`).
+    flat spot's, on the same abscissa (:meth:`sh_noise_ratio`); amplitude : (n_fft,
+    n_fft) the pupil amplitude at [:n, :n] of the science FFT grid (the perfect
+    coronagraph's projection, :func:`caosweep.analytic.psf.images`).
     """
 
     n_fft: int
@@ -100,6 +102,7 @@ class Geometry:
     pyr_og: np.ndarray
     sh_nv_photon: np.ndarray
     sh_nv_ron: np.ndarray
+    amplitude: np.ndarray
     key: str = ""
 
     def pyramid_optical_gain(self, var_in_rad2: float, var_out_rad2: float = 0.0) -> float:
@@ -481,7 +484,7 @@ def build_geometry(cfg: SystemConfig) -> Geometry:
                     lambda_over_d_mas=cam.lambda_over_d_mas, pyr_transmitted=t,
                     pyr_probe_cpm=probes, pyr_s2_axis=s2a, pyr_s2_diag=s2d,
                     pyr_og_var_rad2=og_var, pyr_og_high_rad2=og_high, pyr_og=og,
-                    key=setup_key(cfg), **arrays)
+                    amplitude=a, key=setup_key(cfg), **arrays)
 
 
 _MEMO: dict[str, Geometry] = {}
