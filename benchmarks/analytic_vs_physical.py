@@ -51,11 +51,19 @@ GAIN_SEARCH1 = (0.1, 0.3, 0.5)
 GAIN_SEARCH2 = (0.05, 0.2, 0.5)
 
 
+#: The order in which the full grid is run (the most informative first: a loaded machine
+#: may not finish it).
+PRIORITY = [(0.157, 7.0, "grey", 1), (0.157, 7.0, "grey", 2), (0.10, 7.0, "grey", 1),
+            (0.10, 7.0, "grey", 2), (0.157, 7.0, "dichroic", 1), (0.157, 7.0, "dichroic", 2),
+            (0.157, 3.0, "grey", 2), (0.157, 10.0, "grey", 2), (0.157, 3.0, "grey", 1),
+            (0.157, 10.0, "grey", 1), (0.10, 7.0, "dichroic", 1), (0.10, 7.0, "dichroic", 2)]
+
+
 def full_grid():
-    """The issue's grid, the grey I = 7 cases first (the most informative), dichroic last."""
-    grid = list(itertools.product(("grey", "dichroic"), (7.0, 3.0, 10.0), (0.157, 0.10),
-                                  (1, 2)))
-    return [(r0, mag, beam, st) for beam, mag, r0, st in grid]
+    """The issue's grid (24 cases), in the order of PRIORITY, then the rest."""
+    grid = [(r0, mag, beam, st) for beam, mag, r0, st in itertools.product(
+        ("grey", "dichroic"), (7.0, 3.0, 10.0), (0.157, 0.10), (1, 2))]
+    return PRIORITY + [c for c in grid if c not in PRIORITY]
 
 
 def optimal_gains(case, duration_s, burn_in_s, seed) -> tuple[float, float]:
@@ -182,8 +190,13 @@ def load_store(path: Path) -> dict:
 
 
 def save_store(path: Path, store: dict) -> None:
+    """Write ``store`` merged over what the file holds now (another process may have added
+    runs since it was read)."""
+    disk = load_store(path)
+    for k in ("gains", "runs"):
+        store[k] = {**disk[k], **store[k]}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
     tmp.write_text(json.dumps(store))
     tmp.replace(path)
 
@@ -199,6 +212,8 @@ def main(argv=None) -> int:  # noqa: C901
     ap.add_argument("--regain", action="store_true", help="recompute the stored gains")
     ap.add_argument("--analytic-only", action="store_true",
                     help="only the cases whose physical run is stored")
+    ap.add_argument("--markdown", action="store_true",
+                    help="also print a markdown row per case (docs/ANALYTIC.md's table)")
     args = ap.parse_args(argv)
     from caosweep.analytic import simulate as analytic
     from caosweep.analytic.model import residual
@@ -215,9 +230,12 @@ def main(argv=None) -> int:  # noqa: C901
     print("case | WFE1 a/p | WFE a/p | contrast_mean a/p at " +
           " ".join(f"{s:g}" for s in SEPARATIONS) + " lambda/D", flush=True)
     n_out = n_done = 0
+    rows = []
     for base in grid:
         gkey = json.dumps([base, args.duration, args.burn_in, args.seed])
         if args.regain or gkey not in store["gains"]:
+            if args.analytic_only:      # writes nothing: a running grid may own the file
+                continue
             store["gains"][gkey] = list(optimal_gains(base, args.duration, args.burn_in,
                                                       args.seed))
             save_store(path, store)
@@ -248,6 +266,16 @@ def main(argv=None) -> int:  # noqa: C901
         bad = abs(rw - 1) > WFE_TARGET or any(not (1 / CONTRAST_TARGET <= r <= CONTRAST_TARGET)
                                               for r in rc)
         n_out += bad
+        st = "CAO" if case[3] == 2 else "stage 1"
+        beam = "80/20" if case[2] == "grey" else "dichroic"
+        rows.append(f"| r0 {case[0]:g}, I {case[1]:g}, {beam}, {st}, g {case[4]:g}"
+                    + (f" / {case[5]:g}" if case[3] == 2 else "") + (" *" if bad else "")
+                    + f" | {a['wfe_stage1_nm']:.0f} / {p['wfe_stage1_nm']:.0f} | "
+                    + f"{a['wfe_nm']:.0f} / {p['wfe_nm']:.0f} ({rw:.2f}) | "
+                    + " | ".join(f"**{r:.2f}**" if not (1 / CONTRAST_TARGET <= r
+                                                         <= CONTRAST_TARGET) else f"{r:.2f}"
+                                 for r in rc)
+                    + " | " + " ".join(f"{r:.2f}" for r in rs) + " |")
         print(f"{case_name(case)} | {a['wfe_stage1_nm']:.0f}/{p['wfe_stage1_nm']:.0f} "
               f"({r1:.2f}) | {a['wfe_nm']:.0f}/{p['wfe_nm']:.0f} ({rw:.2f}) | "
               + " ".join(f"{r:.2f}" for r in rc) + (" *" if bad else "")
@@ -270,6 +298,12 @@ def main(argv=None) -> int:  # noqa: C901
                   + "; azimuthal std of the mean image a/p: "
                   + " ".join(f"{x / y:.2f}" for x, y in zip(sa, sp)), flush=True)
     print(f"# {n_out} of {n_done} cases outside the targets (*)")
+    if args.markdown:
+        print("| case | WFE stage 1 a / p [nm] | WFE final a / p [nm] | "
+              + " | ".join(f"C({s:g})" for s in SEPARATIONS) + " | std a/p at "
+              + ", ".join(f"{s:g}" for s in SEPARATIONS) + " |")
+        print("|---" * (4 + len(SEPARATIONS)) + "|")
+        print("\n".join(rows))
     return 0
 
 
