@@ -54,10 +54,11 @@ bench: $(STAMP)
 	$(PY) benchmarks/run.py
 	$(PY) benchmarks/throughput.py
 
-# The analytic tier against the physical path (docs/ANALYTIC.md): 6 grey cases with 0.4 s
-# physical runs by default (minutes; `--grid full --duration 2` is the issue's grid, hours).
+# The analytic tier against the physical path (docs/ANALYTIC.md): the issue's grid (24 cases,
+# 2-s physical runs: hours on two cores; the physical runs are stored in
+# results/analytic_vs_physical.json and reused, so a re-run computes only what is missing).
 validate-analytic: $(STAMP)
-	$(PY) benchmarks/analytic_vs_physical.py
+	$(PY) benchmarks/analytic_vs_physical.py --grid full --duration 2 --burn-in 0.1 --markdown
 
 # cao-sweep beside a peer code (OOPAO) on the same configuration: stage 1 alone and the CAO at
 # I = 5, r0 = 0.157 m, grey 80/20, gains 0.5/0.5 (docs/VALIDATION.md).  Its own venv, so the
