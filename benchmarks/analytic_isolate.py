@@ -14,6 +14,8 @@ Subcommands (full-size system, grey 80/20; minutes each on a loaded machine):
   in-band / out-of-band variances, of ``f^-2`` per region (stage 2's control region, the
   rest of stage 1's band, beyond) with the residual's variances, and with the split at the
   pyramid's own band;
+* ``og-frequency [r0 mag]``: the pyramid's optical gain per probe frequency around screens
+  of the model's final CAO residual;
 * ``compensation``: the model's CAO with the stage-2 reconstructor compensated by a fixed
   ``c`` (effective gain ``g2 OG / c``, noise ``/ OG^2``) at r0 0.157, I 7.41.
 """
@@ -137,6 +139,50 @@ def edge_noise():
           f"{v.mean() / v[full].mean():.3f}")
 
 
+def og_frequency(r0=0.10, mag=7.0):
+    """The pyramid's optical gain per probe frequency (the table's 4 x 2 probes) around
+    screens of the model's final CAO residual (g 0.5 / 0.5) and on the flat wavefront."""
+    import numpy as np
+
+    from caosweep.analytic.model import residual
+    from caosweep.analytic.setup import PYRAMID_GAIN_PROBES, PYRAMID_PROBE_RAD, geometry
+    from caosweep.engine.calibration import _build_wfs
+    from caosweep.optics.pupil import make_pupil
+    cfg = _cfg(r0, mag, **{"run.stages": 2, "stage1.gain": 0.5, "stage2.gain": 0.5})
+    geo = geometry(cfg)
+    res = residual(cfg, geo)
+    tel = cfg.telescope
+    pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px)
+    pyr, _ = _build_wfs(cfg, pupil, 2)
+    n, nf, df = pupil.n, geo.n_fft, res.df_cpm
+    x = (np.arange(n) - (n - 1) / 2.0) * pupil.pixel_m
+    xx, yy = np.meshgrid(x, x)
+    fc = (cfg.stage2.n_act - 1) / (2 * tel.diameter_m)
+    amp = PYRAMID_PROBE_RAD * pyr.wavelength_m / (2 * np.pi)
+    freqs = [fc * math.sqrt((j + 0.5) / PYRAMID_GAIN_PROBES) for j in range(PYRAMID_GAIN_PROBES)]
+    dirs = ((1.0, 0.0), (math.sqrt(0.5), math.sqrt(0.5)))
+    probes = [amp * np.cos(2 * np.pi * f * (ux * xx + uy * yy)) for ux, uy in dirs for f in freqs]
+
+    def responses(opd):
+        return [(pyr.signal(pyr.images(opd + p)) - pyr.signal(pyr.images(opd - p)))
+                / (2 * amp) for p in probes]
+    flat = responses(np.zeros((n, n)))
+    rng = np.random.default_rng(8)
+    w = res.w_final.copy()
+    w[0, 0] = 0.0
+    vals = []
+    for _ in range(4):
+        c = (rng.standard_normal((nf, nf)) + 1j * rng.standard_normal((nf, nf))) \
+            * np.sqrt(w) * df
+        opd = np.real(np.fft.ifft2(c))[:n, :n] * nf * nf
+        vals.append([np.dot(d0, d) / np.dot(d0, d0) for d0, d in zip(flat, responses(opd))])
+    v = np.mean(vals, axis=0).reshape(2, -1)
+    print(f"r0 {r0} I {mag}: model OG {res.optical_gain:.3f}; measured mean {v.mean():.3f}")
+    for j, f in enumerate(freqs):
+        print(f"  probe {f * tel.diameter_m:.2f} cycles/pupil: OG x {v[0, j]:.3f}, "
+              f"diagonal {v[1, j]:.3f}", flush=True)
+
+
 def og_shape(r0=0.157, mag=7.41):  # noqa: C901
     import numpy as np
 
@@ -252,7 +298,8 @@ def compensation():
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     cmds = {"sh-noise": sh_noise, "sh-response": sh_response, "edge-noise": edge_noise,
-            "og-shape": og_shape, "compensation": compensation}
+            "og-shape": og_shape, "og-frequency": og_frequency,
+            "compensation": compensation}
     if not argv or argv[0] not in cmds:
         print(__doc__)
         return 2
