@@ -46,6 +46,21 @@ import numpy as np
 
 from caosweep.optics.science import ANNULI_LAMBDA_D, annulus_mask, contrast_curve
 
+_PUPIL_MEMO: dict = {}
+
+
+def _pupil_transforms(geo) -> tuple:
+    """(A, A^2, DFT[A], DFT[A^2], (sum A)^2, sum A^2) of the geometry's pupil, kept per
+    geometry."""
+    key = (geo.key, id(geo))
+    if key not in _PUPIL_MEMO:
+        if len(_PUPIL_MEMO) > 8:
+            _PUPIL_MEMO.clear()
+        a = geo.amplitude
+        _PUPIL_MEMO[key] = (a, a * a, np.fft.fft2(a), np.fft.fft2(a * a),
+                            float(np.sum(a)) ** 2, float(np.sum(a * a)))
+    return _PUPIL_MEMO[key]
+
 
 def images(w_opd: np.ndarray, df_cpm: float, wavelength_m: float, geo
            ) -> tuple[np.ndarray, np.ndarray, float]:
@@ -66,16 +81,13 @@ def images(w_opd: np.ndarray, df_cpm: float, wavelength_m: float, geo
     b = np.fft.ifft2(w_opd).real * (n * n * df_cpm * df_cpm * k2)
     b0 = float(b[0, 0])
     e = np.exp(b - b0)
-    a = geo.amplitude
-    norm = float(np.sum(a)) ** 2
-    s2 = float(np.sum(a * a))
+    a, a2, fa, fa2, norm, s2 = _pupil_transforms(geo)
     full = np.fft.fft2(geo.acorr * e).real
     psf = full / norm
-    fa = np.fft.fft2(a)
-    u = np.fft.ifft2(np.fft.fft2(a * a) * np.fft.fft2(e)).real     # (A^2 * G)(r)
+    u = np.fft.ifft2(fa2 * np.fft.fft2(e)).real                   # (A^2 * G)(r)
     v = np.fft.fft2(a * u)
     coro = (full - 2.0 * np.real(np.conj(v) * fa) / s2
-            + float(np.sum(a * a * u)) / s2 ** 2 * np.abs(fa) ** 2) / norm
+            + float(np.sum(a2 * u)) / s2 ** 2 * np.abs(fa) ** 2) / norm
     idx = np.arange(-geo.half_width_px, geo.half_width_px + 1) % n
     sel = np.ix_(idx, idx)
     return psf[sel], np.maximum(coro[sel], 0.0), b0
