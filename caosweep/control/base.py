@@ -59,3 +59,34 @@ class FrameDelay:
         self._pipeline.popleft()
         self._pipeline.append(command)
         return self._pipeline[0]
+
+
+class TrainThenFreeze(FrameDelay):
+    """The training phase shared by the identified stage-2 controllers (``predictive``,
+    ``lqg``, issue 22): an integrator of gain ``gain`` runs the loop while the
+    pseudo-open-loop (POL) data of frames [train_start, train_start + train_frames) are
+    recorded; at the last of them the subclass's ``_identify`` freezes its law.  A subclass
+    calls :meth:`_init_training` in its constructor and :meth:`_training_step` from its
+    ``step`` until it is frozen."""
+
+    def _init_training(self, gain: float, train_start_frames: int, train_frames: int) -> None:
+        self.gain = float(gain)
+        self.train_start = int(train_start_frames)
+        self.train_frames = int(train_frames)
+        self.state = np.zeros(self.n_modes)
+        self.frame = 0
+        self._train = np.zeros((self.n_modes, self.train_frames))
+
+    def _identify(self) -> None:
+        raise NotImplementedError
+
+    def _training_step(self, measurement: np.ndarray, pol: np.ndarray) -> np.ndarray:
+        """Record ``pol`` if frame k is in the segment; return the integrator's c_k."""
+        i = self.frame - self.train_start
+        if 0 <= i < self.train_frames:
+            self._train[:, i] = pol
+        self.state = self.state - self.gain * measurement
+        cmd = self.state.copy()
+        if i == self.train_frames - 1:
+            self._identify()
+        return cmd

@@ -53,7 +53,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 from scipy.signal import lfilter
 
-from caosweep.control.base import FrameDelay
+from caosweep.control.base import TrainThenFreeze
 from caosweep.control.loops import CascadeParams
 from caosweep.control.multirate import gain_free_spectra, stage2_input_parts
 from caosweep.control.predictive import autocovariance, psd_autocovariance
@@ -374,7 +374,7 @@ def model_lqg(params: CascadeParams, psd, ar_order: int = 2, f_hz=None,
     return robust_design(best[1], p.delay_frames, kappa_min)[0].transfer()
 
 
-class LQGController(FrameDelay):
+class LQGController(TrainThenFreeze):
     """Integrator during training, then the per-mode steady-state Kalman predictor of
     the AR + noise model identified on the training POL data (module docstring); the
     Controller protocol (:mod:`caosweep.control.base`).  The model of each mode is
@@ -399,17 +399,12 @@ class LQGController(FrameDelay):
                              f"got {train_frames}")
         if ar_order not in (1, 2):
             raise ValueError(f"ar_order: must be 1 or 2, got {ar_order!r}")
-        self.gain = float(gain)
+        self._init_training(gain, train_start_frames, train_frames)
         self.ar_order = int(ar_order)
         self.n_lags = int(n_lags)
         self.kappa_min = float(kappa_min)
         self.noise_inflation: np.ndarray | None = None
-        self.train_start = int(train_start_frames)
-        self.train_frames = int(train_frames)
-        self.state = np.zeros(self.n_modes)
-        self.frame = 0
         self.designs: list[LQGDesign] | None = None
-        self._train = np.zeros((self.n_modes, self.train_frames))
         self._last_pol = np.zeros((self.n_modes, self.ar_order))
 
     @property
@@ -438,13 +433,7 @@ class LQGController(FrameDelay):
         self._last_pol = np.roll(self._last_pol, 1, axis=1)
         self._last_pol[:, 0] = pol
         if self.designs is None:
-            i = self.frame - self.train_start
-            if 0 <= i < self.train_frames:
-                self._train[:, i] = pol
-            self.state = self.state - self.gain * m
-            cmd = self.state.copy()
-            if i == self.train_frames - 1:
-                self._identify()
+            cmd = self._training_step(m, pol)
         else:
             y = np.einsum("mi,mi->m", self._c, self._s) + self._d * pol
             self._s = np.einsum("mij,mj->mi", self._a, self._s) + self._b * pol[:, None]

@@ -39,7 +39,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import toeplitz
 
-from caosweep.control.base import FrameDelay
+from caosweep.control.base import TrainThenFreeze
 from caosweep.control.loops import CascadeParams
 from caosweep.control.multirate import gain_free_spectra, stage2_input_parts
 from caosweep.control.spectra import default_grid, integrate_psd
@@ -105,7 +105,7 @@ def model_predictor(params: CascadeParams, psd, order: int, f_hz=None) -> Discre
     return predictor_transfer(h[0], d)
 
 
-class PredictiveController(FrameDelay):
+class PredictiveController(TrainThenFreeze):
     """Integrator during training, then per-mode POL Wiener predictor (module docstring);
     implements the Controller protocol (:mod:`caosweep.control.base`).
 
@@ -122,15 +122,10 @@ class PredictiveController(FrameDelay):
         if train_frames <= order + delay_frames:
             raise ValueError(f"train_frames: must exceed order + delay = "
                              f"{order + delay_frames}, got {train_frames}")
-        self.gain = float(gain)
+        self._init_training(gain, train_start_frames, train_frames)
         self.order = int(order)
-        self.train_start = int(train_start_frames)
-        self.train_frames = int(train_frames)
-        self.state = np.zeros(self.n_modes)
-        self.frame = 0
         self.coefficients: np.ndarray | None = None       # (n_modes, order) once frozen
         self.prediction_error_var: np.ndarray | None = None
-        self._train = np.zeros((self.n_modes, self.train_frames))
         self._hist = np.zeros((self.n_modes, self.order))   # p_k, p_{k-1}, ...
 
     @property
@@ -149,14 +144,8 @@ class PredictiveController(FrameDelay):
         pol = m - self.applied
         self._hist = np.roll(self._hist, 1, axis=1)
         self._hist[:, 0] = pol
-        i = self.frame - self.train_start
         if self.coefficients is None:
-            if 0 <= i < self.train_frames:
-                self._train[:, i] = pol
-            self.state = self.state - self.gain * m
-            cmd = self.state.copy()
-            if i == self.train_frames - 1:
-                self._identify()
+            cmd = self._training_step(m, pol)
         else:
             cmd = -np.einsum("ij,ij->i", self.coefficients, self._hist)
         self.frame += 1
