@@ -82,16 +82,15 @@ def make_controller(cfg, stage: int, n_modes: int) -> Controller:
         from caosweep.control.notch import make_notch_integrator
         return make_notch_integrator(n_modes, st.gain, st.notch_gain, st.notch_radius,
                                      cfg.stage1.rate_hz, cfg.stage2.rate_hz, st.delay_frames)
+    # the training segment of the identified controllers, in frames of this stage
+    train = (int(round(st.predictor_train_start_s * st.rate_hz)),
+             int(round(st.predictor_train_s * st.rate_hz)))
     if st.controller == "predictive":
         from caosweep.control.predictive import PredictiveController
-        return PredictiveController(n_modes, st.gain, st.predictor_order,
-                                    int(round(st.predictor_train_start_s * st.rate_hz)),
-                                    int(round(st.predictor_train_s * st.rate_hz)),
+        return PredictiveController(n_modes, st.gain, st.predictor_order, *train,
                                     st.delay_frames)
     if st.controller == "lqg":
         from caosweep.control.lqg import LQGController
-        return LQGController(n_modes, st.gain, st.lqg_ar_order,
-                             int(round(st.predictor_train_start_s * st.rate_hz)),
-                             int(round(st.predictor_train_s * st.rate_hz)),
-                             st.delay_frames, kappa_min=st.lqg_min_optical_gain)
+        return LQGController(n_modes, st.gain, st.lqg_ar_order, *train, st.delay_frames,
+                             kappa_min=st.lqg_min_optical_gain)
     raise ValueError(f"stage{stage}.controller: unknown controller {st.controller!r}")

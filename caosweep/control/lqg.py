@@ -55,9 +55,8 @@ from scipy.signal import lfilter
 
 from caosweep.control.base import TrainThenFreeze
 from caosweep.control.loops import CascadeParams
-from caosweep.control.multirate import gain_free_spectra, stage2_input_parts
-from caosweep.control.predictive import autocovariance, psd_autocovariance
-from caosweep.control.spectra import default_grid, integrate_psd
+from caosweep.control.predictive import autocovariance, model_pol
+from caosweep.control.spectra import integrate_psd
 from caosweep.control.transfer import DiscreteController, spectral_radius
 
 #: Largest pole modulus of an identified AR model (a fit outside is pulled in to it).
@@ -352,11 +351,8 @@ def model_lqg(params: CascadeParams, psd, ar_order: int = 2, f_hz=None,
     prediction error ``int |1 - z^-d H_K|^2 S_pol df`` kept, made robust to optical gains
     down to ``kappa_min`` (:func:`robust_design`; 1: nominal only)."""
     p = params
-    f = default_grid(p.f1_hz, p.f2_hz, psd, 1500) if f_hz is None else f_hz
-    s_psi, s_n1 = stage2_input_parts(gain_free_spectra(f, p, psd), p)
-    s_pol = s_psi + s_n1 + p.noise_var2 * p.t2_s
-    r = psd_autocovariance(f, s_psi + s_n1, p.f2_hz, 16)
-    r[0] += p.noise_var2
+    f, s_in, r = model_pol(p, psd, 16, f_hz)
+    s_pol = s_in + p.noise_var2 * p.t2_s
     zi = np.exp(-2j * np.pi * f / p.f2_hz)
     best = None
     for order, lags in CANDIDATE_FITS:

@@ -91,16 +91,27 @@ def predictor_transfer(h, delay_frames: int) -> DiscreteController:
     return DiscreteController(h, a, "predictive", {"order": int(h.size)})
 
 
-def model_predictor(params: CascadeParams, psd, order: int, f_hz=None) -> DiscreteController:
-    """The stage-2 predictor of ``order`` taps designed on the model POL spectrum of the
-    loops ``params`` and the input ``psd`` (module docstring), on ``f_hz`` (default: a
-    1500-point :func:`~caosweep.control.spectra.default_grid`)."""
+def model_pol(params: CascadeParams, psd, max_lag: int, f_hz=None):
+    """The model stage-2 POL sequence of the loops ``params`` and the input ``psd``, for the
+    designs identified on it ("predictive", "lqg"): the frequency grid ``f_hz`` (default: a
+    1500-point :func:`~caosweep.control.spectra.default_grid`), the exact multi-rate PSD of
+    the stage-2 input (turbulence + stage-1 noise, :mod:`~caosweep.control.multirate`) on
+    it, and the autocovariance r_0..r_max_lag per frame at F2 with the white stage-2 noise
+    ``params.noise_var2`` added to r_0."""
     p = params
-    d = p.delay_frames
     f = default_grid(p.f1_hz, p.f2_hz, psd, 1500) if f_hz is None else f_hz
     s_psi, s_n1 = stage2_input_parts(gain_free_spectra(f, p, psd), p)
-    r = psd_autocovariance(f, s_psi + s_n1, p.f2_hz, order + d)
+    s_in = s_psi + s_n1
+    r = psd_autocovariance(f, s_in, p.f2_hz, max_lag)
     r[0] += p.noise_var2                         # white stage-2 noise, per frame
+    return f, s_in, r
+
+
+def model_predictor(params: CascadeParams, psd, order: int, f_hz=None) -> DiscreteController:
+    """The stage-2 predictor of ``order`` taps designed on the model POL spectrum of the
+    loops ``params`` and the input ``psd`` (module docstring, :func:`model_pol`)."""
+    d = params.delay_frames
+    _, _, r = model_pol(params, psd, order + d, f_hz)
     h, _ = wiener_predictor(r[None, :], order, d)
     return predictor_transfer(h[0], d)
 
