@@ -9,6 +9,7 @@ test_atmosphere.py)."""
 
 import numpy as np
 import pytest
+from numba import njit
 from scipy import stats
 from test_science import smooth_screen
 
@@ -16,6 +17,7 @@ from caosweep.config import AtmosphereConfig
 from caosweep.optics.atmosphere import make_atmosphere, pupil_runs
 from caosweep.optics.detector import (
     BULK_UNIFORMS_MIN,
+    INVERSION_TERMS,
     POISSON_INVERSION_MAX,
     add_detector_noise,
     add_detector_noise_reference,
@@ -31,6 +33,15 @@ from caosweep.optics.kernels import (
     prefetch,
     pupil_std,
     sincos_numba,
+)
+from caosweep.optics.lanes import (
+    N_LANES,
+    add_box_muller,
+    exp_neg_clipped,
+    fill_unit_doubles,
+    lane_state,
+    log_fast,
+    sincos_turn,
 )
 from caosweep.optics.pupil import make_pupil
 from caosweep.optics.science import _coro_pupil_field_numba, _coro_pupil_field_numpy
@@ -197,23 +208,28 @@ def test_mft_quarter_needs_the_mirror_symmetry(rng):
 
 def test_bright_pixels_are_drawn_exactly_as_numpy_draws_them(rng):
     lam = rng.uniform(POISSON_INVERSION_MAX, 2000.0, size=(30, 6, 6))
-    a = add_detector_noise(lam, 0.7, np.random.default_rng(3))
+    a = add_detector_noise(lam, 0.7, np.random.default_rng(3), numpy_stream=True)
     b = add_detector_noise_reference(lam, 0.7, np.random.default_rng(3))
     np.testing.assert_array_equal(a, b)
 
 
 def test_faint_pixels_are_the_inverse_poisson_cdf_of_one_uniform_each(rng):
     lam = np.concatenate([[0.0, 1e-12], rng.uniform(0.0, POISSON_INVERSION_MAX, size=20000)])
-    got = add_detector_noise(lam, 0.0, np.random.default_rng(11))
+    got = add_detector_noise(lam, 0.0, np.random.default_rng(11), numpy_stream=True)
     u = np.random.default_rng(11).random(lam.size)
     np.testing.assert_array_equal(got, stats.poisson.ppf(u, lam))
 
 
-@pytest.mark.parametrize("lam", [0.05, 0.7, 4.0, 9.99, 10.0, 37.0, 49.99, 50.0, 300.0])
-def test_noise_follows_the_poisson_law(lam):
+@pytest.mark.parametrize("numpy_stream", [False, True])
+@pytest.mark.parametrize("lam", [0.05, 0.7, 4.0, 9.99, 10.0, 15.0, 29.9, 37.0, 49.99, 50.0,
+                                 300.0])
+def test_noise_follows_the_poisson_law(lam, numpy_stream):
     """Chi-square goodness of fit of 40000 draws to Poisson(lam) (no read noise), over
-    the bins holding 99.99 % of the mass; a fixed seed, so not flaky."""
-    draws = add_detector_noise(np.full(40000, lam), 0.0, np.random.default_rng(int(lam * 100)))
+    the bins holding 99.99 % of the mass; a fixed seed, so not flaky.  Both streams: the
+    lanes (the default: the vectorised first terms of the inversion, the search going on
+    past them at 9.99-29.9, PTRS above) and numpy's."""
+    draws = add_detector_noise(np.full(40000, lam), 0.0, np.random.default_rng(int(lam * 100)),
+                               numpy_stream=numpy_stream)
     assert np.all(draws == np.round(draws)) and draws.min() >= 0
     lo, hi = stats.poisson.ppf([5e-5, 1 - 5e-5], lam).astype(int)
     k = np.arange(lo, hi + 1)
@@ -229,10 +245,11 @@ def test_noise_follows_the_poisson_law(lam):
     assert pval > 1e-4, (lam, pval)
 
 
-def test_read_noise_is_added_gaussian_and_last(rng):
+@pytest.mark.parametrize("numpy_stream", [False, True])
+def test_read_noise_is_added_gaussian_and_last(rng, numpy_stream):
     lam = np.full(50000, 3.0)
-    with_ron = add_detector_noise(lam, 1.5, np.random.default_rng(9))
-    without = add_detector_noise(lam, 0.0, np.random.default_rng(9))
+    with_ron = add_detector_noise(lam, 1.5, np.random.default_rng(9), numpy_stream=numpy_stream)
+    without = add_detector_noise(lam, 0.0, np.random.default_rng(9), numpy_stream=numpy_stream)
     resid = with_ron - without                      # same Poisson draws, then the normals
     assert abs(resid.mean()) < 5 * 1.5 / np.sqrt(lam.size)
     assert abs(resid.std() / 1.5 - 1) < 5 * np.sqrt(0.5 / lam.size)
@@ -249,7 +266,7 @@ def test_bulk_uniforms_give_the_one_at_a_time_draws_and_state(rng, scale):
     g_bulk, g_seq = np.random.default_rng(21), np.random.default_rng(21)
     g_bulk.integers(0, 9, dtype=np.uint32)
     g_seq.integers(0, 9, dtype=np.uint32)
-    got = add_detector_noise(lam, 0.6, g_bulk)
+    got = add_detector_noise(lam, 0.6, g_bulk, numpy_stream=True)
     ref = np.empty(lam.size)
     assert poisson_normal_numba(lam, np.exp(-lam), 0.6, g_seq, ref) == 0
     np.testing.assert_array_equal(got, ref)
@@ -273,9 +290,147 @@ def test_invalid_means_raise_before_any_draw(bad):
     for size in (4, BULK_UNIFORMS_MIN):              # the one-at-a-time and the bulk path
         lam = np.full(size, 2.0)
         lam[2] = bad
-        with pytest.raises(ValueError):
-            add_detector_noise(lam, 0.5, g)
-        assert g.bit_generator.state == state
+        for numpy_stream in (False, True):
+            with pytest.raises(ValueError):
+                add_detector_noise(lam, 0.5, g, numpy_stream=numpy_stream)
+            assert g.bit_generator.state == state
+
+
+# ---- the lanes generator and its exp / log / Box-Muller (the default noise stream) -------
+
+@njit
+def _log_array(x, out):
+    for i in range(x.size):
+        out[i] = log_fast(x[i])
+
+
+@njit
+def _sincos_turn_array(t, out):
+    for i in range(t.size):
+        out[i, 0], out[i, 1] = sincos_turn(t[i])
+
+
+def _xoshiro256plus_python(s, n):
+    """The reference xoshiro256+ (Blackman & Vigna's next()) in Python integers."""
+    s = [int(w) for w in s]
+    mask = (1 << 64) - 1
+    out = []
+    for _ in range(n):
+        out.append((s[0] + s[3]) & mask)
+        t = (s[1] << 17) & mask
+        s[2] ^= s[0]
+        s[3] ^= s[1]
+        s[1] ^= s[2]
+        s[0] ^= s[3]
+        s[2] ^= t
+        s[3] = ((s[3] << 45) | (s[3] >> 19)) & mask
+    return out
+
+
+def test_lanes_are_xoshiro256plus_with_the_top_52_bits_as_mantissa(rng):
+    state = lane_state(rng, 4)
+    _start = state.copy()
+    ref = [_xoshiro256plus_python(state[:, j], 7) for j in range(4)]
+    got = np.empty(26)                               # 7 blocks of 4, the last one cut
+    fill_unit_doubles(state, got)
+    for i in range(26):
+        r = ref[i % 4][i // 4]
+        assert got[i] == 1.0 + (r >> 12) * 2.0 ** -52
+    nxt = np.empty(4)                                # every lane advanced 7 times
+    fill_unit_doubles(state, nxt)
+    ref8 = [_xoshiro256plus_python(_start[:, j], 8)[7] for j in range(4)]
+    assert list(nxt) == [1.0 + (r >> 12) * 2.0 ** -52 for r in ref8]
+
+
+def test_lane_state_comes_from_the_generator_and_advances_it_by_its_size():
+    g, h = np.random.default_rng(5), np.random.default_rng(5)
+    st = lane_state(g)
+    assert st.shape == (4, N_LANES) and st.dtype == np.uint64
+    np.testing.assert_array_equal(st.ravel(), h.bit_generator.random_raw(4 * N_LANES))
+    assert g.bit_generator.state == h.bit_generator.state
+
+
+def test_fast_exp_log_and_turn_sincos_against_numpy(rng):
+    x = np.concatenate([[0.0, 1e-300, 700.0], rng.uniform(0, 700, 100000),
+                        rng.uniform(0, 30, 100000)])
+    got = np.empty(x.size)
+    exp_neg_clipped(x, got)
+    ref = np.exp(-x)
+    assert np.max(np.abs(got - ref) / np.spacing(ref)) <= 2
+    u = np.concatenate([[1.0, 2.0 ** -52, 0.5], rng.random(100000),
+                        10.0 ** rng.uniform(-300, 0, 10000)])
+    lg = np.empty(u.size)
+    _log_array(u, lg)
+    np.testing.assert_allclose(lg, np.log(u), rtol=2.5e-16, atol=0)
+    t = np.concatenate([[0.0, 0.125, 0.25, 0.375, 0.5, 0.75, 1 - 2.0 ** -52], rng.random(2000)])
+    sc = np.empty((t.size, 2))
+    _sincos_turn_array(t, sc)
+    # (numpy's argument 2 pi t is itself rounded, by up to ~4.4e-16 rad: the bound)
+    np.testing.assert_allclose(sc[:, 0], np.sin(2 * np.pi * t), rtol=0, atol=1.5e-15)
+    np.testing.assert_allclose(sc[:, 1], np.cos(2 * np.pi * t), rtol=0, atol=1.5e-15)
+
+
+def test_box_muller_normals_are_standard_normal(rng):
+    n = 200001                                       # odd: the unpaired last value too
+    d = np.empty(n + 1)
+    fill_unit_doubles(lane_state(rng), d)
+    z = np.zeros(n)
+    add_box_muller(d, 1.0, z)
+    h = (n + 1) // 2                                 # the pairs' formula, in numpy
+    r = np.sqrt(-2 * np.log(2 - d[:n // 2]))
+    ang = 2 * np.pi * (d[h:h + n // 2] - 1)
+    np.testing.assert_allclose(z[:n // 2], r * np.cos(ang), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(z[h:h + n // 2], r * np.sin(ang), rtol=0, atol=1e-14)
+    assert abs(z.mean()) < 5 / np.sqrt(n)
+    assert abs(z.var() - 1) < 5 * np.sqrt(2 / n)
+    assert stats.kstest(z, "norm").pvalue > 1e-4
+    assert abs(np.corrcoef(z[:n // 2], z[h:h + n // 2])[0, 1]) < 5 / np.sqrt(n // 2)
+
+
+@pytest.mark.parametrize("lam,ron", [(0.02, 0.5), (0.8, 0.5), (3.0, 0.0), (7.0, 0.5),
+                                     (INVERSION_TERMS - 0.5, 2.0), (25.0, 0.5),
+                                     (40.0, 0.5), (400.0, 3.0)])
+def test_lanes_noise_has_the_moments_of_poisson_plus_read_noise(lam, ron):
+    """Poisson(lam) + N(0, ron^2): mean lam, variance lam + ron^2, third central moment
+    lam (the Gaussian adds none), over 200000 draws (5-standard-error bounds; the
+    variance of the sample variance and third moment from the law's cumulants
+    k2 = lam + ron^2, k4 = lam, k6 = lam)."""
+    n = 200000
+    x = add_detector_noise(np.full(n, lam), ron, np.random.default_rng(int(lam * 77) + 1))
+    var = lam + ron ** 2
+    m = x.mean()
+    assert abs(m - lam) < 5 * np.sqrt(var / n)
+    c = x - m
+    v = (c ** 2).mean()
+    assert abs(v - var) < 5 * np.sqrt((lam + 2 * var ** 2) / n)
+    m3 = (c ** 3).mean()
+    # n Var(m3) = mu6 - mu3^2 - 6 mu4 mu2 + 9 mu2^3 in cumulants (k3 = k4 = k6 = lam)
+    var_m3 = lam + 9 * lam * var + 9 * lam ** 2 + 6 * var ** 3
+    assert abs(m3 - lam) < 5 * np.sqrt(var_m3 / n)
+
+
+def test_lanes_noise_is_reproducible_and_fresh_per_call(rng):
+    lam = rng.exponential(6.0, size=(996, 6, 6))
+    lam[:, 2:4, 2:4] = 40.0
+    a = add_detector_noise(lam, 0.5, np.random.default_rng(4))
+    g = np.random.default_rng(4)
+    b = add_detector_noise(lam, 0.5, g)
+    np.testing.assert_array_equal(a, b)
+    c = add_detector_noise(lam, 0.5, g)              # the next frame: other draws
+    assert np.mean(a == c) < 0.5
+    assert abs(np.corrcoef((a - lam).ravel(), (c - lam).ravel())[0, 1]) < 0.02
+
+
+def test_lanes_gaussian_photon_noise_branch():
+    """The fast path's ``N(lam, lam)`` above ``gaussian_above_e``, Poisson below."""
+    n = 100000
+    lam = np.where(np.arange(n) % 2, 50.0, 5.0)
+    x = add_detector_noise(lam, 0.0, np.random.default_rng(8), gaussian_above_e=30.0)
+    hi, lo = x[1::2], x[0::2]
+    assert not np.all(hi == np.round(hi)) and np.all(lo == np.round(lo))
+    assert abs(hi.mean() - 50) < 5 * np.sqrt(50 / hi.size)
+    assert abs(hi.var() / 50 - 1) < 5 * np.sqrt(2 / hi.size)
+    assert abs(lo.mean() - 5) < 5 * np.sqrt(5 / lo.size)
 
 
 # ---- DM surface -----------------------------------------------------------------------

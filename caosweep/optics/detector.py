@@ -13,6 +13,15 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .lanes import (
+    add_box_muller,
+    exp_fast,
+    fill_unit_doubles,
+    lane_state,
+    log_fast,
+    sincos_turn,
+)
+
 #: Below this mean the Poisson draw is by inversion of the CDF from one uniform (its cost
 #: grows with the mean: ~25 ns at 10, ~40 ns at 30); from it on by numpy's own algorithm,
 #: PTRS (:func:`_poisson_ptrs`, ~40 ns at any mean).  Must stay well below 745, where
@@ -209,15 +218,160 @@ def poisson_normal_numba(lam, exp_neg_lam, ron_e, rng, out, gaussian_above_e=0.0
     return 0
 
 
+#: Terms of the CDF the vectorised first pass of :func:`poisson_normal_lanes` sums for
+#: every faint pixel (``k < INVERSION_TERMS`` found there; beyond, the scalar search goes
+#: on from that term).
+INVERSION_TERMS = 12
+
+
+@njit(cache=True, error_model="numpy")
+def _inversion_first_terms(lam, d, kk, pk, cdf, out):
+    """Vectorised, branch-free: for each pixel the inversion of the Poisson CDF from the
+    uniform ``d[i] - 1`` over its first :data:`INVERSION_TERMS` terms (``p_0 =
+    exp(-lam)`` by :func:`~caosweep.optics.lanes.exp_fast`, ``p_j = p_{j-1} lam / j``):
+    ``kk[i]`` = ``out[i]`` = the number of those CDF values below the uniform, and the
+    last term and CDF value in ``pk``, ``cdf`` (for the search to go on when ``kk[i]`` is
+    :data:`INVERSION_TERMS`).  Means at or above :data:`POISSON_INVERSION_MAX` give
+    values the caller overwrites."""
+    inv_k = _INV_K
+    for i in range(lam.size):
+        v = min(lam[i], POISSON_INVERSION_MAX)
+        u = d[i] - 1.0
+        p = exp_fast(-v)
+        c = p
+        k = np.int64(u > c)
+        for j in range(1, INVERSION_TERMS):
+            p = p * (v * inv_k[j])
+            c = c + p
+            k += np.int64(u > c)
+        kk[i] = k
+        out[i] = k
+        pk[i] = p
+        cdf[i] = c
+
+
+@njit(cache=True)
+def poisson_normal_lanes(lam, ron_e, state, out, gaussian_above_e=0.0):
+    """``out[i] = Poisson(lam[i]) + ron_e N(0, 1)`` as :func:`poisson_normal_numba` (the
+    same algorithms: inversion of the CDF below :data:`POISSON_INVERSION_MAX`, PTRS above,
+    the fast path's ``lam + sqrt(lam) N(0, 1)`` at or above ``gaussian_above_e > 0``), with
+    the uniforms from the vectorised xoshiro256+ lanes ``state``
+    (:mod:`caosweep.optics.lanes`, advanced in place) instead of numpy's generator, the
+    inversion's first :data:`INVERSION_TERMS` terms in a vectorised pass
+    (:func:`_inversion_first_terms`) and the read noise by a vectorised Box-Muller
+    transform (:func:`~caosweep.optics.lanes.add_box_muller`).  The same laws, other
+    draws.
+
+    Uniforms: one lane value per pixel for the inversion (value ``i`` for pixel ``i``,
+    drawn for every pixel), then a buffer of ``3 n_bright + 64`` values (``n_bright``: the
+    pixels drawn by PTRS or the Gaussian branch) taken in pixel order, refilled from the
+    lanes if PTRS's rejections exhaust it; the read noise then takes ``2 ceil(n / 2)`` new
+    values.  Returns 0, or 1 (a mean not finite or negative) / 2 (above
+    :data:`POISSON_LAM_MAX`), in which case ``state`` has not been used.  1-D float64
+    ``lam`` and ``out`` of one length."""
+    n = lam.size
+    inv_k = _INV_K
+    k_max = inv_k.size - 1
+    n_big = 0
+    for i in range(n):
+        v = lam[i]
+        if not (v >= 0.0 and v < np.inf):
+            return 1
+        if v > POISSON_LAM_MAX:
+            return 2
+        if v >= POISSON_INVERSION_MAX or (gaussian_above_e > 0.0 and v >= gaussian_above_e):
+            n_big += 1
+    d = np.empty(n)
+    fill_unit_doubles(state, d)
+    kk = np.empty(n, dtype=np.int64)
+    pk = np.empty(n)
+    cdf = np.empty(n)
+    _inversion_first_terms(lam, d, kk, pk, cdf, out)
+    m = 3 * n_big + 64
+    e = np.empty(m)
+    if n_big:
+        fill_unit_doubles(state, e)
+    pos = 0
+    gauss = gaussian_above_e if gaussian_above_e > 0.0 else np.inf
+    for i in range(n):
+        v = lam[i]
+        if v < POISSON_INVERSION_MAX and v < gauss and kk[i] < INVERSION_TERMS:
+            continue                            # drawn by the first pass (most pixels)
+        if v >= gauss:
+            if pos + 2 > m:
+                fill_unit_doubles(state, e)
+                pos = 0
+            u1 = 2.0 - e[pos]
+            s, c = sincos_turn(e[pos + 1] - 1.0)
+            pos += 2
+            out[i] = v + np.sqrt(v) * (np.sqrt(-2.0 * log_fast(u1)) * c)
+        elif v < POISSON_INVERSION_MAX:         # the sequential search goes on
+            u = d[i] - 1.0
+            k = INVERSION_TERMS - 1
+            p = pk[i]
+            c = cdf[i]
+            while u > c and p > 0.0 and k < k_max:
+                k += 1
+                p *= v * inv_k[k]
+                c += p
+            out[i] = k
+        else:
+            while True:                         # PTRS, refilling the buffer if it runs out
+                k, pos = _poisson_ptrs_unit(e, pos, v)
+                if k >= 0:
+                    break
+                fill_unit_doubles(state, e)
+                pos = 0
+            out[i] = k
+    if ron_e > 0.0:
+        dn = np.empty(n + (n % 2))
+        fill_unit_doubles(state, dn)
+        add_box_muller(dn, ron_e, out)
+    return 0
+
+
+@njit(inline="always")
+def _poisson_ptrs_unit(d, pos, lam):
+    """:func:`_poisson_ptrs_buffer` on the ``[1, 2)`` lane doubles ``d`` (uniform
+    ``d - 1``)."""
+    slam = np.sqrt(lam)
+    b = 0.931 + 2.53 * slam
+    a = -0.059 + 0.02483 * b
+    vr = 0.9277 - 3.6224 / (b - 2)
+    while True:
+        if pos + 2 > d.size:
+            return -1, pos
+        uu = d[pos] - 1.5
+        v = d[pos + 1] - 1.0
+        pos += 2
+        us = 0.5 - abs(uu)
+        if us == 0.0:                       # uu = -0.5 exactly (probability 2^-52)
+            continue
+        k = np.int64(np.floor((2 * a / us + b) * uu + lam + 0.43))
+        if us >= 0.07 and v <= vr:
+            return k, pos
+        if k < 0 or (us < 0.013 and v > us):
+            continue
+        inv_alpha = 1.1239 + 1.1328 / (b - 3.4)
+        if (np.log(v) + np.log(inv_alpha) - np.log(a / (us * us) + b)
+                <= -lam + k * np.log(lam) - _loggam(k + 1.0)):
+            return k, pos
+
+
 def add_detector_noise(photons: np.ndarray, ron_e: float,
                        rng: np.random.Generator | None,
-                       gaussian_above_e: float = 0.0) -> np.ndarray:
+                       gaussian_above_e: float = 0.0, numpy_stream: bool = False
+                       ) -> np.ndarray:
     """Detector frame [e-] from expected detected photo-electrons per pixel.
 
     Implements ``e = Poisson(photons) + N(0, ron_e^2)`` per pixel, independently
     (Poisson photon noise plus Gaussian read-out noise; Rousset 1999, ch. 5), by
-    :func:`poisson_normal_numba` (~2x numpy's ``rng.poisson`` + ``rng.normal`` on a SH
-    frame: numpy's per-element Poisson loop costs ~30 ns even at small means).
+    :func:`poisson_normal_lanes`: the uniforms from vectorised xoshiro256+ lanes seeded
+    from ``rng`` (``rng`` advances by :data:`~caosweep.optics.lanes.N_LANES` x 4 raw
+    64-bit values per call), the read noise by a vectorised Box-Muller transform.
+    ``numpy_stream=True``: the draws of :func:`poisson_normal_numba` instead, which
+    consume ``rng``'s own stream as numpy's ``poisson`` and ``normal`` would (same
+    algorithms as the default, ~3x slower on a SH frame; issue 21).
 
     Parameters
     ----------
@@ -245,6 +399,14 @@ def add_detector_noise(photons: np.ndarray, ron_e: float,
         return lam.copy()
     flat = np.ascontiguousarray(lam).ravel()
     out = np.empty(flat.shape)
+    if not numpy_stream:
+        before = rng.bit_generator.state
+        status = poisson_normal_lanes(flat, float(ron_e), lane_state(rng), out,
+                                      float(gaussian_above_e))
+        if status:
+            rng.bit_generator.state = before           # invalid means: rng untouched
+            _raise_for(status)
+        return out.reshape(lam.shape)
     with np.errstate(invalid="ignore", over="ignore"):
         p0 = np.exp(-flat)                      # numpy's vectorised exp: 5x numba's scalar
     if (flat.size >= BULK_UNIFORMS_MIN and gaussian_above_e == 0
@@ -254,11 +416,15 @@ def add_detector_noise(photons: np.ndarray, ron_e: float,
             add_read_noise_numba(out, float(ron_e), rng)
         return out.reshape(lam.shape)
     status = poisson_normal_numba(flat, p0, float(ron_e), rng, out, float(gaussian_above_e))
+    _raise_for(status)
+    return out.reshape(lam.shape)
+
+
+def _raise_for(status: int) -> None:
     if status == 1:
         raise ValueError("photons must be finite and >= 0")
     if status == 2:
         raise ValueError("photons: a mean above the Poisson limit (~9.2e18)")
-    return out.reshape(lam.shape)
 
 
 def _poisson_bulk(flat: np.ndarray, p0: np.ndarray, rng: np.random.Generator,
