@@ -35,6 +35,7 @@ from caosweep.optics.kernels import (
     sincos_numba,
 )
 from caosweep.optics.lanes import (
+    BM_BLOCK,
     N_LANES,
     add_box_muller,
     exp_neg_clipped,
@@ -376,15 +377,26 @@ def test_box_muller_normals_are_standard_normal(rng):
     fill_unit_doubles(lane_state(rng), d)
     z = np.zeros(n)
     add_box_muller(d, 1.0, z)
-    h = (n + 1) // 2                                 # the pairs' formula, in numpy
-    r = np.sqrt(-2 * np.log(2 - d[:n // 2]))
-    ang = 2 * np.pi * (d[h:h + n // 2] - 1)
-    np.testing.assert_allclose(z[:n // 2], r * np.cos(ang), rtol=0, atol=1e-14)
-    np.testing.assert_allclose(z[h:h + n // 2], r * np.sin(ang), rtol=0, atol=1e-14)
+    # the pairing of add_box_muller's docstring, in numpy
+    b = BM_BLOCK
+    nb = n // (2 * b)
+    j = np.arange(nb * b)
+    o = 2 * b * (j // b)
+    first, second = o + j % b, o + b + j % b
+    o_last = 2 * b * nb
+    h = (n - o_last + 1) // 2
+    first = np.r_[first, o_last + np.arange((n - o_last) // 2)]
+    second = np.r_[second, o_last + h + np.arange((n - o_last) // 2)]
+    r = np.sqrt(-2 * np.log(2 - d[first]))
+    ang = 2 * np.pi * (d[second] - 1)
+    np.testing.assert_allclose(z[first], r * np.cos(ang), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(z[second], r * np.sin(ang), rtol=0, atol=1e-14)
+    mid = o_last + (n - o_last) // 2
+    assert abs(z[mid] - np.sqrt(-2 * np.log(2 - d[mid])) * np.cos(2 * np.pi * (d[n] - 1))) < 1e-14
     assert abs(z.mean()) < 5 / np.sqrt(n)
     assert abs(z.var() - 1) < 5 * np.sqrt(2 / n)
     assert stats.kstest(z, "norm").pvalue > 1e-4
-    assert abs(np.corrcoef(z[:n // 2], z[h:h + n // 2])[0, 1]) < 5 / np.sqrt(n // 2)
+    assert abs(np.corrcoef(z[first], z[second])[0, 1]) < 5 / np.sqrt(first.size)
 
 
 @pytest.mark.parametrize("lam,ron", [(0.02, 0.5), (0.8, 0.5), (3.0, 0.0), (7.0, 0.5),

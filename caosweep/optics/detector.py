@@ -225,29 +225,27 @@ INVERSION_TERMS = 12
 
 
 @njit(cache=True, error_model="numpy")
-def _inversion_first_terms(lam, d, kk, pk, cdf, out):
+def _inversion_first_terms(lam, d, out):
     """Vectorised, branch-free: for each pixel the inversion of the Poisson CDF from the
     uniform ``d[i] - 1`` over its first :data:`INVERSION_TERMS` terms (``p_0 =
     exp(-lam)`` by :func:`~caosweep.optics.lanes.exp_fast`, ``p_j = p_{j-1} lam / j``):
-    ``kk[i]`` = ``out[i]`` = the number of those CDF values below the uniform, and the
-    last term and CDF value in ``pk``, ``cdf`` (for the search to go on when ``kk[i]`` is
-    :data:`INVERSION_TERMS`).  Means at or above :data:`POISSON_INVERSION_MAX` give
-    values the caller overwrites."""
+    ``out[i]`` = the number of those CDF values below the uniform (the draw), or -1 when
+    all are (the search goes on in the caller).  Means at or above
+    :data:`POISSON_INVERSION_MAX` give values the caller overwrites.  One store stream
+    (storing the last term and CDF value too, for the search to resume, made the pass
+    1-3x slower depending on the arrays' addresses)."""
     inv_k = _INV_K
     for i in range(lam.size):
         v = min(lam[i], POISSON_INVERSION_MAX)
         u = d[i] - 1.0
         p = exp_fast(-v)
         c = p
-        k = np.int64(u > c)
+        k = 1.0 if u > c else 0.0
         for j in range(1, INVERSION_TERMS):
             p = p * (v * inv_k[j])
             c = c + p
-            k += np.int64(u > c)
-        kk[i] = k
-        out[i] = k
-        pk[i] = p
-        cdf[i] = c
+            k += 1.0 if u > c else 0.0
+        out[i] = -1.0 if k == INVERSION_TERMS else k
 
 
 @njit(cache=True)
@@ -283,10 +281,7 @@ def poisson_normal_lanes(lam, ron_e, state, out, gaussian_above_e=0.0):
             n_big += 1
     d = np.empty(n)
     fill_unit_doubles(state, d)
-    kk = np.empty(n, dtype=np.int64)
-    pk = np.empty(n)
-    cdf = np.empty(n)
-    _inversion_first_terms(lam, d, kk, pk, cdf, out)
+    _inversion_first_terms(lam, d, out)
     m = 3 * n_big + 64
     e = np.empty(m)
     if n_big:
@@ -295,8 +290,8 @@ def poisson_normal_lanes(lam, ron_e, state, out, gaussian_above_e=0.0):
     gauss = gaussian_above_e if gaussian_above_e > 0.0 else np.inf
     for i in range(n):
         v = lam[i]
-        if v < POISSON_INVERSION_MAX and v < gauss and kk[i] < INVERSION_TERMS:
-            continue                            # drawn by the first pass (most pixels)
+        if out[i] >= 0.0 and v < POISSON_INVERSION_MAX and v < gauss:
+            continue                            # drawn by the vectorised pass (most pixels)
         if v >= gauss:
             if pos + 2 > m:
                 fill_unit_doubles(state, e)
@@ -305,11 +300,11 @@ def poisson_normal_lanes(lam, ron_e, state, out, gaussian_above_e=0.0):
             s, c = sincos_turn(e[pos + 1] - 1.0)
             pos += 2
             out[i] = v + np.sqrt(v) * (np.sqrt(-2.0 * log_fast(u1)) * c)
-        elif v < POISSON_INVERSION_MAX:         # the sequential search goes on
+        elif v < POISSON_INVERSION_MAX:         # the sequential search, from k = 0
             u = d[i] - 1.0
-            k = INVERSION_TERMS - 1
-            p = pk[i]
-            c = cdf[i]
+            k = 0
+            p = exp_fast(-v)
+            c = p
             while u > c and p > 0.0 and k < k_max:
                 k += 1
                 p *= v * inv_k[k]

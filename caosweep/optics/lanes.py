@@ -200,26 +200,48 @@ def exp_neg_clipped(lam, out):
         out[i] = exp_fast(-min(lam[i], 700.0))
 
 
+#: Pairs of a Box-Muller block: the pair ``(j, j + BM_BLOCK)`` of each block of
+#: ``2 BM_BLOCK`` values (2304 bytes apart: not a multiple of 4096, see
+#: :func:`add_box_muller`).
+BM_BLOCK = 288
+
+
 @njit(cache=True, error_model="numpy")
 def add_box_muller(d, scale, out):
     """``out[i] += scale z[i]`` with standard normals ``z`` by the Box-Muller transform
     (Box & Muller 1958, Ann. Math. Stat. 29, 610) of the ``[1, 2)`` doubles ``d`` of
-    :func:`fill_unit_doubles` (``d.size >= 2 h``, ``h = ceil(out.size / 2)``): the pair
-    ``u1 = 2 - d[j]`` in ``(0, 1]`` and ``u2 = d[h + j] - 1`` gives ``z[j], z[h + j] =
-    sqrt(-2 ln u1) (cos 2 pi u2, sin 2 pi u2)`` (the halves contiguous: a vectorised
-    pass).  Exactly normal except beyond ``sqrt(-2 ln 2^-52) = 8.5`` sigma (``u1 >=
-    2^-52``: probability 3e-17), where ``u1``'s grid truncates the law."""
+    :func:`fill_unit_doubles` (``d.size >= out.size + 1``): in each block of
+    ``2 B`` values (``B`` = :data:`BM_BLOCK`) starting at ``o``, ``u1 = 2 - d[o + j]`` in
+    ``(0, 1]`` and ``u2 = d[o + B + j] - 1`` give ``z[o + j], z[o + B + j] = sqrt(-2 ln u1)
+    (cos 2 pi u2, sin 2 pi u2)``; the last, shorter block pairs its two halves the same
+    way, an odd last value taking the cosine of ``u2 = d[out.size] - 1``.  Exactly normal
+    except beyond ``sqrt(-2 ln 2^-52) = 8.5`` sigma (``u1 >= 2^-52``: probability 3e-17),
+    where ``u1``'s grid truncates the law.
+
+    Vectorised: the two store streams of a block are 2304 bytes apart (the first version,
+    pairing the two halves of the whole array through a scratch array, ran at 7 or 21 ns
+    per value depending on the arrays' addresses: a hypothesis, not isolated, is 4K
+    aliasing between its load and store streams)."""
     n = out.size
-    h = (n + 1) // 2
-    lo = n // 2                              # pairs with both members in out
-    sin_part = np.empty(lo)                  # (two stores into out: LLVM's alias checks
-    for j in range(lo):                      # gave up and left the loop scalar)
-        rad = scale * np.sqrt(-2.0 * log_fast(2.0 - d[j]))
-        s, c = sincos_turn(d[h + j] - 1.0)
-        out[j] += rad * c
-        sin_part[j] = rad * s
-    for j in range(lo):
-        out[h + j] += sin_part[j]
-    if n % 2:                                # the middle element: the cosine only
-        s, c = sincos_turn(d[h + lo] - 1.0)
-        out[lo] += scale * np.sqrt(-2.0 * log_fast(2.0 - d[lo])) * c
+    bb = BM_BLOCK
+    nb = n // (2 * bb)
+    for b in range(nb):
+        o = 2 * bb * b
+        lo_v = out[o:o + bb]
+        hi_v = out[o + bb:o + 2 * bb]
+        for j in range(bb):
+            rad = scale * np.sqrt(-2.0 * log_fast(2.0 - d[o + j]))
+            s, c = sincos_turn(d[o + bb + j] - 1.0)
+            lo_v[j] += rad * c
+            hi_v[j] += rad * s
+    o = 2 * bb * nb
+    r = n - o
+    h = (r + 1) // 2
+    for j in range(r // 2):
+        rad = scale * np.sqrt(-2.0 * log_fast(2.0 - d[o + j]))
+        s, c = sincos_turn(d[o + h + j] - 1.0)
+        out[o + j] += rad * c
+        out[o + h + j] += rad * s
+    if r % 2:
+        s, c = sincos_turn(d[n] - 1.0)
+        out[o + r // 2] += scale * np.sqrt(-2.0 * log_fast(2.0 - d[o + r // 2])) * c
