@@ -5,11 +5,13 @@ Measures, at the default sampling (216 px pupil, 36x36 SH, 18x18 pyramid):
   of this machine (:func:`limits`): the kernel's floor is its operation count at the rate
   the machine reaches on the operation that bounds it (float32 / float64 GEMM flops for the
   pyramid products, the SH MFT, the DM stencil and the atmosphere interpolation; complex64
-  FFT flops ``5 N log2 N`` per transform for the PSF; the bulk rate of numpy's uniform and
-  normal draws for the detector noise, which must draw one of each per pixel; streaming
+  FFT flops ``5 N log2 N`` per transform for the PSF; for the detector noise, which must
+  draw a uniform and a normal per pixel, the cheaper of numpy's bulk draws and the
+  detector's vectorised lanes (caosweep.optics.lanes) per value; streaming
   read bandwidth for the float32 mat-vecs); "of limit" = floor / measured time,
 - the same for the loops: the floor of a stage-1 frame is the sum of its kernel calls'
-  floors,
+  floors, its reference the sum of the same calls' numpy references
+  (:func:`frame_reference_ms`),
 - the atmosphere as the loop calls it (the time advancing, the caches evicted before each
   call: :func:`_best_evicted`), through the loop's ``PupilWindow`` and the stateless call,
 - wall ms per simulated stage-1 frame of three loops: stage 1 alone single-rate, like
@@ -104,6 +106,17 @@ def limits() -> dict:
     n = 200_000
     out["uniform_s"] = _min_time(lambda: rng.random(n)) / n
     out["normal_s"] = _min_time(lambda: rng.standard_normal(n)) / n
+    # the same from the detector's vectorised lanes (caosweep.optics.lanes): a uniform
+    # (one lane value) and a Box-Muller normal (half a pair of lane values, log, sqrt,
+    # sine or cosine); the noise floor takes the cheaper of the two ways per value
+    from caosweep.optics.lanes import add_box_muller, fill_unit_doubles, lane_state
+
+    st = lane_state(rng)
+    d = np.empty(n)
+    z = np.zeros(n)
+    out["lanes_uniform_s"] = _min_time(lambda: fill_unit_doubles(st, d)) / n
+    out["lanes_normal_s"] = (_min_time(lambda: (fill_unit_doubles(st, d),
+                                                add_box_muller(d, 1.0, z))) / n)
     big = rng.standard_normal(800 * 1992).astype(np.float32)
     out["read_bytes_per_s"] = big.nbytes / _min_time(lambda: np.dot(big, big))
     return out
@@ -120,21 +133,28 @@ def floors(lim: dict, sh, pyr, cam, dms, n_layers: int, n_pupil_px: int, n_sh_px
     """Floor [s] of each kernel at the measured limits (module docstring)."""
     import math
 
+    import numpy as np
+
     n = pyr.n_pupil
     ne, no = (n + 1) // 2, n // 2
-    # pyramid: the four half-length float32 GEMMs of the checkerboard path (3/4 of them
-    # with the Karatsuba split), else the two dense ones (24 n^3 flops), at the float32
+    # pyramid: the four half-length float32 GEMMs of the checkerboard path, else the two
+    # dense ones (24 n^3 flops), at the float32
     # GEMM rate of the pyramid's product shape
-    pyr_flops = (2 * (2 * n * ne * 2 * no + 2 * n * no * 2 * ne + 2 * no * ne * 4 * n
-                      + 2 * ne * no * 4 * n) if pyr.checkerboard else 24 * n ** 3)
+    # (the Karatsuba split is applied to the two second products only: 3/4 of their
+    # flops, 121 -> 101 MFlop per image at 216 px; docs/PERFORMANCE.md)
+    first = 2 * (2 * n * ne * 2 * no + 2 * n * no * 2 * ne)
+    second = 2 * (2 * no * ne * 4 * n + 2 * ne * no * 4 * n)
     if getattr(pyr, "karatsuba", False):
-        pyr_flops *= 0.75
+        second *= 0.75
+    pyr_flops = first + second if pyr.checkerboard else 24 * n ** 3
     q, m = sh._mft.shape                     # nodes x pupil samples per lenslet axis
     # SH MFT, complex float64, folded (a quarter of the dense W E W^T multiply-adds)
     sh_flops = sh.n_valid * 8 * (q * m * m + q * q * m) / 4
     nf, h = cam.n_fft, 2 * cam.half_width_px + 1
     psf_flops = (n + h) * 5 * nf * math.log2(nf)
-    noise_s = lambda px: px * (lim["uniform_s"] + lim["normal_s"])   # noqa: E731
+    per_px = (min(lim["uniform_s"], lim.get("lanes_uniform_s", np.inf))
+              + min(lim["normal_s"], lim.get("lanes_normal_s", np.inf)))
+    noise_s = lambda px: px * per_px   # noqa: E731
     return {
         "atmosphere": 2 * 4 * n_layers * n * n / lim["dgemm_flops"],
         "atmosphere_pupil": 2 * 4 * n_layers * n_pupil_px / lim["dgemm_flops"],
@@ -233,7 +253,26 @@ def kernels() -> dict:
     out["floors_ms"] = {k: 1e3 * v for k, v in fl.items()}
     out["pyramid_noise_ms"] = 1e3 * _best(
         lambda: add_detector_noise(500.0 * pyr.flat_images, 0.5, rng))
+    out["pyramid_noise_numpy_ms"] = 1e3 * _best(
+        lambda: add_detector_noise_reference(500.0 * pyr.flat_images, 0.5, rng))
+    out["detector_noise_numpy_stream_ms"] = 1e3 * _best(
+        lambda: add_detector_noise(lam, 0.5, rng, numpy_stream=True))
     return out
+
+
+def frame_reference_ms(k: dict, label: str) -> float:
+    """One stage-1 frame of the loop ``label`` [ms] made of the kernels' numpy references
+    (the same calls as :func:`frame_floor_ms`; the atmosphere's reference is the numpy
+    216x216 window, the noise numpy's ``poisson`` + ``normal``; no Python loop overhead):
+    the loop's "reference" in ``make bench``'s ratio column."""
+    steps = 1 if label == "single-rate stage 1" else 4
+    ms = (steps * k["atmosphere_numpy_ms"] + k["sh_spots_numpy_ms"]
+          + k["detector_noise_numpy_ms"] + k["dm_surface_numpy_ms"]
+          + 2 * k["reconstructor_numpy_ms"] + steps / 5 * k["science_images_numpy_ms"])
+    if label == "CAO (2 stages)":
+        ms += 4 * (k["pyramid_images_numpy_fft_ms"] + k["pyramid_noise_numpy_ms"]
+                   + k["dm2_surface_numpy_ms"] + 2 * k["reconstructor_numpy_ms"] / 4)
+    return ms
 
 
 def frame_floor_ms(k: dict, label: str) -> float:
@@ -421,7 +460,9 @@ def main() -> None:
               f"{lim['sgemm_pyramid_flops'] / 1e9:.0f} at the pyramid's 216x108x864), dgemm "
               f"{lim['dgemm_flops'] / 1e9:.0f} GFlop/s, complex64 FFT "
               f"{lim['fft_c64_flops'] / 1e9:.1f} GFlop/s, uniform "
-              f"{lim['uniform_s'] * 1e9:.1f} ns, normal {lim['normal_s'] * 1e9:.1f} ns, "
+              f"{lim['uniform_s'] * 1e9:.1f} ns, normal {lim['normal_s'] * 1e9:.1f} ns "
+              f"(lanes {lim['lanes_uniform_s'] * 1e9:.1f} / {lim['lanes_normal_s'] * 1e9:.1f}"
+              f" ns), "
               f"read {lim['read_bytes_per_s'] / 1e9:.0f} GB/s")
         print("kernels [ms per call], speed-up over the numpy reference, fraction of the "
               "floor at the limits:")
@@ -433,12 +474,18 @@ def main() -> None:
         print(f"  atmosphere in the loop (time advancing, caches evicted before each call): "
               f"PupilWindow {k['atmosphere_evicted_window_ms']:.2f} ms, stateless "
               f"opd_pupil_m {k['atmosphere_evicted_stateless_ms']:.2f} ms")
-        print(f"  pyramid_noise    {k['pyramid_noise_ms']:7.3f} ms  (floor "
-              f"{k['floors_ms']['pyramid_noise']:.3f} ms)")
+        print(f"  pyramid_noise    {k['pyramid_noise_ms']:7.3f} ms  (numpy reference "
+              f"{k['pyramid_noise_numpy_ms']:7.3f} ms, "
+              f"x{k['pyramid_noise_numpy_ms'] / k['pyramid_noise_ms']:.1f}; floor "
+              f"{k['floors_ms']['pyramid_noise']:.3f} ms, "
+              f"{k['floors_ms']['pyramid_noise'] / k['pyramid_noise_ms']:4.0%} of limit)")
+        print(f"  detector_noise with numpy's stream (numpy_stream=True): "
+              f"{k['detector_noise_numpy_stream_ms']:.2f} ms")
         print(f"  sh_measure (photon + read noise)      {k['sh_measure_noisy_ms']:7.2f} ms")
         print(f"  pyramid_measure (photon + read noise) {k['pyramid_measure_noisy_ms']:7.2f} ms"
               f" (products: {k['pyramid_path']})")
-        print("loops [wall ms per simulated stage-1 frame, best of 3]:")
+        print("loops [wall ms per simulated stage-1 frame, best of 3], against the same "
+              "frame made of the numpy reference kernels and the floor at the limits:")
         for label in LOOPS:
             r = _child("loop", label, dur, cache)
             ms = r["ms_per_stage1_frame"]
@@ -447,9 +494,10 @@ def main() -> None:
                      f"{'met' if ms <= OOPAO_MS_PER_FRAME / 10 else 'NOT met'})"
                      if label == "single-rate stage 1" else "")
             floor = frame_floor_ms(k, label)
-            print(f"  {label:26s} {ms:6.2f} ms, "
+            ref = frame_reference_ms(k, label)
+            print(f"  {label:26s} {ms:6.2f} ms  (numpy reference kernels {ref:6.2f} ms, "
+                  f"x{ref / ms:.1f}; floor {floor:.2f} ms, {floor / ms:4.0%} of limit), "
                   f"{r['projected_wall_per_simulated_s']:5.1f} s per simulated second, "
-                  f"floor {floor:.2f} ms ({floor / ms:.0%} of limit), "
                   f"peak {r['peak_rss_mb']:.0f} MB{extra}")
         a = _child("analytic", cache)
         print(f"analytic tier: set-up {a['analytic_setup_cold_s']:.1f} s once per geometry; "
