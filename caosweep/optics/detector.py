@@ -6,6 +6,12 @@ photon (shot) noise is Poissonian (e.g. Hardy 1998, *Adaptive Optics for Astrono
 Telescopes*, ch. 5; Rousset 1999, "Wave-front sensors", in *Adaptive Optics in Astronomy*,
 ed. Roddier, ch. 5) and the
 read-out noise is additive, zero-mean Gaussian, independent from pixel to pixel.
+
+Two streams of draws, one law: by default :func:`poisson_normal_lanes` (uniforms from the
+vectorised xoshiro256+ lanes of :mod:`caosweep.optics.lanes`, seeded at each call from the
+caller's numpy Generator; docs/PERFORMANCE.md, issue 21's fourth pass), and with
+``numpy_stream=True`` :func:`poisson_normal_numba`, whose draws are those numpy's own
+``poisson`` and ``normal`` would make from the Generator's stream.
 """
 
 from __future__ import annotations
@@ -366,7 +372,7 @@ def add_detector_noise(photons: np.ndarray, ron_e: float,
     64-bit values per call), the read noise by a vectorised Box-Muller transform.
     ``numpy_stream=True``: the draws of :func:`poisson_normal_numba` instead, which
     consume ``rng``'s own stream as numpy's ``poisson`` and ``normal`` would (same
-    algorithms as the default, ~3x slower on a SH frame; issue 21).
+    algorithms as the default, ~1.7x slower on a SH frame; issue 21).
 
     Parameters
     ----------
