@@ -210,7 +210,7 @@ BM_BLOCK = 288
 def add_box_muller(d, scale, out):
     """``out[i] += scale z[i]`` with standard normals ``z`` by the Box-Muller transform
     (Box & Muller 1958, Ann. Math. Stat. 29, 610) of the ``[1, 2)`` doubles ``d`` of
-    :func:`fill_unit_doubles` (``d.size >= out.size + 1``): in each block of
+    :func:`fill_unit_doubles` (``d.size >= out.size + out.size % 2``): in each block of
     ``2 B`` values (``B`` = :data:`BM_BLOCK`) starting at ``o``, ``u1 = 2 - d[o + j]`` in
     ``(0, 1]`` and ``u2 = d[o + B + j] - 1`` give ``z[o + j], z[o + B + j] = sqrt(-2 ln u1)
     (cos 2 pi u2, sin 2 pi u2)``; the last, shorter block pairs its two halves the same
