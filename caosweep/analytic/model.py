@@ -61,6 +61,9 @@ SH_OG_ITERATIONS = 4
 OG_ITERATIONS = 12
 #: Convergence of the optical gain's fixed point.
 OG_TOL = 2e-3
+#: The pyramid's non-linear measurement error of the residual stage 2 does not correct
+#: (:func:`_pyramid_nonlinear`); False: left out (the model before it, for comparisons).
+PYRAMID_NONLINEAR = True
 
 
 @dataclass
@@ -287,10 +290,12 @@ def _sh_response2(geo, g: _Grid) -> np.ndarray:
 
 
 def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, wl, og,
-               noise_psd2_sub) -> dict:
+               noise_psd2_sub, nonlin_psd2_sub=None) -> dict:
     """The terms of the CAO residual PSD on the crop (turbulence per layer, SH aliasing
-    and noise, pyramid aliasing and noise); outside stage 2's region the stage-1
-    residual."""
+    and noise, pyramid aliasing, noise and non-linear measurement error); outside stage
+    2's region the stage-1 residual.  ``nonlin_psd2_sub``: the pyramid's even measurement
+    error [m^2 m^2] at the sub-points of stage 2's region (:func:`_pyramid_nonlinear`),
+    or None."""
     ng1_alone, ng1_cao, ng2 = noise_gains(loops)
     m = s1.sub_c2
     key = _spatial_key(cfg, geo) + ("c2s",)
@@ -317,8 +322,41 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
     noise1 = s1.noise1 * np.where(s1.c2, ng1_cao, ng1_alone)
     alias2 = _pyramid_aliasing(cfg, geo, g, s1, tab, vel, wl, ng1_alone, ng2)
     noise2 = np.where(s1.sub_c2, noise_psd2_sub / og ** 2, 0.0).mean(-1) * ng2
-    return {"turbulence": res_layers, "aliasing1": alias1, "noise1": noise1,
-            "aliasing2": alias2, "noise2": noise2}
+    out = {"turbulence": res_layers, "aliasing1": alias1, "noise1": noise1,
+           "aliasing2": alias2, "noise2": noise2}
+    if nonlin_psd2_sub is not None:
+        # a measurement error e: the loop leaves -N2 e / OG; frozen with the layers (a pair
+        # of components k_a, k_b of one layer beats at (k_a - k_b) . v)
+        n2 = np.sum(_lines(tab, "q2", g.sx[m], g.sy[m], vel, wl,
+                           key=_spatial_key(cfg, geo) + ("c2s",)), axis=0)
+        sub = np.zeros(m.shape)
+        sub[m] = nonlin_psd2_sub[m] * n2 / og ** 2
+        out["nonlinear2"] = sub.mean(-1)
+    return out
+
+
+def _pyramid_nonlinear(cfg, geo, g: _Grid, w1_full, piston_w, lam2) -> np.ndarray | None:
+    """The pyramid's even (non-linear) measurement error [OPD PSD, m^2 m^2] at the crop's
+    sub-points inside stage 2's region, from the residual stage 2 does not correct (the
+    stage-1 residual ``w1_full`` outside stage 2's region: its phase variances at the
+    pyramid wavelength inside stage 1's band and beyond), read from the table measured
+    on the physical stage 2 (:meth:`setup.Geometry.pyramid_nonlinear_psd`); None for a
+    non-pyramid stage 2 or without the table."""
+    if cfg.stage2.wfs != "pyramid" or geo.pyr_nl is None or not np.any(geo.pyr_nl):
+        return None
+
+    def masks():
+        fy, fx = np.meshgrid(geo.freq_cpm, geo.freq_cpm, indexing="ij")
+        c2 = atm.control_region(fx, fy, cfg, 2) & atm.control_region(fx, fy, cfg, 1)
+        band = stage1_band(cfg, geo.freq_cpm)
+        return band & ~c2, ~band
+    between, out = _memo(_spatial_key(cfg, geo) + ("nl_masks",), masks)
+    k = (2 * np.pi / lam2) ** 2 * g.df ** 2
+    wp = w1_full * piston_w
+    vb, vo = float(np.sum(wp[between])) * k, float(np.sum(wp[out])) * k
+    _, c2s, _, _ = _regions(cfg, geo, g)
+    r = _memo((geo.key, "sub_radius"), lambda: np.hypot(g.sx, g.sy))
+    return np.where(c2s, geo.pyramid_nonlinear_psd(vb, vo, r), 0.0)
 
 
 def _pyramid_alias_geometry(cfg, geo, g: _Grid, c2) -> tuple[np.ndarray, ...]:
@@ -425,7 +463,7 @@ class Residual:
         out = {"fitting": self.variance_m2(outside + _embed(zero, t["fitting"], h)),
                "servo_lag": self.variance_m2(_embed(zero, t["turbulence"].sum(0)
                                                     - t["fitting"], h))}
-        for name in ("aliasing1", "noise1", "aliasing2", "noise2"):
+        for name in ("aliasing1", "noise1", "aliasing2", "noise2", "nonlinear2"):
             if name in t:
                 out[name] = self.variance_m2(_embed(zero, t[name], h))
         return {k: math.sqrt(max(v, 0.0)) * 1e9 for k, v in out.items()}
@@ -520,13 +558,15 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
                                                cfg.stage2.ron_e, geo.pyr_transmitted)
             s2 = _memo((geo.key, "pyr_s2"), lambda: geo.pyramid_sensitivity2(g.sx, g.sy))
             n_psd2 = nz.pyramid_noise_psd(g.sx, g.sy, d2, math.sqrt(var_s), s2, lam2)
+        nonlin = None if not PYRAMID_NONLINEAR else _pyramid_nonlinear(
+            cfg, geo, g, w1_full, piston_w, lam2)
         tab = None                  # the stage-1 tables do not change with OG: kept
         for _ in range(OG_ITERATIONS if cfg.stage2.wfs == "pyramid" else 1):
             loops = _loops(cfg, og, og1)
             if not loops.stable():
                 return None
             tab = make_tables(loops, f_max, stage1=tab)
-            terms = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, og, n_psd2)
+            terms = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, og, n_psd2, nonlin)
             terms["fitting"] = s1.fitting
             w_full = _embed(full_turb, terms["turbulence"].sum(0) + _fast(terms), h)
             if cfg.stage2.wfs == "pyramid":        # damped fixed point of OG = table(sig2)

@@ -24,7 +24,7 @@ from caosweep.optics.pupil import make_pupil
 from caosweep.optics.science import make_science_camera
 
 #: Bump when the set-up changes, to invalidate old caches.
-SETUP_VERSION = 7
+SETUP_VERSION = 8
 #: Step of the grid of spatial frequencies on which the SH lenslet response is measured
 #: [cycles per lenslet].
 SH_PROBE_STEP = 0.125
@@ -48,6 +48,13 @@ PYRAMID_GAIN_SCREENS = 3
 #: Probes of that table per direction (x and the diagonal), at the frequencies that
 #: split stage 2's control disk into equal areas (the mean over the KL modes).
 PYRAMID_GAIN_PROBES = 4
+#: Variances [rad^2 at the pyramid wavelength] of the residual beyond stage 2's control
+#: region, inside stage 1's band (between the two control regions) and outside it, of the
+#: pyramid's non-linear (even) measurement-error table (:func:`pyramid_nonlinear_table`).
+PYRAMID_NL_BETWEEN_RAD2 = (0.05, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2)
+PYRAMID_NL_OUT_RAD2 = (0.05, 0.1, 0.2, 0.4, 0.8)
+#: Screens per cell of that table.
+PYRAMID_NL_SCREENS = 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,7 +110,32 @@ class Geometry:
     sh_nv_photon: np.ndarray
     sh_nv_ron: np.ndarray
     amplitude: np.ndarray
+    pyr_nl_between_rad2: np.ndarray = None
+    pyr_nl_out_rad2: np.ndarray = None
+    pyr_nl_cpm: np.ndarray = None
+    pyr_nl: np.ndarray = None
     key: str = ""
+
+    def pyramid_nonlinear_psd(self, var_between_rad2: float, var_out_rad2: float,
+                              f_cpm) -> np.ndarray:
+        """The pyramid's even (non-linear) measurement error [OPD PSD, m^2 m^2] at the
+        spatial frequencies ``|f_cpm|`` inside stage 2's control region, for a residual
+        of phase variances ``var_between_rad2`` (stage 1's band outside stage 2's region)
+        and ``var_out_rad2`` (beyond stage 1's band) [rad^2 at the pyramid wavelength]:
+        the table of :func:`pyramid_nonlinear_table` (normalised by the squared total
+        variance, the quadratic term's scaling) interpolated bilinearly in the two
+        variances (clamped to the table) and linearly in ``|f|`` (clamped), times the
+        squared total variance."""
+        if self.pyr_nl is None or self.pyr_nl.size == 0:
+            return np.zeros(np.shape(f_cpm))
+        vb, vo = self.pyr_nl_between_rad2, self.pyr_nl_out_rad2
+        xb = min(max(var_between_rad2, vb[0]), vb[-1])
+        xo = min(max(var_out_rad2, vo[0]), vo[-1])
+        per_o = np.array([[np.interp(xo, vo, self.pyr_nl[i, :, k]) for k in
+                           range(self.pyr_nl.shape[2])] for i in range(vb.size)])
+        prof = np.array([np.interp(xb, vb, per_o[:, k]) for k in range(per_o.shape[1])])
+        tot = max(var_between_rad2, 0.0) + max(var_out_rad2, 0.0)
+        return np.interp(np.abs(np.asarray(f_cpm, float)), self.pyr_nl_cpm, prof) * tot ** 2
 
     def pyramid_optical_gain(self, var_in_rad2: float, var_out_rad2: float = 0.0) -> float:
         """The pyramid's optical gain around a residual of piston-removed phase variance
@@ -176,8 +208,11 @@ def setup_inputs(cfg: SystemConfig) -> dict:
                                             "min_illumination")} | {
             "sensor": asdict(st.sensor), "wavelength_m": BANDS_M[cfg.beam.band(i)][0]}
     sci = cfg.science
+    # stage 2's control region: the non-linear table's split and Fourier modes
+    control2 = [cfg.stage2.n_act, cfg.stage2.n_modes, cfg.stage2.dm_coupling,
+                cfg.stage1.n_act, cfg.stage1.n_modes]
     return {"version": SETUP_VERSION, "telescope": asdict(cfg.telescope),
-            "stage1": wfs(1), "stage2": wfs(2),
+            "stage1": wfs(1), "stage2": wfs(2), "control": control2,
             "science": [sci.wavelength_m, sci.sampling_px_per_lambda_d, sci.field_lambda_d]}
 
 
@@ -406,6 +441,72 @@ def pyramid_gain_table(cfg: SystemConfig, pyr, pupil, freq_cpm, df_cpm,
             np.array(PYRAMID_GAIN_HIGH_RAD2, float), gains)
 
 
+def pyramid_nonlinear_table(cfg: SystemConfig, freq_cpm, df_cpm, cache_dir=None,
+                            rng_seed: int = 13) -> tuple[np.ndarray, ...]:
+    """The pyramid's non-linear measurement error at low orders, from the residual that
+    stage 2 does not correct (issue 18; docs/ANALYTIC.md).  An unmodulated pyramid's
+    signal holds, beyond the linear (odd) response, even terms: products of pairs of
+    residual components ``k_a``, ``k_b`` appear at ``k_a - k_b``, so the uncorrected
+    residual beyond stage 2's region (stage 1's residual between the two control regions
+    and the fitting error) is measured as a low-order wavefront that is not there.
+
+    Measured on the physical stage 2 (:func:`caosweep.engine.calibration.calibrate`: the
+    pyramid, its modal reconstructor and DM, loaded from the calibration cache or built)
+    as the DM surface reconstructed from the even part ``(s(phi) + s(-phi)) / 2`` of the
+    signal of random screens ``phi`` of that residual; its OPD PSD from the pupil field's
+    FFT (``|FFT|^2 dx^4 / A``, A the pupil area), averaged over
+    :data:`PYRAMID_NL_SCREENS` screens and over rings of one cycle per pupil.  Screens:
+    ``f^-2`` between the two control regions (inside stage 1's band) and von Karman beyond
+    (:func:`residual_reference_psds` with stage 2's region removed), scaled to the
+    variances :data:`PYRAMID_NL_BETWEEN_RAD2` x :data:`PYRAMID_NL_OUT_RAD2`.
+
+    Returns (between variances, outside variances [rad^2, at the pyramid wavelength],
+    ring centres [cycles/m], table (n_b, n_o, n_rings) [m^2 m^2 per rad^4]: the error PSD
+    divided by the squared total variance)."""
+    from caosweep.analytic.atmosphere import control_region
+    from caosweep.engine.calibration import calibrate
+
+    cal = calibrate(cfg, cache_dir)
+    st, pupil = cal.stage2, cal.pupil
+    tel = cfg.telescope
+    lam = st.wavelength_m
+    fy, fx = np.meshgrid(freq_cpm, freq_cpm, indexing="ij")
+    c2 = control_region(fx, fy, cfg, 2) & control_region(fx, fy, cfg, 1)
+    w_in, w_out = residual_reference_psds(cfg, freq_cpm)
+    shapes = []
+    for w in (np.where(c2, 0.0, w_in), w_out):
+        shapes.append(w / (float(np.sum(w)) * df_cpm ** 2 * (2 * np.pi / lam) ** 2))
+    r_cpp = np.hypot(fx, fy) * tel.diameter_m
+    rc = math.sqrt(4 * cfg.stage2.n_modes / math.pi ** 2) + 1.0
+    rings = np.arange(1, int(rc) + 1).astype(float)
+    which = [np.abs(r_cpp - r) < 0.5 for r in rings]
+    nf, n = freq_cpm.size, pupil.n
+    mask = pupil.mask
+    norm = pupil.pixel_m ** 4 / (float(pupil.n_valid) * pupil.pixel_m ** 2)
+
+    def error_psd(opd):
+        even = 0.5 * (st.wfs.measure(opd[mask], 1.0) + st.wfs.measure(-opd[mask], 1.0))
+        e = st.dm.surface_m(st.commands(st.reconstruct(even)))
+        field = np.zeros((nf, nf))
+        sub = np.zeros((n, n))
+        sub[mask] = e - e.mean()
+        field[:n, :n] = sub
+        p = np.abs(np.fft.fft2(field)) ** 2 * norm
+        return np.array([p[w].mean() for w in which])
+
+    rng = np.random.default_rng(rng_seed)
+    table = np.zeros((len(PYRAMID_NL_BETWEEN_RAD2), len(PYRAMID_NL_OUT_RAD2), rings.size))
+    for i, vb in enumerate(PYRAMID_NL_BETWEEN_RAD2):
+        for j, vo in enumerate(PYRAMID_NL_OUT_RAD2):
+            a = np.sqrt(vb * shapes[0] + vo * shapes[1]) * df_cpm
+            acc = np.zeros(rings.size)
+            for _ in range(PYRAMID_NL_SCREENS):
+                c = (rng.standard_normal((nf, nf)) + 1j * rng.standard_normal((nf, nf))) * a
+                acc += error_psd(np.real(np.fft.ifft2(c))[:n, :n] * nf * nf)
+            table[i, j] = acc / PYRAMID_NL_SCREENS / (vb + vo) ** 2
+    return (np.array(PYRAMID_NL_BETWEEN_RAD2, float), np.array(PYRAMID_NL_OUT_RAD2, float),
+            rings / tel.diameter_m, table)
+
 def _pyramid_constants(pyr, pupil) -> tuple[float, np.ndarray, np.ndarray]:
     ims = pyr.images(np.zeros((pupil.n, pupil.n)))
     t = float(ims.sum(axis=0)[pyr.valid].mean())
@@ -438,7 +539,7 @@ def _pyramid_constants(pyr, pupil) -> tuple[float, np.ndarray, np.ndarray]:
     return t, probes, s2["axis"], s2["diag"]
 
 
-def build_geometry(cfg: SystemConfig) -> Geometry:
+def build_geometry(cfg: SystemConfig, cache_dir=None) -> Geometry:
     """Compute the :class:`Geometry` of ``cfg`` (seconds: builds both physical WFS)."""
     from caosweep.engine.calibration import _build_wfs
 
@@ -474,7 +575,11 @@ def build_geometry(cfg: SystemConfig) -> Geometry:
         og_var, og_high, og = pyramid_gain_table(cfg, pyr, pupil,
                                                  np.fft.fftfreq(nf, pupil.pixel_m),
                                                  1.0 / (nf * pupil.pixel_m))
+        nl = pyramid_nonlinear_table(cfg, np.fft.fftfreq(nf, pupil.pixel_m),
+                                     1.0 / (nf * pupil.pixel_m), cache_dir)
     else:
+        nl = (np.array([0.0, 1.0]), np.array([0.0, 1.0]), np.array([0.0, 1.0]),
+              np.zeros((2, 2, 2)))
         t, probes, s2a, s2d = np.nan, np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)
         og_var, og_high, og = np.array([0.0, 1.0]), np.array([0.0, 1.0]), np.ones((2, 2))
     return Geometry(n_fft=nf, pixel_m=pupil.pixel_m,
@@ -484,7 +589,8 @@ def build_geometry(cfg: SystemConfig) -> Geometry:
                     lambda_over_d_mas=cam.lambda_over_d_mas, pyr_transmitted=t,
                     pyr_probe_cpm=probes, pyr_s2_axis=s2a, pyr_s2_diag=s2d,
                     pyr_og_var_rad2=og_var, pyr_og_high_rad2=og_high, pyr_og=og,
-                    amplitude=a, key=setup_key(cfg), **arrays)
+                    pyr_nl_between_rad2=nl[0], pyr_nl_out_rad2=nl[1], pyr_nl_cpm=nl[2],
+                    pyr_nl=nl[3], amplitude=a, key=setup_key(cfg), **arrays)
 
 
 _MEMO: dict[str, Geometry] = {}
@@ -505,7 +611,7 @@ def geometry(cfg: SystemConfig, cache_dir=None, use_cache: bool = True) -> Geome
                     else float(vals[n])) for n in names if vals[n].ndim == 0}
         geo = Geometry(**{**vals, **scal}, key=key)
     else:
-        geo = build_geometry(cfg)
+        geo = build_geometry(cfg, cache_dir)
         if use_cache:
             arrays = {n: np.asarray(getattr(geo, n)) for n in names}
             with contextlib.suppress(OSError):     # a cache that cannot be written: rebuild
