@@ -253,6 +253,90 @@ def test_pyramid_optical_gain_table(cache):
     assert 0 < geo.pyramid_optical_gain(1.0, 2 * u[-1]) < geo.pyramid_optical_gain(1.0, u[-1])
 
 
+def _beat_amplitude(e, x, k_cpm):
+    """Amplitude of the component ``cos / sin(2 pi k x)`` of the pupil vector ``e``."""
+    c, s = np.cos(2 * np.pi * k_cpm * x), np.sin(2 * np.pi * k_cpm * x)
+    return math.hypot(np.dot(e, c) / np.dot(c, c), np.dot(e, s) / np.dot(s, s))
+
+
+def test_pyramid_even_error_is_second_order(cache):
+    """The non-linear term's measurement, on the physical stage 2 (pyramid, modal
+    reconstructor, DM): the even part of the signal of a residual beyond stage 2's
+    control region (two sinusoids, 4 and 3 cycles per pupil; region radius 2.9) is second
+    order in its amplitude (doubled: the low-order error x4, within 10 % at 0.05-0.1
+    rad), where the odd part, the linear response, doubles.  (On this 6 x 6 pyramid a
+    single sinusoid also gives a low-order even error, so the beat of the pair at 1 cycle
+    per pupil is not isolated here; docs/ANALYTIC.md.)"""
+    from caosweep.analytic.setup import pyramid_even_error_m
+    from caosweep.engine.calibration import calibrate
+
+    cfg = small()
+    cal = calibrate(cfg, cache)
+    st, pupil = cal.stage2, cal.pupil
+    d = cfg.telescope.diameter_m
+    n = pupil.n
+    x1 = (np.arange(n) - (n - 1) / 2.0) * pupil.pixel_m
+    xx = np.broadcast_to(x1[None, :], (n, n))[pupil.mask]
+    shape = st.wavelength_m / (2 * np.pi) * (np.cos(2 * np.pi * 4 / d * xx)
+                                             + np.cos(2 * np.pi * 3 / d * xx + 0.3))
+
+    def odd(opd):
+        s = 0.5 * (st.wfs.measure(opd, 1.0) - st.wfs.measure(-opd, 1.0))
+        return st.dm.surface_m(st.commands(st.reconstruct(s)))
+    for k in (1.0, 2.0):
+        e1 = _beat_amplitude(pyramid_even_error_m(st, 0.05 * shape), xx, k / d)
+        e2 = _beat_amplitude(pyramid_even_error_m(st, 0.1 * shape), xx, k / d)
+        assert e2 / e1 == pytest.approx(4.0, rel=0.1)
+        o1 = _beat_amplitude(odd(0.05 * shape), xx, k / d)
+        o2 = _beat_amplitude(odd(0.1 * shape), xx, k / d)
+        assert o2 / o1 == pytest.approx(2.0, rel=0.05)
+
+
+def test_pyramid_nonlinear_table_and_term(cache):
+    """The even-error table (measured on the physical stage 2 around screens of the
+    residual beyond stage 2's region): positive and finite; normalised by the squared
+    variance it is nearly constant at small variances (second order) and falls at large
+    ones (saturation), so the error itself grows with the variance; nothing without a
+    residual.  In the model the term raises the CAO residual inside stage 2's region only
+    (the stage-1 residual and the rest unchanged)."""
+    import caosweep.analytic.model as mdl
+
+    cfg = small(**{"run.stages": 2, "stage1.gain": 0.5, "stage2.gain": 0.5})
+    geo = geometry(cfg, cache)
+    t, vb, vo = geo.pyr_nl, geo.pyr_nl_between_rad2, geo.pyr_nl_out_rad2
+    assert t.shape == (vb.size, vo.size, geo.pyr_nl_cpm.size)
+    assert np.all(np.isfinite(t)) and np.all(t > 0)
+    low = t[:2, :2].mean(axis=(0, 1))
+    assert np.all(np.abs(np.log(t[0, 0] / t[1, 1])) < np.log(2.0))
+    assert np.all(t[-1, -1] < low)
+    f = geo.pyr_nl_cpm[:2]
+    e = [geo.pyramid_nonlinear_psd(v, v, f) for v in (0.05, 0.2, 0.8)]
+    assert np.all(e[0] < e[1]) and np.all(e[1] < e[2])
+    assert np.all(geo.pyramid_nonlinear_psd(0.0, 0.0, f) == 0)
+    with_nl = residual(cfg, geo)
+    try:
+        mdl.PYRAMID_NONLINEAR = False
+        without = residual(cfg, geo)
+    finally:
+        mdl.PYRAMID_NONLINEAR = True
+    assert "nonlinear2" in with_nl.terms and "nonlinear2" not in without.terms
+    np.testing.assert_array_equal(with_nl.w_stage1, without.w_stage1)
+    nl = with_nl.terms["nonlinear2"]
+    assert np.all(nl >= 0) and nl.max() > 0
+    h, df = with_nl.half_width_px, with_nl.df_cpm
+    k = np.arange(-h, h + 1) * df
+    fy, fx = np.meshgrid(k, k, indexing="ij")
+    near = np.zeros(fx.shape, bool)              # a corner of the cell in stage 2's region
+    for sx in (-0.5, 0.5):
+        for sy in (-0.5, 0.5):
+            near |= atm.control_region(fx + sx * df, fy + sy * df, cfg, 2)
+    assert np.all(nl[~near] == 0) and np.all(nl[near] >= 0)
+    idx = np.arange(-h, h + 1) % geo.n_fft
+    crop = np.ix_(idx, idx)
+    np.testing.assert_array_equal(with_nl.w_final[crop][~near], without.w_final[crop][~near])
+    assert with_nl.variance_m2(with_nl.w_final) > without.variance_m2(without.w_final)
+
+
 def test_faint_star_cao_has_a_finite_optical_gain_fixed_point(cache):
     """At a faint star the CAO residual exceeds 2 rad RMS at the pyramid wavelength, where
     exp(-sigma^2) < 1e-2 (the old model had no fixed point there): the job is "ok", finite,

@@ -441,6 +441,17 @@ def pyramid_gain_table(cfg: SystemConfig, pyr, pupil, freq_cpm, df_cpm,
             np.array(PYRAMID_GAIN_HIGH_RAD2, float), gains)
 
 
+def pyramid_even_error_m(stage, opd_m: np.ndarray) -> np.ndarray:
+    """The DM surface [m, pupil pixels] that a stage's WFS, reconstructor and DM (a
+    :class:`caosweep.engine.calibration.StageCalibration`) make of the even part
+    ``(s(phi) + s(-phi)) / 2`` of the noiseless signal of the OPD ``opd_m`` [m, pupil
+    pixels]: what is measured beyond the linear (odd) response, to second order the
+    products of pairs of the OPD's Fourier components (at their difference and sum
+    frequencies)."""
+    even = 0.5 * (stage.wfs.measure(opd_m, 1.0) + stage.wfs.measure(-opd_m, 1.0))
+    return stage.dm.surface_m(stage.commands(stage.reconstruct(even)))
+
+
 def pyramid_nonlinear_table(cfg: SystemConfig, freq_cpm, df_cpm, cache_dir=None,
                             rng_seed: int = 13) -> tuple[np.ndarray, ...]:
     """The pyramid's non-linear measurement error at low orders, from the residual that
@@ -485,8 +496,7 @@ def pyramid_nonlinear_table(cfg: SystemConfig, freq_cpm, df_cpm, cache_dir=None,
     norm = pupil.pixel_m ** 4 / (float(pupil.n_valid) * pupil.pixel_m ** 2)
 
     def error_psd(opd):
-        even = 0.5 * (st.wfs.measure(opd[mask], 1.0) + st.wfs.measure(-opd[mask], 1.0))
-        e = st.dm.surface_m(st.commands(st.reconstruct(even)))
+        e = pyramid_even_error_m(st, opd[mask])
         field = np.zeros((nf, nf))
         sub = np.zeros((n, n))
         sub[mask] = e - e.mean()
