@@ -337,6 +337,49 @@ def test_pyramid_nonlinear_table_and_term(cache):
     assert with_nl.variance_m2(with_nl.w_final) > without.variance_m2(without.w_final)
 
 
+def test_pyramid_optical_gain_per_frequency(cache):
+    """The per-frequency OG table (the same probes per frequency): 1 at every probe for no
+    residual (the small-signal limit of the flat calibration); around a large in-band
+    residual it is lowest at the lowest probe frequency and highest at the highest (the
+    residual PSF modulates the pyramid, which lowers the low orders most: Chambouleyron et
+    al. 2020); the mean over the probes
+    is the scalar table."""
+    geo = geometry(small(), cache)
+    gf = geo.pyr_og_f
+    assert gf.shape == geo.pyr_og.shape + (geo.pyr_og_f_cpm.size,)
+    np.testing.assert_allclose(gf[0, 0], 1.0, atol=1e-6)
+    np.testing.assert_allclose(gf.mean(axis=2), geo.pyr_og, rtol=1e-12)
+    i = int(np.flatnonzero(geo.pyr_og_var_rad2 >= 2.0)[0])
+    row = gf[i, 0]                 # 3 screens on a 6 x 6 pyramid: not monotonic between
+    assert np.argmin(row) == 0 and np.argmax(row) == row.size - 1
+    bands = geo.pyramid_optical_gain_bands(geo.pyr_og_var_rad2[i], 0.0)
+    np.testing.assert_allclose(bands, gf[i, 0], rtol=1e-12)
+
+
+def test_banded_stage2_with_equal_gains_is_the_scalar_model(cache, monkeypatch):
+    """The stage-2 loop per frequency band, every band given the scalar OG, is the
+    one-OG model (the bands' assembly loses nothing); with the measured per-band OG the
+    low-order band has the lowest OG."""
+    import caosweep.analytic.model as mdl
+    from caosweep.analytic.setup import Geometry
+
+    cfg = small(**{"run.stages": 2, "stage1.gain": 0.5, "stage2.gain": 0.5})
+    geo = geometry(cfg, cache)
+    banded = residual(cfg, geo)
+    assert banded.optical_gain_bands is not None and banded.optical_gain_bands.size > 1
+    assert np.argmin(banded.optical_gain_bands) == 0
+    monkeypatch.setattr(Geometry, "pyramid_optical_gain_bands",
+                        lambda self, a, b=0.0: np.full(self.pyr_og_f.shape[2],
+                                                       self.pyramid_optical_gain(a, b)))
+    equal = residual(cfg, geo)
+    monkeypatch.setattr(mdl, "PER_FREQUENCY_OG", False)
+    scalar = residual(cfg, geo)
+    assert scalar.optical_gain_bands is None
+    assert equal.optical_gain == pytest.approx(scalar.optical_gain, rel=1e-9)
+    np.testing.assert_allclose(equal.w_final, scalar.w_final, rtol=1e-9,
+                               atol=1e-12 * scalar.w_final.max())
+
+
 def test_faint_star_cao_has_a_finite_optical_gain_fixed_point(cache):
     """At a faint star the CAO residual exceeds 2 rad RMS at the pyramid wavelength, where
     exp(-sigma^2) < 1e-2 (the old model had no fixed point there): the job is "ok", finite,

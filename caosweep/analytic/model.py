@@ -64,6 +64,9 @@ OG_TOL = 2e-3
 #: The pyramid's non-linear measurement error of the residual stage 2 does not correct
 #: (:func:`_pyramid_nonlinear`); False: left out (the model before it, for comparisons).
 PYRAMID_NONLINEAR = True
+#: The stage-2 loop per band of spatial frequency with the pyramid's optical gain per band
+#: (:func:`_cao_banded`); False: one OG for all (the model before it, for comparisons).
+PER_FREQUENCY_OG = True
 
 
 @dataclass
@@ -359,6 +362,48 @@ def _pyramid_nonlinear(cfg, geo, g: _Grid, w1_full, piston_w, lam2) -> np.ndarra
     return np.where(c2s, geo.pyramid_nonlinear_psd(vb, vo, r), 0.0)
 
 
+def two_banded(cfg, geo) -> bool:
+    """The stage-2 loop per frequency band (:data:`PER_FREQUENCY_OG`, a pyramid stage 2
+    of a CAO and a per-frequency OG table)."""
+    return (cfg.run.stages == 2 and PER_FREQUENCY_OG and cfg.stage2.wfs == "pyramid"
+            and geo.pyr_og_f is not None and geo.pyr_og_f.shape[2] > 1)
+
+
+def _og_band_cells(cfg, geo, g: _Grid) -> list[np.ndarray]:
+    """The crop cells of each band of the per-frequency OG: the equal-area annuli of
+    stage 2's band ``|f| < (n_act - 1) / (2 D)`` whose centres are the OG table's probes
+    (:func:`setup.pyramid_gain_table`), by the cell centre's ``|f|``."""
+    def build():
+        n = geo.pyr_og_f.shape[2]
+        fc = (cfg.stage2.n_act - 1) / (2 * cfg.telescope.diameter_m)
+        edges = fc * np.sqrt(np.arange(1, n) / n)
+        b = np.searchsorted(edges, np.hypot(g.fx, g.fy), side="right")
+        return [b == i for i in range(n)]
+    return _memo(_spatial_key(cfg, geo) + ("og_bands",), build)
+
+
+def _cao_banded(cfg, geo, g: _Grid, s1, ogv, og1, f_max, tab, vel, wl, n_psd2, nonlin):
+    """The CAO terms with the stage-2 loop per band of spatial frequency: band b's cells
+    (:func:`_og_band_cells`) take the terms of the loop at the effective gain
+    ``g2 OG_b`` and their noise and non-linear error divided by ``OG_b^2``.  Returns
+    (terms, the tables of the last band; their stage-1 part is shared) or None if a
+    band's loop is unstable."""
+    cells = _og_band_cells(cfg, geo, g)
+    terms = None
+    for mask, og_b in zip(cells, ogv):
+        loops = _loops(cfg, float(og_b), og1)
+        if not loops.stable():
+            return None
+        tab = make_tables(loops, f_max, stage1=tab)
+        t_b = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, float(og_b), n_psd2, nonlin)
+        if terms is None:
+            terms = {k: v.copy() for k, v in t_b.items()}
+        else:
+            for k, v in t_b.items():
+                terms[k][..., mask] = v[..., mask]
+    return terms, tab
+
+
 def _pyramid_alias_geometry(cfg, geo, g: _Grid, c2) -> tuple[np.ndarray, ...]:
     """(idx, gx, gy, weight, in stage 1's region, crop cell ix, iy, inside the crop) of
     the pyramid aliases of the cells ``idx`` of stage 2's region."""
@@ -433,7 +478,9 @@ class Residual:
     its square); sh_noise_factor : the SH centroid noise variance around the stage-1
     residual relative to the flat spot's (:func:`sh_noise_factor`); df_cpm : grid pitch;
     piston_weight : ``1 - piston_filter``;
-    w_turbulence : the turbulence PSD on the full grid.
+    w_turbulence : the turbulence PSD on the full grid; optical_gain_bands : the OG per
+    band of stage 2's region (:func:`_cao_banded`; ``optical_gain`` is their mean), or
+    None.
     """
 
     w_stage1: np.ndarray
@@ -447,6 +494,7 @@ class Residual:
     half_width_px: int
     w_turbulence: np.ndarray
     sh_noise_factor: float = 1.0
+    optical_gain_bands: np.ndarray | None = None
 
     def variance_m2(self, w_full: np.ndarray) -> float:
         """Piston-removed variance of a full-grid PSD [m^2]."""
@@ -541,7 +589,7 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
     if st1 is None:
         return None
     og1, s1, terms1, w1_full, nf1 = st1
-    og, terms, w_full = 1.0, terms1, w1_full
+    og, terms, w_full, ogv = 1.0, terms1, w1_full, None
     if cfg.run.stages == 2:
         lam2 = BANDS_M[cfg.beam.band(2)][0]
         def pyramid_og(w):
@@ -550,6 +598,12 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
             wp = w * piston_w
             return geo.pyramid_optical_gain(float(np.sum(wp[band])) * k,
                                             float(np.sum(wp[~band])) * k)
+        def pyramid_og_bands(w):
+            band = _memo((geo.key, "stage1_band"), lambda: stage1_band(cfg, geo.freq_cpm))
+            k = (2 * np.pi / lam2) ** 2 * g.df ** 2
+            wp = w * piston_w
+            return geo.pyramid_optical_gain_bands(float(np.sum(wp[band])) * k,
+                                                  float(np.sum(wp[~band])) * k)
         if cfg.stage2.wfs == "pyramid":   # start from the OG around the stage-1 residual
             og = pyramid_og(w1_full)
         n_psd2 = np.zeros_like(g.sx)
@@ -561,22 +615,38 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
         nonlin = None if not PYRAMID_NONLINEAR else _pyramid_nonlinear(
             cfg, geo, g, w1_full, piston_w, lam2)
         tab = None                  # the stage-1 tables do not change with OG: kept
+        banded = two_banded(cfg, geo)
+        ogv = pyramid_og_bands(w1_full) if banded else None
         for _ in range(OG_ITERATIONS if cfg.stage2.wfs == "pyramid" else 1):
-            loops = _loops(cfg, og, og1)
-            if not loops.stable():
-                return None
-            tab = make_tables(loops, f_max, stage1=tab)
-            terms = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, og, n_psd2, nonlin)
+            if banded:
+                out = _cao_banded(cfg, geo, g, s1, ogv, og1, f_max, tab, vel, wl, n_psd2,
+                                  nonlin)
+                if out is None:
+                    return None
+                terms, tab = out
+            else:
+                loops = _loops(cfg, og, og1)
+                if not loops.stable():
+                    return None
+                tab = make_tables(loops, f_max, stage1=tab)
+                terms = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, og, n_psd2, nonlin)
             terms["fitting"] = s1.fitting
             w_full = _embed(full_turb, terms["turbulence"].sum(0) + _fast(terms), h)
-            if cfg.stage2.wfs == "pyramid":        # damped fixed point of OG = table(sig2)
+            if banded:                              # the same, per band
+                new_v = np.sqrt(ogv * pyramid_og_bands(w_full))
+                done, ogv = float(np.max(np.abs(new_v - ogv))) < OG_TOL, new_v
+                og = float(np.mean(ogv))
+                if done:
+                    break
+            elif cfg.stage2.wfs == "pyramid":        # damped fixed point of OG = table(sig2)
                 new = math.sqrt(og * pyramid_og(w_full))
                 done, og = abs(new - og) < OG_TOL, new
                 if done:
                     break
     return Residual(w_stage1=w1_full, w_final=w_full, terms1=terms1, terms=terms,
-                    optical_gain=og, sh_optical_gain=og1, sh_noise_factor=nf1, df_cpm=g.df,
-                    piston_weight=piston_w, half_width_px=h, w_turbulence=full_turb)
+                    optical_gain=og, optical_gain_bands=ogv, sh_optical_gain=og1,
+                    sh_noise_factor=nf1, df_cpm=g.df, piston_weight=piston_w,
+                    half_width_px=h, w_turbulence=full_turb)
 
 
 def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> JobResult:

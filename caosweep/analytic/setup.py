@@ -24,7 +24,7 @@ from caosweep.optics.pupil import make_pupil
 from caosweep.optics.science import make_science_camera
 
 #: Bump when the set-up changes, to invalidate old caches.
-SETUP_VERSION = 8
+SETUP_VERSION = 9
 #: Step of the grid of spatial frequencies on which the SH lenslet response is measured
 #: [cycles per lenslet].
 SH_PROBE_STEP = 0.125
@@ -110,6 +110,8 @@ class Geometry:
     sh_nv_photon: np.ndarray
     sh_nv_ron: np.ndarray
     amplitude: np.ndarray
+    pyr_og_f: np.ndarray = None
+    pyr_og_f_cpm: np.ndarray = None
     pyr_nl_between_rad2: np.ndarray = None
     pyr_nl_out_rad2: np.ndarray = None
     pyr_nl_cpm: np.ndarray = None
@@ -144,16 +146,18 @@ class Geometry:
         :func:`pyramid_gain_table`.  Beyond the largest in-band variance the power law of
         the last two points; beyond the largest out-of-band one the factor
         ``exp(-excess)`` (the Gaussian-phase law of uncorrelated scattering)."""
-        v, w, g = self.pyr_og_var_rad2, self.pyr_og_high_rad2, self.pyr_og
-        wo = min(max(var_out_rad2, 0.0), w[-1])
-        col = np.array([np.interp(wo, w, row) for row in g])        # over v
-        vi = max(var_in_rad2, 0.0)
-        if vi <= v[-1] or not (col[-1] > 0 and col[-2] > 0 and v[-2] > 0):
-            out = float(np.interp(vi, v, col))
-        else:
-            slope = math.log(col[-1] / col[-2]) / math.log(v[-1] / v[-2])
-            out = float(col[-1] * (vi / v[-1]) ** slope)
-        return out * math.exp(-max(var_out_rad2 - w[-1], 0.0))
+        return _og_lookup(self.pyr_og_var_rad2, self.pyr_og_high_rad2, self.pyr_og,
+                          var_in_rad2, var_out_rad2)
+
+    def pyramid_optical_gain_bands(self, var_in_rad2: float, var_out_rad2: float = 0.0
+                                   ) -> np.ndarray:
+        """The pyramid's optical gain per probe frequency (``pyr_og_f_cpm``: the centres
+        of :data:`PYRAMID_GAIN_PROBES` equal-area annuli of stage 2's band), read as
+        :meth:`pyramid_optical_gain` from the per-frequency table (their mean is that
+        table's value)."""
+        return np.array([_og_lookup(self.pyr_og_var_rad2, self.pyr_og_high_rad2,
+                                    self.pyr_og_f[:, :, k], var_in_rad2, var_out_rad2)
+                         for k in range(self.pyr_og_f.shape[2])])
 
     def sh_optical_gain(self, lenslet_var_m2: float) -> float:
         """SH centroid gain relative to the flat spot's for a residual of within-lenslet
@@ -198,6 +202,20 @@ class Geometry:
             c2 = np.where(r > 0, np.cos(2 * np.arctan2(np.minimum(fx, fy),
                                                         np.maximum(fx, fy))) ** 2, 1.0)
         return ax * c2 + dg * (1 - c2)
+
+
+def _og_lookup(v, w, g, var_in_rad2: float, var_out_rad2: float) -> float:
+    """:meth:`Geometry.pyramid_optical_gain` on the table ``g`` (in-band variances ``v``,
+    out-of-band ``w``)."""
+    wo = min(max(var_out_rad2, 0.0), w[-1])
+    col = np.array([np.interp(wo, w, row) for row in g])        # over v
+    vi = max(var_in_rad2, 0.0)
+    if vi <= v[-1] or not (col[-1] > 0 and col[-2] > 0 and v[-2] > 0):
+        out = float(np.interp(vi, v, col))
+    else:
+        slope = math.log(col[-1] / col[-2]) / math.log(v[-1] / v[-2])
+        out = float(col[-1] * (vi / v[-1]) ** slope)
+    return out * math.exp(-max(var_out_rad2 - w[-1], 0.0))
 
 
 def setup_inputs(cfg: SystemConfig) -> dict:
@@ -401,7 +419,9 @@ def pyramid_gain_table(cfg: SystemConfig, pyr, pupil, freq_cpm, df_cpm,
     (:func:`residual_reference_psds`) scaled to each pair of phase variances inside
     (:data:`PYRAMID_GAIN_VARIANCES_RAD2`) and outside (:data:`PYRAMID_GAIN_HIGH_RAD2`)
     stage 1's band.  Returns (in-band variances, out-of-band variances [rad^2,
-    piston-removed, at the pyramid wavelength], optical gain (n_in, n_out))."""
+    piston-removed, at the pyramid wavelength], optical gain (n_in, n_out), the same per
+    probe frequency (n_in, n_out, probes; mean over the two directions), the probe
+    frequencies [cycles/m])."""
     from caosweep.analytic.atmosphere import piston_filter
 
     tel = cfg.telescope
@@ -415,10 +435,10 @@ def pyramid_gain_table(cfg: SystemConfig, pyr, pupil, freq_cpm, df_cpm,
     xx, yy = np.meshgrid(x, x)
     fc = (cfg.stage2.n_act - 1) / (2 * tel.diameter_m)
     amp = PYRAMID_PROBE_RAD * lam / (2 * np.pi)
+    freqs = [fc * math.sqrt((k + 0.5) / PYRAMID_GAIN_PROBES) for k in range(PYRAMID_GAIN_PROBES)]
     probes = []
     for ux, uy in ((1.0, 0.0), (math.sqrt(0.5), math.sqrt(0.5))):
-        for k in range(PYRAMID_GAIN_PROBES):
-            f = fc * math.sqrt((k + 0.5) / PYRAMID_GAIN_PROBES)
+        for f in freqs:
             probes.append(amp * np.cos(2 * np.pi * f * (ux * xx + uy * yy)))
 
     def responses(opd):
@@ -427,6 +447,7 @@ def pyramid_gain_table(cfg: SystemConfig, pyr, pupil, freq_cpm, df_cpm,
     flat = responses(np.zeros((n, n)))
     rng = np.random.default_rng(rng_seed)
     gains = np.zeros((len(PYRAMID_GAIN_VARIANCES_RAD2), len(PYRAMID_GAIN_HIGH_RAD2)))
+    gains_f = np.zeros(gains.shape + (PYRAMID_GAIN_PROBES,))
     for i, v in enumerate(PYRAMID_GAIN_VARIANCES_RAD2):
         for j, u in enumerate(PYRAMID_GAIN_HIGH_RAD2):
             a = np.sqrt(v * shapes[0] + u * shapes[1]) * df_cpm
@@ -434,11 +455,13 @@ def pyramid_gain_table(cfg: SystemConfig, pyr, pupil, freq_cpm, df_cpm,
             for _ in range(PYRAMID_GAIN_SCREENS if v + u > 0 else 1):
                 c = (rng.standard_normal((nf, nf)) + 1j * rng.standard_normal((nf, nf))) * a
                 opd = np.real(np.fft.ifft2(c))[:n, :n] * nf * nf
-                vals.append(np.mean([np.dot(d0, d) / np.dot(d0, d0)
-                                     for d0, d in zip(flat, responses(opd))]))
-            gains[i, j] = float(np.mean(vals))
+                vals.append([np.dot(d0, d) / np.dot(d0, d0)
+                             for d0, d in zip(flat, responses(opd))])
+            per = np.mean(vals, axis=0)                       # (2 directions x probes)
+            gains[i, j] = float(np.mean(per))
+            gains_f[i, j] = per.reshape(2, PYRAMID_GAIN_PROBES).mean(axis=0)
     return (np.array(PYRAMID_GAIN_VARIANCES_RAD2, float),
-            np.array(PYRAMID_GAIN_HIGH_RAD2, float), gains)
+            np.array(PYRAMID_GAIN_HIGH_RAD2, float), gains, gains_f, np.array(freqs))
 
 
 def pyramid_even_error_m(stage, opd_m: np.ndarray) -> np.ndarray:
@@ -582,7 +605,7 @@ def build_geometry(cfg: SystemConfig, cache_dir=None) -> Geometry:
     if cfg.stage2.wfs == "pyramid":
         pyr, _ = _build_wfs(cfg, pupil, 2)
         t, probes, s2a, s2d = _pyramid_constants(pyr, pupil)
-        og_var, og_high, og = pyramid_gain_table(cfg, pyr, pupil,
+        og_var, og_high, og, og_f, og_f_cpm = pyramid_gain_table(cfg, pyr, pupil,
                                                  np.fft.fftfreq(nf, pupil.pixel_m),
                                                  1.0 / (nf * pupil.pixel_m))
         nl = pyramid_nonlinear_table(cfg, np.fft.fftfreq(nf, pupil.pixel_m),
@@ -592,6 +615,7 @@ def build_geometry(cfg: SystemConfig, cache_dir=None) -> Geometry:
               np.zeros((2, 2, 2)))
         t, probes, s2a, s2d = np.nan, np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)
         og_var, og_high, og = np.array([0.0, 1.0]), np.array([0.0, 1.0]), np.ones((2, 2))
+        og_f, og_f_cpm = np.ones((2, 2, 1)), np.array([0.0])
     return Geometry(n_fft=nf, pixel_m=pupil.pixel_m,
                     freq_cpm=np.fft.fftfreq(nf, pupil.pixel_m), acorr=acorr,
                     n_valid=pupil.n_valid, half_width_px=cam.half_width_px,
@@ -599,6 +623,7 @@ def build_geometry(cfg: SystemConfig, cache_dir=None) -> Geometry:
                     lambda_over_d_mas=cam.lambda_over_d_mas, pyr_transmitted=t,
                     pyr_probe_cpm=probes, pyr_s2_axis=s2a, pyr_s2_diag=s2d,
                     pyr_og_var_rad2=og_var, pyr_og_high_rad2=og_high, pyr_og=og,
+                    pyr_og_f=og_f, pyr_og_f_cpm=og_f_cpm,
                     pyr_nl_between_rad2=nl[0], pyr_nl_out_rad2=nl[1], pyr_nl_cpm=nl[2],
                     pyr_nl=nl[3], amplitude=a, key=setup_key(cfg), **arrays)
 
