@@ -293,15 +293,19 @@ def _sh_response2(geo, g: _Grid) -> np.ndarray:
 
 
 def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, wl, og,
-               noise_psd2_sub, nonlin_psd2_sub=None) -> dict:
+               noise_psd2_sub, nonlin_psd2_sub=None, band=None) -> dict:
     """The terms of the CAO residual PSD on the crop (turbulence per layer, SH aliasing
     and noise, pyramid aliasing, noise and non-linear measurement error); outside stage
     2's region the stage-1 residual.  ``nonlin_psd2_sub``: the pyramid's even measurement
     error [m^2 m^2] at the sub-points of stage 2's region (:func:`_pyramid_nonlinear`),
-    or None."""
+    or None.  ``band``: (index, (m, m) bool cells) to compute the stage-2 terms only on
+    those cells of stage 2's region (the others keep the stage-1 values, or any: the
+    caller, :func:`_cao_banded`, takes these cells only)."""
     ng1_alone, ng1_cao, ng2 = noise_gains(loops)
-    m = s1.sub_c2
-    key = _spatial_key(cfg, geo) + ("c2s",)
+    tag = () if band is None else ("band", band[0])
+    m = s1.sub_c2 if band is None else _memo(
+        _spatial_key(cfg, geo) + ("c2s_sub",) + tag, lambda: s1.sub_c2 & band[1][..., None])
+    key = _spatial_key(cfg, geo) + ("c2s",) + tag
     # only the cells with a sub-point in stage 2's region change (the same numbers as
     # the whole crop's sub-points copied, replaced there and averaged)
     cells = _memo(key + ("cells",), lambda: np.flatnonzero(m.any(-1)))
@@ -309,7 +313,7 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
     sub = s1.res1_sub.reshape(len(wl), -1, n_s)[:, cells]
     sub[:, m.reshape(-1, n_s)[cells]] = _lines(tab, "h_cao", g.sx[m], g.sy[m], vel, wl,
                                                key=key) * _von_karman(
-        cfg, geo, "c2s", lambda: np.hypot(g.sx[m], g.sy[m]))
+        cfg, geo, "c2s" + "".join(map(str, tag)), lambda: np.hypot(g.sx[m], g.sy[m]))
     res_layers = s1.res1_layers.copy()
     res_layers.reshape(len(wl), -1)[:, cells] = sub.mean(-1)
     # stage-1 aliasing through the cascade inside stage 2's region
@@ -317,13 +321,15 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
     if s1.sh_alias is not None:
         idx, gx, gy, src = s1.sh_alias
         in2 = s1.c2.ravel()[idx]
+        if band is not None:
+            in2 = in2 & band[1].ravel()[idx]
         gx, gy, src = gx[:, in2], gy[:, in2], src[:, in2]
-        key = _spatial_key(cfg, geo) + ("sh_alias_c2",)
+        key = _spatial_key(cfg, geo) + ("sh_alias_c2",) + tag
         meas = _lines(tab, "m1", gx, gy, vel, wl, key=key) * _lines(
             tab, "q1_cao", gx, gy, vel, np.ones_like(wl), key=key)
         alias1.ravel()[idx[in2]] = np.sum(src[None] * meas, axis=(0, 1))
     noise1 = s1.noise1 * np.where(s1.c2, ng1_cao, ng1_alone)
-    alias2 = _pyramid_aliasing(cfg, geo, g, s1, tab, vel, wl, ng1_alone, ng2)
+    alias2 = _pyramid_aliasing(cfg, geo, g, s1, tab, vel, wl, ng1_alone, ng2, band)
     noise2 = np.where(s1.sub_c2, noise_psd2_sub / og ** 2, 0.0).mean(-1) * ng2
     out = {"turbulence": res_layers, "aliasing1": alias1, "noise1": noise1,
            "aliasing2": alias2, "noise2": noise2}
@@ -331,7 +337,7 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
         # a measurement error e: the loop leaves -N2 e / OG; frozen with the layers (a pair
         # of components k_a, k_b of one layer beats at (k_a - k_b) . v)
         n2 = np.sum(_lines(tab, "q2", g.sx[m], g.sy[m], vel, wl,
-                           key=_spatial_key(cfg, geo) + ("c2s",)), axis=0)
+                           key=_spatial_key(cfg, geo) + ("c2s",) + tag), axis=0)
         sub = np.zeros(m.shape)
         sub[m] = nonlin_psd2_sub[m] * n2 / og ** 2
         out["nonlinear2"] = sub.mean(-1)
@@ -390,12 +396,13 @@ def _cao_banded(cfg, geo, g: _Grid, s1, ogv, og1, f_max, tab, vel, wl, n_psd2, n
     band's loop is unstable."""
     cells = _og_band_cells(cfg, geo, g)
     terms = None
-    for mask, og_b in zip(cells, ogv):
+    for b, (mask, og_b) in enumerate(zip(cells, ogv)):
         loops = _loops(cfg, float(og_b), og1)
         if not loops.stable():
             return None
         tab = make_tables(loops, f_max, stage1=tab)
-        t_b = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, float(og_b), n_psd2, nonlin)
+        t_b = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, float(og_b), n_psd2, nonlin,
+                         band=(b, mask))
         if terms is None:
             terms = {k: v.copy() for k, v in t_b.items()}
         else:
@@ -404,7 +411,8 @@ def _cao_banded(cfg, geo, g: _Grid, s1, ogv, og1, f_max, tab, vel, wl, n_psd2, n
     return terms, tab
 
 
-def _pyramid_alias_geometry(cfg, geo, g: _Grid, c2) -> tuple[np.ndarray, ...]:
+def _pyramid_alias_geometry(cfg, geo, g: _Grid, c2, tag: tuple = ()
+                            ) -> tuple[np.ndarray, ...]:
     """(idx, gx, gy, weight, in stage 1's region, crop cell ix, iy, inside the crop) of
     the pyramid aliases of the cells ``idx`` of stage 2's region."""
     def build():
@@ -418,19 +426,24 @@ def _pyramid_alias_geometry(cfg, geo, g: _Grid, c2) -> tuple[np.ndarray, ...]:
         iy = np.rint(gy / g.df).astype(int) + h
         inside = in1 & (ix >= 0) & (ix <= 2 * h) & (iy >= 0) & (iy <= 2 * h)
         return idx, gx, gy, wgt, in1, ix, iy, inside
-    return _memo(_spatial_key(cfg, geo) + ("pyr_alias",), build)
+    return _memo(_spatial_key(cfg, geo) + ("pyr_alias",) + tag, build)
 
 
-def _pyramid_aliasing(cfg, geo, g: _Grid, s1: _Stage1, tab, vel, wl, ng1_alone, ng2):
+def _pyramid_aliasing(cfg, geo, g: _Grid, s1: _Stage1, tab, vel, wl, ng1_alone, ng2,
+                      band=None):
     """Pyramid aliasing into stage 2's region: the stage-1 residual at g (turbulence per
     layer through |N2(g.v)|^2, its aliasing and noise through the white-noise gain) or the
-    turbulence beyond stage 1's region."""
+    turbulence beyond stage 1's region.  ``band``: as :func:`_cao_terms` (those cells
+    only)."""
     out = np.zeros(g.fx.shape)
     if cfg.run.anti_aliasing or cfg.stage2.wfs != "pyramid":
         return out
-    idx, gx, gy, wgt, in1, ix, iy, inside = _pyramid_alias_geometry(cfg, geo, g, s1.c2)
-    w_g = _von_karman(cfg, geo, "pyr_alias", lambda: np.hypot(gx, gy))
-    key = _spatial_key(cfg, geo) + ("pyr_alias",)
+    tag = () if band is None else ("band", band[0])
+    c2 = s1.c2 if band is None else s1.c2 & band[1]
+    idx, gx, gy, wgt, in1, ix, iy, inside = _pyramid_alias_geometry(cfg, geo, g, c2, tag)
+    w_g = _von_karman(cfg, geo, "pyr_alias" + "".join(map(str, tag)),
+                      lambda: np.hypot(gx, gy))
+    key = _spatial_key(cfg, geo) + ("pyr_alias",) + tag
     h1 = _lines(tab, "h_stage1", gx, gy, vel, wl, key=key)
     q2 = _lines(tab, "q2", gx, gy, vel, np.ones_like(wl), key=key)
     turb = w_g * np.sum(np.where(in1[None], h1, wl[:, None, None]) * q2, axis=0)
