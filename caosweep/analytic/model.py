@@ -683,8 +683,13 @@ def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> 
     exposure = cfg.run.duration_s - cfg.run.burn_in_s
     n_frames = max(int(exposure * cfg.stage2.rate_hz / sci.psf_every_steps), 1)
     vel = atm.layer_velocities(cfg)
-    kappa = psfm.speckle_kappa(res.terms["turbulence"], _fast(res.terms),
-                               psfm.layer_kappa(np.hypot(*vel.T), exposure, geo), n_frames)
+    slow, fast = res.terms["turbulence"], _fast(res.terms)
+    if "nonlinear2" in res.terms:     # on the layers' lines (_cao_terms): slow speckles
+        nl = res.terms["nonlinear2"]
+        slow = slow + atm.layer_weights(cfg)[:, None, None] * nl[None]
+        fast = fast - nl
+    kappa = psfm.speckle_kappa(slow, fast, psfm.layer_kappa(np.hypot(*vel.T), exposure, geo),
+                               n_frames)
     prod = psfm.contrast_products(coro, psf, kappa, sci, geo.radius_lambda_d,
                                   geo.lambda_over_d_mas)
     nyq = 0.5 / tel.pixel_m
