@@ -11,8 +11,13 @@ inside the corrected field, cell centres elsewhere) the residual OPD PSD is
   plus the SH noise ``W_n1(f)`` times stage 1's noise gain (through stage 2 inside its
   region);
 * inside the stage-2 region also the pyramid aliasing of the stage-1 residual (or of the
-  turbulence beyond stage 1's region) through ``|N2(g . v_l)|^2`` and the pyramid noise
-  ``W_n2(f) / OG^2`` times stage 2's noise gain.
+  turbulence beyond stage 1's region) through ``|N2(g . v_l)|^2``, the pyramid noise
+  ``W_n2(f) / OG^2`` times stage 2's noise gain, and the pyramid's non-linear (even)
+  measurement error of the residual stage 2 does not correct, ``E(f) / OG^2`` through
+  ``|N2(f . v_l)|^2`` (:func:`_pyramid_nonlinear`, measured on the physical stage 2:
+  :func:`setup.pyramid_nonlinear_table`); with a pyramid, OG and the stage-2 loop per
+  equal-area band of stage 2's region (:func:`_cao_banded`, the OG table per probe
+  frequency).
 
 The SH centroid gain falls when the residual broadens the spots: its ratio to the flat
 spot's, ``og1`` (measured once per geometry on the physical SH, :func:`setup.sh_gain_table`,
@@ -368,7 +373,7 @@ def _pyramid_nonlinear(cfg, geo, g: _Grid, w1_full, piston_w, lam2) -> np.ndarra
     return np.where(c2s, geo.pyramid_nonlinear_psd(vb, vo, r), 0.0)
 
 
-def two_banded(cfg, geo) -> bool:
+def _banded_og(cfg, geo) -> bool:
     """The stage-2 loop per frequency band (:data:`PER_FREQUENCY_OG`, a pyramid stage 2
     of a CAO and a per-frequency OG table)."""
     return (cfg.run.stages == 2 and PER_FREQUENCY_OG and cfg.stage2.wfs == "pyramid"
@@ -628,7 +633,7 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
         nonlin = None if not PYRAMID_NONLINEAR else _pyramid_nonlinear(
             cfg, geo, g, w1_full, piston_w, lam2)
         tab = None                  # the stage-1 tables do not change with OG: kept
-        banded = two_banded(cfg, geo)
+        banded = _banded_og(cfg, geo)
         ogv = pyramid_og_bands(w1_full) if banded else None
         for _ in range(OG_ITERATIONS if cfg.stage2.wfs == "pyramid" else 1):
             if banded:
