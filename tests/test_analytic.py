@@ -253,6 +253,133 @@ def test_pyramid_optical_gain_table(cache):
     assert 0 < geo.pyramid_optical_gain(1.0, 2 * u[-1]) < geo.pyramid_optical_gain(1.0, u[-1])
 
 
+def _beat_amplitude(e, x, k_cpm):
+    """Amplitude of the component ``cos / sin(2 pi k x)`` of the pupil vector ``e``."""
+    c, s = np.cos(2 * np.pi * k_cpm * x), np.sin(2 * np.pi * k_cpm * x)
+    return math.hypot(np.dot(e, c) / np.dot(c, c), np.dot(e, s) / np.dot(s, s))
+
+
+def test_pyramid_even_error_is_second_order(cache):
+    """The non-linear term's measurement, on the physical stage 2 (pyramid, modal
+    reconstructor, DM): the even part of the signal of a residual beyond stage 2's
+    control region (two sinusoids, 4 and 3 cycles per pupil; region radius 2.9) is second
+    order in its amplitude (doubled: the low-order error x4, within 10 % at 0.05-0.1
+    rad), where the odd part, the linear response, doubles.  (On this 6 x 6 pyramid a
+    single sinusoid also gives a low-order even error, so the beat of the pair at 1 cycle
+    per pupil is not isolated here; docs/ANALYTIC.md.)"""
+    from caosweep.analytic.setup import pyramid_even_error_m
+    from caosweep.engine.calibration import calibrate
+
+    cfg = small()
+    cal = calibrate(cfg, cache)
+    st, pupil = cal.stage2, cal.pupil
+    d = cfg.telescope.diameter_m
+    n = pupil.n
+    x1 = (np.arange(n) - (n - 1) / 2.0) * pupil.pixel_m
+    xx = np.broadcast_to(x1[None, :], (n, n))[pupil.mask]
+    shape = st.wavelength_m / (2 * np.pi) * (np.cos(2 * np.pi * 4 / d * xx)
+                                             + np.cos(2 * np.pi * 3 / d * xx + 0.3))
+
+    def odd(opd):
+        s = 0.5 * (st.wfs.measure(opd, 1.0) - st.wfs.measure(-opd, 1.0))
+        return st.dm.surface_m(st.commands(st.reconstruct(s)))
+    for k in (1.0, 2.0):
+        e1 = _beat_amplitude(pyramid_even_error_m(st, 0.05 * shape), xx, k / d)
+        e2 = _beat_amplitude(pyramid_even_error_m(st, 0.1 * shape), xx, k / d)
+        assert e2 / e1 == pytest.approx(4.0, rel=0.1)
+        o1 = _beat_amplitude(odd(0.05 * shape), xx, k / d)
+        o2 = _beat_amplitude(odd(0.1 * shape), xx, k / d)
+        assert o2 / o1 == pytest.approx(2.0, rel=0.05)
+
+
+def test_pyramid_nonlinear_table_and_term(cache):
+    """The even-error table (measured on the physical stage 2 around screens of the
+    residual beyond stage 2's region): positive and finite; normalised by the squared
+    variance it is nearly constant at small variances (second order) and falls at large
+    ones (saturation), so the error itself grows with the variance; nothing without a
+    residual.  In the model the term raises the CAO residual inside stage 2's region only
+    (the stage-1 residual and the rest unchanged)."""
+    import caosweep.analytic.model as mdl
+
+    cfg = small(**{"run.stages": 2, "stage1.gain": 0.5, "stage2.gain": 0.5})
+    geo = geometry(cfg, cache)
+    t, vb, vo = geo.pyr_nl, geo.pyr_nl_between_rad2, geo.pyr_nl_out_rad2
+    assert t.shape == (vb.size, vo.size, geo.pyr_nl_cpm.size)
+    assert np.all(np.isfinite(t)) and np.all(t > 0)
+    low = t[:2, :2].mean(axis=(0, 1))
+    assert np.all(np.abs(np.log(t[0, 0] / t[1, 1])) < np.log(2.0))
+    assert np.all(t[-1, -1] < low)
+    f = geo.pyr_nl_cpm[:2]
+    e = [geo.pyramid_nonlinear_psd(v, v, f) for v in (0.05, 0.2, 0.8)]
+    assert np.all(e[0] < e[1]) and np.all(e[1] < e[2])
+    assert np.all(geo.pyramid_nonlinear_psd(0.0, 0.0, f) == 0)
+    with_nl = residual(cfg, geo)
+    try:
+        mdl.PYRAMID_NONLINEAR = False
+        without = residual(cfg, geo)
+    finally:
+        mdl.PYRAMID_NONLINEAR = True
+    assert "nonlinear2" in with_nl.terms and "nonlinear2" not in without.terms
+    np.testing.assert_array_equal(with_nl.w_stage1, without.w_stage1)
+    nl = with_nl.terms["nonlinear2"]
+    assert np.all(nl >= 0) and nl.max() > 0
+    h, df = with_nl.half_width_px, with_nl.df_cpm
+    k = np.arange(-h, h + 1) * df
+    fy, fx = np.meshgrid(k, k, indexing="ij")
+    near = np.zeros(fx.shape, bool)              # a corner of the cell in stage 2's region
+    for sx in (-0.5, 0.5):
+        for sy in (-0.5, 0.5):
+            near |= atm.control_region(fx + sx * df, fy + sy * df, cfg, 2)
+    assert np.all(nl[~near] == 0) and np.all(nl[near] >= 0)
+    idx = np.arange(-h, h + 1) % geo.n_fft
+    crop = np.ix_(idx, idx)
+    np.testing.assert_array_equal(with_nl.w_final[crop][~near], without.w_final[crop][~near])
+    assert with_nl.variance_m2(with_nl.w_final) > without.variance_m2(without.w_final)
+
+
+def test_pyramid_optical_gain_per_frequency(cache):
+    """The per-frequency OG table (the same probes per frequency): 1 at every probe for no
+    residual (the small-signal limit of the flat calibration); around a large in-band
+    residual it is lowest at the lowest probe frequency and highest at the highest (the
+    residual PSF modulates the pyramid, which lowers the low orders most: Chambouleyron et
+    al. 2020); the mean over the probes
+    is the scalar table."""
+    geo = geometry(small(), cache)
+    gf = geo.pyr_og_f
+    assert gf.shape == geo.pyr_og.shape + (geo.pyr_og_f_cpm.size,)
+    np.testing.assert_allclose(gf[0, 0], 1.0, atol=1e-6)
+    np.testing.assert_allclose(gf.mean(axis=2), geo.pyr_og, rtol=1e-12)
+    i = int(np.flatnonzero(geo.pyr_og_var_rad2 >= 2.0)[0])
+    row = gf[i, 0]                 # 3 screens on a 6 x 6 pyramid: not monotonic between
+    assert np.argmin(row) == 0 and np.argmax(row) == row.size - 1
+    bands = geo.pyramid_optical_gain_bands(geo.pyr_og_var_rad2[i], 0.0)
+    np.testing.assert_allclose(bands, gf[i, 0], rtol=1e-12)
+
+
+def test_banded_stage2_with_equal_gains_is_the_scalar_model(cache, monkeypatch):
+    """The stage-2 loop per frequency band, every band given the scalar OG, is the
+    one-OG model (the bands' assembly loses nothing); with the measured per-band OG the
+    low-order band has the lowest OG."""
+    import caosweep.analytic.model as mdl
+    from caosweep.analytic.setup import Geometry
+
+    cfg = small(**{"run.stages": 2, "stage1.gain": 0.5, "stage2.gain": 0.5})
+    geo = geometry(cfg, cache)
+    banded = residual(cfg, geo)
+    assert banded.optical_gain_bands is not None and banded.optical_gain_bands.size > 1
+    assert np.argmin(banded.optical_gain_bands) == 0
+    monkeypatch.setattr(Geometry, "pyramid_optical_gain_bands",
+                        lambda self, a, b=0.0: np.full(self.pyr_og_f.shape[2],
+                                                       self.pyramid_optical_gain(a, b)))
+    equal = residual(cfg, geo)
+    monkeypatch.setattr(mdl, "PER_FREQUENCY_OG", False)
+    scalar = residual(cfg, geo)
+    assert scalar.optical_gain_bands is None
+    assert equal.optical_gain == pytest.approx(scalar.optical_gain, rel=1e-9)
+    np.testing.assert_allclose(equal.w_final, scalar.w_final, rtol=1e-9,
+                               atol=1e-12 * scalar.w_final.max())
+
+
 def test_faint_star_cao_has_a_finite_optical_gain_fixed_point(cache):
     """At a faint star the CAO residual exceeds 2 rad RMS at the pyramid wavelength, where
     exp(-sigma^2) < 1e-2 (the old model had no fixed point there): the job is "ok", finite,

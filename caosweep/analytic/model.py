@@ -11,8 +11,13 @@ inside the corrected field, cell centres elsewhere) the residual OPD PSD is
   plus the SH noise ``W_n1(f)`` times stage 1's noise gain (through stage 2 inside its
   region);
 * inside the stage-2 region also the pyramid aliasing of the stage-1 residual (or of the
-  turbulence beyond stage 1's region) through ``|N2(g . v_l)|^2`` and the pyramid noise
-  ``W_n2(f) / OG^2`` times stage 2's noise gain.
+  turbulence beyond stage 1's region) through ``|N2(g . v_l)|^2``, the pyramid noise
+  ``W_n2(f) / OG^2`` times stage 2's noise gain, and the pyramid's non-linear (even)
+  measurement error of the residual stage 2 does not correct, ``E(f) / OG^2`` through
+  ``|N2(f . v_l)|^2`` (:func:`_pyramid_nonlinear`, measured on the physical stage 2:
+  :func:`setup.pyramid_nonlinear_table`); with a pyramid, OG and the stage-2 loop per
+  equal-area band of stage 2's region (:func:`_cao_banded`, the OG table per probe
+  frequency).
 
 The SH centroid gain falls when the residual broadens the spots: its ratio to the flat
 spot's, ``og1`` (measured once per geometry on the physical SH, :func:`setup.sh_gain_table`,
@@ -61,6 +66,12 @@ SH_OG_ITERATIONS = 4
 OG_ITERATIONS = 12
 #: Convergence of the optical gain's fixed point.
 OG_TOL = 2e-3
+#: The pyramid's non-linear measurement error of the residual stage 2 does not correct
+#: (:func:`_pyramid_nonlinear`); False: left out (the model before it, for comparisons).
+PYRAMID_NONLINEAR = True
+#: The stage-2 loop per band of spatial frequency with the pyramid's optical gain per band
+#: (:func:`_cao_banded`); False: one OG for all (the model before it, for comparisons).
+PER_FREQUENCY_OG = True
 
 
 @dataclass
@@ -287,13 +298,19 @@ def _sh_response2(geo, g: _Grid) -> np.ndarray:
 
 
 def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, wl, og,
-               noise_psd2_sub) -> dict:
+               noise_psd2_sub, nonlin_psd2_sub=None, band=None) -> dict:
     """The terms of the CAO residual PSD on the crop (turbulence per layer, SH aliasing
-    and noise, pyramid aliasing and noise); outside stage 2's region the stage-1
-    residual."""
+    and noise, pyramid aliasing, noise and non-linear measurement error); outside stage
+    2's region the stage-1 residual.  ``nonlin_psd2_sub``: the pyramid's even measurement
+    error [m^2 m^2] at the sub-points of stage 2's region (:func:`_pyramid_nonlinear`),
+    or None.  ``band``: (index, (m, m) bool cells) to compute the stage-2 terms only on
+    those cells of stage 2's region (the others keep the stage-1 values, or any: the
+    caller, :func:`_cao_banded`, takes these cells only)."""
     ng1_alone, ng1_cao, ng2 = noise_gains(loops)
-    m = s1.sub_c2
-    key = _spatial_key(cfg, geo) + ("c2s",)
+    tag = () if band is None else ("band", band[0])
+    m = s1.sub_c2 if band is None else _memo(
+        _spatial_key(cfg, geo) + ("c2s_sub",) + tag, lambda: s1.sub_c2 & band[1][..., None])
+    key = _spatial_key(cfg, geo) + ("c2s",) + tag
     # only the cells with a sub-point in stage 2's region change (the same numbers as
     # the whole crop's sub-points copied, replaced there and averaged)
     cells = _memo(key + ("cells",), lambda: np.flatnonzero(m.any(-1)))
@@ -301,7 +318,7 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
     sub = s1.res1_sub.reshape(len(wl), -1, n_s)[:, cells]
     sub[:, m.reshape(-1, n_s)[cells]] = _lines(tab, "h_cao", g.sx[m], g.sy[m], vel, wl,
                                                key=key) * _von_karman(
-        cfg, geo, "c2s", lambda: np.hypot(g.sx[m], g.sy[m]))
+        cfg, geo, "c2s" + "".join(map(str, tag)), lambda: np.hypot(g.sx[m], g.sy[m]))
     res_layers = s1.res1_layers.copy()
     res_layers.reshape(len(wl), -1)[:, cells] = sub.mean(-1)
     # stage-1 aliasing through the cascade inside stage 2's region
@@ -309,19 +326,98 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
     if s1.sh_alias is not None:
         idx, gx, gy, src = s1.sh_alias
         in2 = s1.c2.ravel()[idx]
+        if band is not None:
+            in2 = in2 & band[1].ravel()[idx]
         gx, gy, src = gx[:, in2], gy[:, in2], src[:, in2]
-        key = _spatial_key(cfg, geo) + ("sh_alias_c2",)
+        key = _spatial_key(cfg, geo) + ("sh_alias_c2",) + tag
         meas = _lines(tab, "m1", gx, gy, vel, wl, key=key) * _lines(
             tab, "q1_cao", gx, gy, vel, np.ones_like(wl), key=key)
         alias1.ravel()[idx[in2]] = np.sum(src[None] * meas, axis=(0, 1))
     noise1 = s1.noise1 * np.where(s1.c2, ng1_cao, ng1_alone)
-    alias2 = _pyramid_aliasing(cfg, geo, g, s1, tab, vel, wl, ng1_alone, ng2)
+    alias2 = _pyramid_aliasing(cfg, geo, g, s1, tab, vel, wl, ng1_alone, ng2, band)
     noise2 = np.where(s1.sub_c2, noise_psd2_sub / og ** 2, 0.0).mean(-1) * ng2
-    return {"turbulence": res_layers, "aliasing1": alias1, "noise1": noise1,
-            "aliasing2": alias2, "noise2": noise2}
+    out = {"turbulence": res_layers, "aliasing1": alias1, "noise1": noise1,
+           "aliasing2": alias2, "noise2": noise2}
+    if nonlin_psd2_sub is not None:
+        # a measurement error e: the loop leaves -N2 e / OG; frozen with the layers (a pair
+        # of components k_a, k_b of one layer beats at (k_a - k_b) . v)
+        n2 = np.sum(_lines(tab, "q2", g.sx[m], g.sy[m], vel, wl,
+                           key=_spatial_key(cfg, geo) + ("c2s",) + tag), axis=0)
+        sub = np.zeros(m.shape)
+        sub[m] = nonlin_psd2_sub[m] * n2 / og ** 2
+        out["nonlinear2"] = sub.mean(-1)
+    return out
 
 
-def _pyramid_alias_geometry(cfg, geo, g: _Grid, c2) -> tuple[np.ndarray, ...]:
+def _pyramid_nonlinear(cfg, geo, g: _Grid, w1_full, piston_w, lam2) -> np.ndarray | None:
+    """The pyramid's even (non-linear) measurement error [OPD PSD, m^2 m^2] at the crop's
+    sub-points inside stage 2's region, from the residual stage 2 does not correct (the
+    stage-1 residual ``w1_full`` outside stage 2's region: its phase variances at the
+    pyramid wavelength inside stage 1's band and beyond), read from the table measured
+    on the physical stage 2 (:meth:`setup.Geometry.pyramid_nonlinear_psd`); None for a
+    non-pyramid stage 2 or without the table."""
+    if cfg.stage2.wfs != "pyramid" or geo.pyr_nl is None or not np.any(geo.pyr_nl):
+        return None
+
+    def masks():
+        fy, fx = np.meshgrid(geo.freq_cpm, geo.freq_cpm, indexing="ij")
+        c2 = atm.control_region(fx, fy, cfg, 2) & atm.control_region(fx, fy, cfg, 1)
+        band = stage1_band(cfg, geo.freq_cpm)
+        return band & ~c2, ~band
+    between, out = _memo(_spatial_key(cfg, geo) + ("nl_masks",), masks)
+    k = (2 * np.pi / lam2) ** 2 * g.df ** 2
+    wp = w1_full * piston_w
+    vb, vo = float(np.sum(wp[between])) * k, float(np.sum(wp[out])) * k
+    _, c2s, _, _ = _regions(cfg, geo, g)
+    r = _memo((geo.key, "sub_radius"), lambda: np.hypot(g.sx, g.sy))
+    return np.where(c2s, geo.pyramid_nonlinear_psd(vb, vo, r), 0.0)
+
+
+def _banded_og(cfg, geo) -> bool:
+    """The stage-2 loop per frequency band (:data:`PER_FREQUENCY_OG`, a pyramid stage 2
+    of a CAO and a per-frequency OG table)."""
+    return (cfg.run.stages == 2 and PER_FREQUENCY_OG and cfg.stage2.wfs == "pyramid"
+            and geo.pyr_og_f is not None and geo.pyr_og_f.shape[2] > 1)
+
+
+def _og_band_cells(cfg, geo, g: _Grid) -> list[np.ndarray]:
+    """The crop cells of each band of the per-frequency OG: the equal-area annuli of
+    stage 2's band ``|f| < (n_act - 1) / (2 D)`` whose centres are the OG table's probes
+    (:func:`setup.pyramid_gain_table`), by the cell centre's ``|f|``."""
+    def build():
+        n = geo.pyr_og_f.shape[2]
+        fc = (cfg.stage2.n_act - 1) / (2 * cfg.telescope.diameter_m)
+        edges = fc * np.sqrt(np.arange(1, n) / n)
+        b = np.searchsorted(edges, np.hypot(g.fx, g.fy), side="right")
+        return [b == i for i in range(n)]
+    return _memo(_spatial_key(cfg, geo) + ("og_bands",), build)
+
+
+def _cao_banded(cfg, geo, g: _Grid, s1, ogv, og1, f_max, tab, vel, wl, n_psd2, nonlin):
+    """The CAO terms with the stage-2 loop per band of spatial frequency: band b's cells
+    (:func:`_og_band_cells`) take the terms of the loop at the effective gain
+    ``g2 OG_b`` and their noise and non-linear error divided by ``OG_b^2``.  Returns
+    (terms, the tables of the last band; their stage-1 part is shared) or None if a
+    band's loop is unstable."""
+    cells = _og_band_cells(cfg, geo, g)
+    terms = None
+    for b, (mask, og_b) in enumerate(zip(cells, ogv)):
+        loops = _loops(cfg, float(og_b), og1)
+        if not loops.stable():
+            return None
+        tab = make_tables(loops, f_max, stage1=tab)
+        t_b = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, float(og_b), n_psd2, nonlin,
+                         band=(b, mask))
+        if terms is None:
+            terms = {k: v.copy() for k, v in t_b.items()}
+        else:
+            for k, v in t_b.items():
+                terms[k][..., mask] = v[..., mask]
+    return terms, tab
+
+
+def _pyramid_alias_geometry(cfg, geo, g: _Grid, c2, tag: tuple = ()
+                            ) -> tuple[np.ndarray, ...]:
     """(idx, gx, gy, weight, in stage 1's region, crop cell ix, iy, inside the crop) of
     the pyramid aliases of the cells ``idx`` of stage 2's region."""
     def build():
@@ -335,19 +431,24 @@ def _pyramid_alias_geometry(cfg, geo, g: _Grid, c2) -> tuple[np.ndarray, ...]:
         iy = np.rint(gy / g.df).astype(int) + h
         inside = in1 & (ix >= 0) & (ix <= 2 * h) & (iy >= 0) & (iy <= 2 * h)
         return idx, gx, gy, wgt, in1, ix, iy, inside
-    return _memo(_spatial_key(cfg, geo) + ("pyr_alias",), build)
+    return _memo(_spatial_key(cfg, geo) + ("pyr_alias",) + tag, build)
 
 
-def _pyramid_aliasing(cfg, geo, g: _Grid, s1: _Stage1, tab, vel, wl, ng1_alone, ng2):
+def _pyramid_aliasing(cfg, geo, g: _Grid, s1: _Stage1, tab, vel, wl, ng1_alone, ng2,
+                      band=None):
     """Pyramid aliasing into stage 2's region: the stage-1 residual at g (turbulence per
     layer through |N2(g.v)|^2, its aliasing and noise through the white-noise gain) or the
-    turbulence beyond stage 1's region."""
+    turbulence beyond stage 1's region.  ``band``: as :func:`_cao_terms` (those cells
+    only)."""
     out = np.zeros(g.fx.shape)
     if cfg.run.anti_aliasing or cfg.stage2.wfs != "pyramid":
         return out
-    idx, gx, gy, wgt, in1, ix, iy, inside = _pyramid_alias_geometry(cfg, geo, g, s1.c2)
-    w_g = _von_karman(cfg, geo, "pyr_alias", lambda: np.hypot(gx, gy))
-    key = _spatial_key(cfg, geo) + ("pyr_alias",)
+    tag = () if band is None else ("band", band[0])
+    c2 = s1.c2 if band is None else s1.c2 & band[1]
+    idx, gx, gy, wgt, in1, ix, iy, inside = _pyramid_alias_geometry(cfg, geo, g, c2, tag)
+    w_g = _von_karman(cfg, geo, "pyr_alias" + "".join(map(str, tag)),
+                      lambda: np.hypot(gx, gy))
+    key = _spatial_key(cfg, geo) + ("pyr_alias",) + tag
     h1 = _lines(tab, "h_stage1", gx, gy, vel, wl, key=key)
     q2 = _lines(tab, "q2", gx, gy, vel, np.ones_like(wl), key=key)
     turb = w_g * np.sum(np.where(in1[None], h1, wl[:, None, None]) * q2, axis=0)
@@ -395,7 +496,9 @@ class Residual:
     its square); sh_noise_factor : the SH centroid noise variance around the stage-1
     residual relative to the flat spot's (:func:`sh_noise_factor`); df_cpm : grid pitch;
     piston_weight : ``1 - piston_filter``;
-    w_turbulence : the turbulence PSD on the full grid.
+    w_turbulence : the turbulence PSD on the full grid; optical_gain_bands : the OG per
+    band of stage 2's region (:func:`_cao_banded`; ``optical_gain`` is their mean), or
+    None.
     """
 
     w_stage1: np.ndarray
@@ -409,6 +512,7 @@ class Residual:
     half_width_px: int
     w_turbulence: np.ndarray
     sh_noise_factor: float = 1.0
+    optical_gain_bands: np.ndarray | None = None
 
     def variance_m2(self, w_full: np.ndarray) -> float:
         """Piston-removed variance of a full-grid PSD [m^2]."""
@@ -425,7 +529,7 @@ class Residual:
         out = {"fitting": self.variance_m2(outside + _embed(zero, t["fitting"], h)),
                "servo_lag": self.variance_m2(_embed(zero, t["turbulence"].sum(0)
                                                     - t["fitting"], h))}
-        for name in ("aliasing1", "noise1", "aliasing2", "noise2"):
+        for name in ("aliasing1", "noise1", "aliasing2", "noise2", "nonlinear2"):
             if name in t:
                 out[name] = self.variance_m2(_embed(zero, t[name], h))
         return {k: math.sqrt(max(v, 0.0)) * 1e9 for k, v in out.items()}
@@ -503,7 +607,7 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
     if st1 is None:
         return None
     og1, s1, terms1, w1_full, nf1 = st1
-    og, terms, w_full = 1.0, terms1, w1_full
+    og, terms, w_full, ogv = 1.0, terms1, w1_full, None
     if cfg.run.stages == 2:
         lam2 = BANDS_M[cfg.beam.band(2)][0]
         def pyramid_og(w):
@@ -512,6 +616,12 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
             wp = w * piston_w
             return geo.pyramid_optical_gain(float(np.sum(wp[band])) * k,
                                             float(np.sum(wp[~band])) * k)
+        def pyramid_og_bands(w):
+            band = _memo((geo.key, "stage1_band"), lambda: stage1_band(cfg, geo.freq_cpm))
+            k = (2 * np.pi / lam2) ** 2 * g.df ** 2
+            wp = w * piston_w
+            return geo.pyramid_optical_gain_bands(float(np.sum(wp[band])) * k,
+                                                  float(np.sum(wp[~band])) * k)
         if cfg.stage2.wfs == "pyramid":   # start from the OG around the stage-1 residual
             og = pyramid_og(w1_full)
         n_psd2 = np.zeros_like(g.sx)
@@ -520,23 +630,41 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
                                                cfg.stage2.ron_e, geo.pyr_transmitted)
             s2 = _memo((geo.key, "pyr_s2"), lambda: geo.pyramid_sensitivity2(g.sx, g.sy))
             n_psd2 = nz.pyramid_noise_psd(g.sx, g.sy, d2, math.sqrt(var_s), s2, lam2)
+        nonlin = None if not PYRAMID_NONLINEAR else _pyramid_nonlinear(
+            cfg, geo, g, w1_full, piston_w, lam2)
         tab = None                  # the stage-1 tables do not change with OG: kept
+        banded = _banded_og(cfg, geo)
+        ogv = pyramid_og_bands(w1_full) if banded else None
         for _ in range(OG_ITERATIONS if cfg.stage2.wfs == "pyramid" else 1):
-            loops = _loops(cfg, og, og1)
-            if not loops.stable():
-                return None
-            tab = make_tables(loops, f_max, stage1=tab)
-            terms = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, og, n_psd2)
+            if banded:
+                out = _cao_banded(cfg, geo, g, s1, ogv, og1, f_max, tab, vel, wl, n_psd2,
+                                  nonlin)
+                if out is None:
+                    return None
+                terms, tab = out
+            else:
+                loops = _loops(cfg, og, og1)
+                if not loops.stable():
+                    return None
+                tab = make_tables(loops, f_max, stage1=tab)
+                terms = _cao_terms(cfg, geo, g, s1, loops, tab, vel, wl, og, n_psd2, nonlin)
             terms["fitting"] = s1.fitting
             w_full = _embed(full_turb, terms["turbulence"].sum(0) + _fast(terms), h)
-            if cfg.stage2.wfs == "pyramid":        # damped fixed point of OG = table(sig2)
+            if banded:                              # the same, per band
+                new_v = np.sqrt(ogv * pyramid_og_bands(w_full))
+                done, ogv = float(np.max(np.abs(new_v - ogv))) < OG_TOL, new_v
+                og = float(np.mean(ogv))
+                if done:
+                    break
+            elif cfg.stage2.wfs == "pyramid":        # damped fixed point of OG = table(sig2)
                 new = math.sqrt(og * pyramid_og(w_full))
                 done, og = abs(new - og) < OG_TOL, new
                 if done:
                     break
     return Residual(w_stage1=w1_full, w_final=w_full, terms1=terms1, terms=terms,
-                    optical_gain=og, sh_optical_gain=og1, sh_noise_factor=nf1, df_cpm=g.df,
-                    piston_weight=piston_w, half_width_px=h, w_turbulence=full_turb)
+                    optical_gain=og, optical_gain_bands=ogv, sh_optical_gain=og1,
+                    sh_noise_factor=nf1, df_cpm=g.df, piston_weight=piston_w,
+                    half_width_px=h, w_turbulence=full_turb)
 
 
 def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> JobResult:
@@ -560,8 +688,13 @@ def simulate(cfg: SystemConfig, cache_dir=None, geo: Geometry | None = None) -> 
     exposure = cfg.run.duration_s - cfg.run.burn_in_s
     n_frames = max(int(exposure * cfg.stage2.rate_hz / sci.psf_every_steps), 1)
     vel = atm.layer_velocities(cfg)
-    kappa = psfm.speckle_kappa(res.terms["turbulence"], _fast(res.terms),
-                               psfm.layer_kappa(np.hypot(*vel.T), exposure, geo), n_frames)
+    slow, fast = res.terms["turbulence"], _fast(res.terms)
+    if "nonlinear2" in res.terms:     # on the layers' lines (_cao_terms): slow speckles
+        nl = res.terms["nonlinear2"]
+        slow = slow + atm.layer_weights(cfg)[:, None, None] * nl[None]
+        fast = fast - nl
+    kappa = psfm.speckle_kappa(slow, fast, psfm.layer_kappa(np.hypot(*vel.T), exposure, geo),
+                               n_frames)
     prod = psfm.contrast_products(coro, psf, kappa, sci, geo.radius_lambda_d,
                                   geo.lambda_over_d_mas)
     nyq = 0.5 / tel.pixel_m
