@@ -362,22 +362,128 @@ def test_periodic_wraparound_and_long_runs():
     assert np.allclose(a.opd_m(1e4 + 0.3), a.opd_m(0.3), rtol=0, atol=1e-9 * np.abs(s).max())
 
 
-def test_subpixel_shift_is_bilinear_interpolation():
-    s, a = _one_layer((3.0, 0.0))
-    t = 0.5 * (1 / 16) / 3.0                 # half a pixel along +x
-    w = a.opd_m(t)
-    s32 = s.astype(np.float32).astype(np.float64)
-    # window(r, c) = S(r, c - 1/2) = mean of columns c - 1 and c (wrapping).
-    expect = 0.5 * (s32[:32, :32] + np.roll(s32, 1, axis=1)[:32, :32])
-    assert np.allclose(w, expect, rtol=1e-12, atol=0)
-    # Any direction: compare with scipy's order-1 spline (= bilinear), periodic mode.
+def test_subpixel_shift_is_cubic_bspline_interpolation():
+    """The kernel is the cardinal cubic B-spline through the samples: scipy's
+    map_coordinates(order=3, mode="grid-wrap", prefilter=True) is the independent
+    reference.  On the float64 samples the two differ by the float32 rounding of the stored
+    coefficients (measured 7e-8 of the screen's maximum; required 3e-7); on the samples
+    the atmosphere holds (screens_opd_m, rebuilt from those coefficients) to 1e-12."""
     s, b = _one_layer((2.3, -4.1), n=48, pupil=40, pixel=0.05, seed=5)
-    s32 = s.astype(np.float32).astype(np.float64)
-    for t in (0.0137, 0.71, 5.3):
+    held = b.screens_opd_m[0]
+    assert np.max(np.abs(held - s)) <= 3e-7 * np.abs(s).max()
+    rr, cc = np.mgrid[0:40, 0:40].astype(float)
+    for t in (0.0, 0.0137, 0.71, 5.3):
         sx, sy = b.layer_offsets_px(t)[0]
-        rr, cc = np.mgrid[0:40, 0:40].astype(float)
-        ref = ndimage.map_coordinates(s32, [rr - sy, cc - sx], order=1, mode="grid-wrap")
-        assert np.allclose(b.opd_m(t), ref, rtol=0, atol=1e-12 * np.abs(s).max())
+        w = b.opd_m(t)
+        for screen, tol in ((s, 3e-7), (held, 1e-12)):
+            ref = ndimage.map_coordinates(screen, [rr - sy, cc - sx], order=3,
+                                          mode="grid-wrap", prefilter=True)
+            assert np.max(np.abs(w - ref)) <= tol * np.abs(s).max()
+    # Integer shifts give the samples back (float32 rounding), with the wrap-around.
+    s, a = _one_layer((8.0, 0.0))
+    w = a.opd_m(1 / 64)                      # 2 px along +x
+    assert np.max(np.abs(w - np.roll(s, 2, axis=1)[:32, :32])) <= 3e-7 * np.abs(s).max()
+
+
+def test_bspline_weights_and_shift_gain():
+    for u in (0.0, 0.3, 0.5, 0.99):
+        w = atm.bspline_weights(u)
+        assert w.sum() == pytest.approx(1.0, abs=1e-15)
+        assert np.dot(w, np.arange(4) - 1.0) == pytest.approx(u, abs=1e-15)   # linear exact
+    f = np.linspace(0, 0.5, 11) / 0.1
+    assert np.allclose(atm.bspline_shift_gain(f, 0.1, 0.0), 1.0, rtol=0, atol=1e-15)
+    assert atm.bspline_shift_gain(5.0, 0.1, 0.5) == pytest.approx(0.0, abs=1e-15)  # Nyquist
+    # The gain is the magnitude of the interpolated response to a sampled sinusoid.
+    n, k, u = 64, 11, 0.37
+    x = np.arange(n)
+    c = atm.bspline_prefilter(np.cos(2 * np.pi * k * x / n)[None, :].repeat(4, 0))[0]
+    w = atm.bspline_weights(u)
+    y = sum(w[j] * np.roll(c, 1 - j) for j in range(4))
+    amp = np.abs(np.fft.fft(y)[k]) * 2 / n
+    assert amp == pytest.approx(atm.bspline_shift_gain(k / n / 0.1, 0.1, u), rel=1e-12)
+
+
+# ---- the point-sampled (aliased) spectrum and the moving OPD ----------------------------
+
+def test_alias_fold_truncation_error():
+    """2 explicit alias orders plus the integral tail against 40 explicit orders: within
+    3.4e-3 of each mode's aliased power, 1e-5 of the total aliased power (documented in
+    _fft_grid_power)."""
+    for n, px, l0 in ((64, 8 / 216, L0), (48, 0.2, np.inf)):
+        ref = atm._fft_grid_power(n, px, R0, l0, aliased=True, orders=40)
+        band = atm._fft_grid_power(n, px, R0, l0, aliased=False)
+        got = atm._fft_grid_power(n, px, R0, l0)
+        alias = ref - band
+        on = alias > 0
+        assert np.max(np.abs(got - ref)[on] / alias[on]) < 3.5e-3
+        assert abs((got - ref).sum()) < 1e-5 * alias.sum()
+        assert np.all(alias[on] > 0) and on.sum() == n * n - 1
+
+
+def test_aliased_model_is_point_sampled_von_karman_at_integer_lags():
+    """The folded spectrum's covariance at integer-pixel lags is that of the continuum:
+    the exact model of the default 2048 x 8/216 m screen is within 2e-4 of von Karman at
+    1-24 px; the band-limited (McGlamery) model lacks 9 / 3 / 1.5 % at 1 / 2 / 3 px."""
+    px, lags = 8 / 216, np.array([1, 2, 3, 6, 24])
+    vk = structure_function_von_karman(lags * px, R0, L0)
+    folded = fft_screen_structure_function(lags * px, 2048, px, R0, L0, False)
+    band = fft_screen_structure_function(lags * px, 2048, px, R0, L0, False, aliased=False)
+    assert np.all(np.abs(folded / vk - 1) < 2e-4), folded / vk
+    assert np.all((band / vk)[:3] < [0.92, 0.98, 0.99])
+
+
+def _old_bilinear_model(lags_px, n, px, u):
+    """The previous screens' expected D [rad^2]: band-limited spectrum seen through a
+    bilinear shift u (|H|^2 = 1 - 2u(1-u)(1 - cos 2 pi f dx) per axis)."""
+    f = np.fft.fftfreq(n, px)
+    g = 1 - 2 * u * (1 - u) * (1 - np.cos(2 * np.pi * f * px))
+    pk = (atm._fft_grid_power(n, px, R0, L0, aliased=False) * g[None, :] * g[:, None]).sum(0)
+    return np.array([2 * np.sum(pk * (1 - np.cos(2 * np.pi * f * lag * px))) for lag in lags_px])
+
+
+def test_moving_nine_layer_opd_has_the_von_karman_structure_function():
+    """The summed 9-layer OPD through the 216-px window (default pixel 8/216 m), each layer
+    at an integer or a half-pixel shift in x and y, against von Karman at 1, 2, 3, 6 px.
+    12 atmospheres (512-px screens) x 4 random positions each; the standard error is the
+    spread over atmospheres (0.6-1.2 % of D here).
+    Integer shifts: the point-sampled spectrum gives von Karman, within 4 s.e. beyond the
+    512-px grid's computed low-frequency deficit (0.2-0.4 %).  Half-pixel shifts: the
+    cubic B-spline's exact model |H_1/2|^2 (bspline_shift_gain) within 4 s.e.; it is
+    0.87 / 0.97 / 0.98 / 0.99 of von Karman (the interpolation cannot restore the
+    aliased power between samples; averaged over shifts 0.93 / 0.98 / 0.99 / 0.99), and the
+    previous screens (band-limited, bilinear: 0.69 / 0.84 / 0.90 / 0.96 at half a pixel)
+    are excluded by more than 8 s.e. at 1 and 2 px (26 and 14 s.e. measured).  z-scores
+    against the model on the seed sets 0-11, 100-111, 200-211 (offline): |z| <= 1.54."""
+    import dataclasses
+
+    n, px, lags = 512, 8 / 216, np.array([1, 2, 3, 6])
+    cfg = AtmosphereConfig(screen_px=n)
+    vk = structure_function_von_karman(lags * px, cfg.r0_m, cfg.L0_m)
+    est = {0.0: [], 0.5: []}
+    for seed in range(12):
+        a = make_atmosphere(cfg, 216, px, np.random.default_rng([77, seed]))
+        rng = np.random.default_rng([78, seed])
+        for u in est:
+            per = []
+            for _ in range(4):
+                shift = rng.integers(0, n, size=(9, 2)) + u       # pixels at t = 1 s
+                moved = dataclasses.replace(a, velocity_mps=shift * px)
+                per.append(_structure_estimate(moved.opd_m(1.0) / OPD_PER_RAD_M, lags))
+            est[u].append(np.mean(per, axis=0))
+    for u, d in est.items():
+        d = np.array(d)
+        mean, se = d.mean(0), d.std(0, ddof=1) / np.sqrt(len(d))
+        model = fft_screen_structure_function(lags * px, n, px, cfg.r0_m, cfg.L0_m, False,
+                                              shift_px=(u, u))
+        assert np.all(se / mean < 0.02)                    # the test has power
+        assert np.all(np.abs(mean - model) < 4 * se), (u, mean / model)
+        if u == 0.0:
+            assert np.all(np.abs(model / vk - 1) < 0.005)
+            assert np.all(np.abs(mean - vk) < 4 * se + np.abs(model - vk)), mean / vk
+        else:
+            assert np.all(model / vk > [0.86, 0.96, 0.97, 0.98]), model / vk
+            old = _old_bilinear_model(lags, n, px, u)
+            assert np.all((mean - old)[:2] > 8 * se[:2]), (mean - old) / se
 
 
 def test_numba_kernel_equals_numpy_reference():
@@ -398,17 +504,18 @@ def test_atmosphere_determinism_and_read_only():
     a = make_atmosphere(cfg, 32, 0.05, np.random.default_rng(5))
     b = make_atmosphere(cfg, 32, 0.05, np.random.default_rng(5))
     c = make_atmosphere(cfg, 32, 0.05, np.random.default_rng(6))
-    assert np.array_equal(a.screens_padded_opd_m, b.screens_padded_opd_m)
-    assert not np.array_equal(a.screens_padded_opd_m, c.screens_padded_opd_m)
-    assert a.screens_padded_opd_m.dtype == np.float32
+    assert np.array_equal(a.coeffs_padded_opd_m, b.coeffs_padded_opd_m)
+    assert not np.array_equal(a.coeffs_padded_opd_m, c.coeffs_padded_opd_m)
+    assert a.coeffs_padded_opd_m.dtype == np.float32
     assert np.array_equal(a.opd_m(0.123), b.opd_m(0.123))
     with pytest.raises(ValueError):
-        a.screens_padded_opd_m[0, 0, 0] = 1.0
+        a.coeffs_padded_opd_m[0, 0, 0] = 1.0
     with pytest.raises(ValueError):
         a.velocity_mps[0, 0] = 1.0
-    # The padding is the periodic extension of the screen.
+    # The padding is the periodic extension of the coefficients (32 + 3 beyond N).
     n = a.screen_px
-    assert np.array_equal(a.screens_padded_opd_m[:, n:, n:], a.screens_padded_opd_m[:, :33, :33])
+    assert a.coeffs_padded_opd_m.shape == (9, n + 35, n + 35)
+    assert np.array_equal(a.coeffs_padded_opd_m[:, n:, n:], a.coeffs_padded_opd_m[:, :35, :35])
 
 
 def test_make_atmosphere_errors():

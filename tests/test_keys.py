@@ -17,7 +17,9 @@ _INPUTS = {"version": 1, "D": 8.0, "stage1": {"n_subap": 40}}
 
 @pytest.fixture
 def pinned(monkeypatch):
-    """Keys independent of the package's version constants and of calibration inputs."""
+    """Keys independent of the package's version constants (package version, screen model
+    SCREENS_VERSION, both part of the job keys since the screen model changed) and of
+    calibration inputs."""
     monkeypatch.setattr(expand, "__version__", "0.0.0")
     monkeypatch.setattr(screens, "SCREENS_VERSION", 1)
     monkeypatch.setattr(calibration, "calibration_inputs", lambda cfg: dict(_INPUTS))
@@ -25,8 +27,8 @@ def pinned(monkeypatch):
 
 def test_job_and_budget_keys_unchanged(pinned):
     cfg = SimpleNamespace(to_json=lambda: '{"a": 1}')
-    assert expand.job_key(cfg) == "959f96f43c7f5cbef288"
-    assert expand.budget_key(cfg) == "d50135c1f797fd2f5d5f"
+    assert expand.job_key(cfg) == "c0cd74df70b03ef924d5"
+    assert expand.budget_key(cfg) == "38e54c0107fe75fa7a59"
 
 
 def test_calibration_keys_unchanged(pinned):

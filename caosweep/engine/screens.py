@@ -3,9 +3,10 @@
 Jobs of a sweep that share a seed and an r0 (common random numbers: every job on the same r0
 index) use identical screens; generating the 9 layers of 2048^2 px takes ~5 s, loading them
 ~0.1 s.  The cache key is a hash of everything the screens depend on (the turbulence seed
-stream, screen and pupil sampling, r0, L0, layer weights and ``SCREENS_VERSION``), not of the
-wind, which only moves them.  Files are plain ``.npy`` float32 arrays written atomically and
-read with ``allow_pickle=False``.
+stream, screen and pupil sampling, r0, L0, layer weights and ``SCREENS_VERSION``, which
+names the screen model), not of the wind, which only moves them.  Files are plain ``.npy``
+float32 arrays (the padded B-spline coefficient screens) written atomically and read with
+``allow_pickle=False``.
 """
 
 from __future__ import annotations
@@ -23,7 +24,11 @@ from caosweep.optics.atmosphere import (
     make_atmosphere,
 )
 
-SCREENS_VERSION = 1
+#: Version of the cached screens' model: 1 = band-limited FFT screens stored as samples
+#: (bilinear shifts); 2 = :data:`caosweep.optics.atmosphere.SCREEN_MODEL` (point-sampled,
+#: aliased von Karman spectrum, stored as cubic B-spline coefficients).  Also part of the
+#: sweep jobs' keys (caosweep.sweep.expand), so no result of another model is reused.
+SCREENS_VERSION = 2
 #: Screens larger than this [bytes] are not cached (keeps the cache folder bounded).
 MAX_CACHED_BYTES = 1 << 30
 
@@ -50,7 +55,7 @@ def cached_atmosphere(cfg: AtmosphereConfig, pupil_px: int, pixel_m: float,
         except (OSError, ValueError):
             pass                                   # damaged or stale: regenerate
     atm = make_atmosphere(cfg, pupil_px, pixel_m, np.random.default_rng(seed_seq))
-    arr = atm.screens_padded_opd_m
+    arr = atm.coeffs_padded_opd_m
     if arr.nbytes <= MAX_CACHED_BYTES:
         try:
             atomic_write(path, lambda fh: np.save(fh, np.ascontiguousarray(arr)))

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit, uint64
-from scipy import special
+from scipy import integrate, special
 
 from caosweep.config import R0_REFERENCE_WAVELENGTH_M, AtmosphereConfig, ConfigError
 from caosweep.optics.kernels import prefetch
@@ -267,8 +267,6 @@ def piston_removed_variance_von_karman(diameter_m: float, r0_m: float, L0_m: flo
     L0_m : float
         Outer scale [m]; ``np.inf`` for Kolmogorov.
     """
-    from scipy import integrate
-
     _check_positive("diameter_m", diameter_m)
     _check_positive("r0_m", r0_m)
     _check_positive("L0_m", L0_m, allow_inf=True)
@@ -339,28 +337,114 @@ def _subharmonic_components(n_px: int, pixel_m: float, r0_m: float, L0_m: float)
     return np.array(fx), np.array(fy), np.array(power)
 
 
-def _fft_grid_power(n_px: int, pixel_m: float, r0_m: float, L0_m: float) -> np.ndarray:
-    """Power [rad^2] of each FFT-grid Fourier mode, Phi(k) df^2, zero at k = 0 (numpy
-    FFT order)."""
-    f = np.fft.fftfreq(n_px, d=pixel_m)
+#: Alias orders summed explicitly on each side by :func:`_fft_grid_power` (``aliased``):
+#: (2 M + 1)^2 = 25 shifted copies of the PSD, the rest by its integral (the tail).
+ALIAS_ORDERS = 2
+
+#: J = int_0^{2 pi} max(|cos t|, |sin t|)^(5/3) dt = 8 int_0^{pi/4} cos^(5/3) t dt: the
+#: angular factor of the integral of |q|^(-11/3) outside a square (tail of the alias sum).
+_SQUARE_TAIL_J = 8.0 * integrate.quad(lambda t: math.cos(t) ** (5.0 / 3.0), 0.0, math.pi / 4.0,
+                                      epsabs=0.0, epsrel=1e-13)[0]
+
+
+@njit(cache=True, fastmath=True)
+def _folded_psd_kernel(fabs, inv_dx, inv_l0_sq, orders, tail, out):
+    """``out[i, j] = sum_{|m|, |n| <= orders} (|(fabs[j] + m / dx, fabs[i] + n / dx)|^2
+    + 1/L0^2)^(-11/6) + tail``: the von Karman spectrum's shape (without its coefficient)
+    folded over the alias orders, on the non-negative frequencies ``fabs`` [cycles/m]
+    (symmetric in i, j: the upper triangle is computed and mirrored)."""
+    e = -11.0 / 6.0
+    for i in range(fabs.size):
+        for j in range(i, fabs.size):
+            acc = 0.0
+            for n in range(-orders, orders + 1):
+                ky = fabs[i] + n * inv_dx
+                for m in range(-orders, orders + 1):
+                    kx = fabs[j] + m * inv_dx
+                    acc += math.exp(e * math.log(kx * kx + ky * ky + inv_l0_sq))
+            out[i, j] = acc + tail
+            out[j, i] = acc + tail
+
+
+_FOLDED_CACHE: dict = {}
+
+
+def _folded_psd_shape(n_px: int, pixel_m: float, L0_m: float, orders: int) -> np.ndarray:
+    """The folded shape ``sum_m (|k + m/dx|^2 + 1/L0^2)^(-11/6)`` on the FFT grid (numpy
+    order), computed on the (n/2 + 1)^2 non-negative frequencies and mirrored (the fold is
+    even in k_x and k_y), read-only; the last two grids are kept (all layers of an
+    atmosphere share one: a 2048^2 grid takes ~1 s)."""
+    key = (int(n_px), float(pixel_m), float(L0_m), int(orders))
+    hit = _FOLDED_CACHE.get(key)
+    if hit is not None:
+        return hit
+    fabs = np.arange(n_px // 2 + 1) / (n_px * pixel_m)
+    inv_dx = 1.0 / pixel_m
+    # Orders beyond the (2M+1)^2 square: the sum of |q|^(-11/3) over the lattice points
+    # outside it ~ dx^2 x its integral outside the square of half-width (M + 1/2)/dx,
+    # dx^2 (3/5) ((M + 1/2)/dx)^(-5/3) J (1/L0 negligible there; the offset k inside the
+    # cell changes it at second order only).
+    tail = pixel_m ** 2 * 0.6 * ((orders + 0.5) * inv_dx) ** (-5.0 / 3.0) * _SQUARE_TAIL_J
+    inv_l0_sq = 0.0 if math.isinf(L0_m) else L0_m ** -2.0
+    quarter = np.empty((fabs.size, fabs.size))
+    _folded_psd_kernel(fabs, inv_dx, inv_l0_sq, int(orders), tail, quarter)
+    j = np.arange(n_px)
+    idx = np.minimum(j, n_px - j)
+    full = quarter[np.ix_(idx, idx)]
+    full.setflags(write=False)
+    if len(_FOLDED_CACHE) >= 2:
+        _FOLDED_CACHE.pop(next(iter(_FOLDED_CACHE)))
+    _FOLDED_CACHE[key] = full
+    return full
+
+
+def _fft_grid_power(n_px: int, pixel_m: float, r0_m: float, L0_m: float,
+                    aliased: bool = True, orders: int = ALIAS_ORDERS) -> np.ndarray:
+    """Power [rad^2] of each FFT-grid Fourier mode (numpy FFT order), zero at k = 0.
+
+    ``aliased=False``: ``P_k = Phi(k) df^2`` (McGlamery 1976), the band-limited field, no
+    power beyond the pixel Nyquist frequency.  ``aliased=True`` (default): the spectrum of
+    the continuous von Karman field *point-sampled* at the pixels, ``P_k = df^2
+    sum_{m, n} Phi(k + (m, n)/dx)``, every alias order folded onto the grid (``orders``
+    on each side explicitly, the rest by the integral of the Kolmogorov tail): then
+    ``sum_k P_k cos(2 pi k.r)`` at integer-pixel lags r is the Riemann sum over the
+    Nyquist cell of the folded spectrum, i.e. the continuous covariance at r up to the
+    grid's low-frequency discretisation and the piston (the k = 0 cell, folded orders
+    included, is dropped: a constant).  Truncation error of the alias sum at the default
+    2 orders plus tail, against 40 explicit orders (tests/test_atmosphere.py): at most
+    3.4e-3 of a mode's aliased power (2.7e-3 of its total power, at the Nyquist corner),
+    2e-6 (L0 = 25 m) to 3e-6 (Kolmogorov) of the total aliased power.
+    """
     df = 1.0 / (n_px * pixel_m)
-    k = np.hypot(f[None, :], f[:, None])
-    k[0, 0] = 1.0                              # placeholder, zeroed below
-    power = von_karman_psd(k, r0_m, L0_m) * df * df
+    if aliased:
+        power = (VON_KARMAN_PSD_COEFF * r0_m ** (-5.0 / 3.0) * df * df) \
+            * _folded_psd_shape(n_px, pixel_m, L0_m, orders)
+    else:
+        f = np.fft.fftfreq(n_px, d=pixel_m)
+        k = np.hypot(f[None, :], f[:, None])
+        k[0, 0] = 1.0                              # placeholder, zeroed below
+        power = von_karman_psd(k, r0_m, L0_m) * df * df
     power[0, 0] = 0.0
     return power
 
 
 def fft_phase_screen(n_px: int, pixel_m: float, r0_m: float, L0_m: float,
-                     rng: np.random.Generator, subharmonics: bool = True) -> np.ndarray:
+                     rng: np.random.Generator, subharmonics: bool = True,
+                     aliased: bool = True) -> np.ndarray:
     """Random von Karman phase screen [rad at 550 nm] by the FFT method.
 
     ``phi(x) = Re sum_k c_k sqrt(P_k) exp(2 pi i k.x)`` with ``c_k`` independent complex
-    Gaussians (E|c|^2 = 2) and ``P_k = Phi(k) df^2`` on the n_px x n_px FFT grid,
-    ``df = 1 / (n_px pixel_m)``, k = 0 excluded (McGlamery 1976), so that the covariance
-    is ``sum_k P_k cos(2 pi k.r)``.  The FFT part is periodic and lacks the power at
-    |k| < df / 2; ``subharmonics=True`` adds 3 levels of 3x3 subharmonics (Lane et al.
-    1992, cell powers integrated as advocated by Johansson & Gavel 1994) and removes
+    Gaussians (E|c|^2 = 2) and ``P_k`` the power of :func:`_fft_grid_power` on the
+    n_px x n_px FFT grid, ``df = 1 / (n_px pixel_m)``, k = 0 excluded (McGlamery 1976), so
+    that the covariance is ``sum_k P_k cos(2 pi k.r)``.  With ``aliased=True`` (default)
+    ``P_k`` is the von Karman PSD folded over the alias orders, the spectrum of the
+    continuous field point-sampled at the pixels: the covariance at integer-pixel lags is
+    then that of von Karman (no deficit at 1-3 px); ``aliased=False`` gives the
+    band-limited ``P_k = Phi(k) df^2``, which lacks all power beyond the Nyquist
+    frequency (structure function 2 % low at 2.7 px, more at 1 px).  The FFT part is
+    periodic and lacks the power at |k| < df / 2; ``subharmonics=True`` adds 3 levels of
+    3x3 subharmonics (Lane et al. 1992, cell powers integrated as advocated by Johansson
+    & Gavel 1994; not folded: their alias orders only add a near-constant) and removes
     their mean, which restores the large-scale structure function of screens not >> L0
     (the result is then no longer periodic).
 
@@ -378,6 +462,8 @@ def fft_phase_screen(n_px: int, pixel_m: float, r0_m: float, L0_m: float,
         Source of randomness (the only one).
     subharmonics : bool
         Add the low-frequency subharmonics.
+    aliased : bool
+        Fold the PSD over the alias orders (the point-sampled field).
 
     Returns
     -------
@@ -390,7 +476,7 @@ def fft_phase_screen(n_px: int, pixel_m: float, r0_m: float, L0_m: float,
     _check_positive("pixel_m", pixel_m)
     _check_positive("r0_m", r0_m)
     _check_positive("L0_m", L0_m, allow_inf=True)
-    amp = np.sqrt(_fft_grid_power(n_px, pixel_m, r0_m, L0_m))
+    amp = np.sqrt(_fft_grid_power(n_px, pixel_m, r0_m, L0_m, aliased=aliased))
     coeff = rng.standard_normal((n_px, n_px)) + 1j * rng.standard_normal((n_px, n_px))
     coeff *= amp
     phase = np.fft.fft2(coeff).real
@@ -406,19 +492,49 @@ def fft_phase_screen(n_px: int, pixel_m: float, r0_m: float, L0_m: float,
     return phase
 
 
+def bspline_shift_gain(f_cpm, pixel_m: float, shift_px: float) -> np.ndarray:
+    """|H_u(f)| of a cubic B-spline interpolation at the fractional offset ``u`` [pixels]
+    (the transfer of :class:`FrozenFlowAtmosphere`'s sub-pixel shift on a periodic
+    sampled field, Unser, IEEE Signal Process. Mag. 16(6), 22 (1999)).
+
+    ``H_u(f) = sum_{j=0..3} w_j(u) exp(2 pi i (j - 1) f dx) / B(f)`` with the cubic
+    B-spline weights ``w_j`` of :func:`bspline_weights` and ``B(f) = (4 + 2 cos 2 pi f
+    dx) / 6`` the transform of the sampled B-spline (the exact prefilter); ``|H_0| = 1``
+    (integer shifts reproduce the samples), ``|H_{1/2}| = 0`` at the Nyquist frequency.
+    """
+    phi = 2.0 * np.pi * np.asarray(f_cpm, dtype=np.float64) * pixel_m
+    w = bspline_weights(float(shift_px))
+    num = sum(w[j] * np.exp(1j * (j - 1) * phi) for j in range(4))
+    return np.abs(num) / ((4.0 + 2.0 * np.cos(phi)) / 6.0)
+
+
 def fft_screen_structure_function(lag_m, n_px: int, pixel_m: float, r0_m: float,
-                                  L0_m: float, subharmonics: bool = True) -> np.ndarray:
+                                  L0_m: float, subharmonics: bool = True,
+                                  aliased: bool = True, shift_px=None) -> np.ndarray:
     """Expected structure function [rad^2] of :func:`fft_phase_screen` along x.
 
     The exact second moment of the discrete screen model (not of the continuum):
-    ``D(r) = 2 sum_k P_k (1 - cos(2 pi k_x r))`` over the FFT grid and, if enabled, the
-    subharmonic cells.  Used to quantify the FFT method's deficit against
-    :func:`structure_function_von_karman` and to test the synthesis statistically.
+    ``D(r) = 2 sum_k P_k (1 - cos(2 pi k_x r))`` over the FFT grid (``P_k`` of
+    :func:`_fft_grid_power` with ``aliased`` as the screen's) and, if enabled, the
+    subharmonic cells.  ``shift_px = (u_x, u_y)``: the same screen seen through the
+    frozen-flow cubic B-spline interpolation at the fractional shifts u_x, u_y [pixels],
+    ``P_k |H_ux(k_x)|^2 |H_uy(k_y)|^2`` (:func:`bspline_shift_gain`; periodic screens
+    only, lags a whole number of pixels).  With ``aliased=True`` and integer lags it is the
+    point-sampled von Karman D up to the grid's low-frequency deficit.  Used to quantify
+    the FFT method's deficit against :func:`structure_function_von_karman` and to test
+    the synthesis statistically.
     """
     lag = np.atleast_1d(np.asarray(lag_m, dtype=np.float64))
-    power = _fft_grid_power(n_px, pixel_m, r0_m, L0_m)
-    pk = power.sum(axis=0)                       # marginal over k_y, indexed by k_x
+    power = _fft_grid_power(n_px, pixel_m, r0_m, L0_m, aliased=aliased)
     f = np.fft.fftfreq(n_px, d=pixel_m)
+    if shift_px is not None:
+        if subharmonics:
+            raise ValueError("shift_px: the interpolated model is for periodic screens "
+                             "(subharmonics=False)")
+        ux, uy = shift_px
+        power = power * (bspline_shift_gain(f, pixel_m, ux) ** 2)[None, :] \
+            * (bspline_shift_gain(f, pixel_m, uy) ** 2)[:, None]
+    pk = power.sum(axis=0)                       # marginal over k_y, indexed by k_x
     out = 2.0 * (pk[None, :] * (1.0 - np.cos(2.0 * np.pi * f[None, :] * lag[:, None]))).sum(1)
     if subharmonics:
         fx, _, p = _subharmonic_components(n_px, pixel_m, r0_m, L0_m)
@@ -438,40 +554,81 @@ OPD_PER_RAD_M = R0_REFERENCE_WAVELENGTH_M / (2.0 * np.pi)
 WINDOW_MARGIN_PX = 64
 
 
-@njit(cache=True)
-def _frozen_flow_kernel(screens, iy, ix, fy, fx, out):
-    """Sum over layers of the bilinearly interpolated (n, n) window (numba).
+#: Identifier of the screen model (synthesis and sub-pixel interpolation); part of the
+#: cached screens' and the sweep jobs' keys (caosweep.engine.screens.SCREENS_VERSION 2).
+SCREEN_MODEL = "von-karman-point-sampled+cubic-bspline"
 
-    ``out[r, c] = sum_l (1-fy)(1-fx) S[iy+r, ix+c] + (1-fy) fx S[iy+r, ix+c+1]
-    + fy (1-fx) S[iy+r+1, ix+c] + fy fx S[iy+r+1, ix+c+1]`` on the periodically padded
-    screens ``S`` (float32, promoted to float64), so no index wraps.  Each screen row is
-    interpolated along x once and reused for the two output rows it feeds.
+#: Extra padding [pixels] of the stored coefficient screens beyond ``screen_px +
+#: pupil_px``: the 4 taps of the cubic B-spline reach one pixel before and two after.
+_PAD_EXTRA = 3
+
+
+def bspline_weights(u: float) -> np.ndarray:
+    """Cubic B-spline weights ``w_0..w_3`` at the fractional offset ``u`` in [0, 1): the
+    value at ``i + u`` is ``sum_j w_j c[i - 1 + j]`` (Unser 1999), ``w_0 = (1 - u)^3 / 6,
+    w_1 = (4 - 6 u^2 + 3 u^3) / 6, w_2 = (1 + 3 u + 3 u^2 - 3 u^3) / 6, w_3 = u^3 / 6``."""
+    u = float(u)
+    v = 1.0 - u
+    return np.array([v * v * v / 6.0, (4.0 - 6.0 * u * u + 3.0 * u * u * u) / 6.0,
+                     (1.0 + 3.0 * u + 3.0 * u * u - 3.0 * u * u * u) / 6.0, u * u * u / 6.0])
+
+
+@njit(cache=True, inline="always")
+def _bspline_w4(u):
+    """:func:`bspline_weights` as a tuple (numba)."""
+    v = 1.0 - u
+    u2 = u * u
+    u3 = u2 * u
+    return (v * v * v / 6.0, (4.0 - 6.0 * u2 + 3.0 * u3) / 6.0,
+            (1.0 + 3.0 * u + 3.0 * u2 - 3.0 * u3) / 6.0, u3 / 6.0)
+
+
+def bspline_prefilter(screen: np.ndarray) -> np.ndarray:
+    """Periodic cubic B-spline coefficients (float64) of the sampled periodic 2-D
+    ``screen``: its DFT divided by that of the sampled cubic B-spline, ``B(f) = (4 + 2 cos
+    2 pi f dx) / 6`` per axis (exact inverse of the [1, 4, 1] / 6 convolution; Unser
+    1999), so the spline through the coefficients interpolates the samples."""
+    s = np.asarray(screen, dtype=np.float64)
+    by = (4.0 + 2.0 * np.cos(2.0 * np.pi * np.fft.fftfreq(s.shape[0]))) / 6.0
+    bx = (4.0 + 2.0 * np.cos(2.0 * np.pi * np.fft.rfftfreq(s.shape[1]))) / 6.0
+    return np.fft.irfft2(np.fft.rfft2(s) / (by[:, None] * bx[None, :]), s=s.shape)
+
+
+@njit(cache=True, fastmath={"contract"})
+def _frozen_flow_kernel(coeffs, iy, ix, fy, fx, out):
+    """Sum over layers of the cubic-B-spline interpolated (n, n) window (numba).
+
+    ``out[r, c] = sum_l sum_{a, b = 0..3} wy_a wx_b C[iy + r + a, ix + c + b]`` on the
+    periodically padded coefficient screens ``C`` (float32, promoted to float64; padded
+    index p holds coefficient p - 1, so no index wraps), ``w`` the weights of
+    :func:`bspline_weights` at the fractions (fy, fx).  Each screen row is interpolated
+    along x once (a ring of 4 rows) and reused for the four output rows it feeds.
     """
     n = out.shape[0]
     for r in range(n):
         for c in range(n):
             out[r, c] = 0.0
-    prev = np.empty(n, dtype=np.float64)
-    cur = np.empty(n, dtype=np.float64)
-    for layer in range(screens.shape[0]):
-        s = screens[layer]
-        wx1 = fx[layer]
-        wx0 = 1.0 - wx1
-        wy1 = fy[layer]
-        wy0 = 1.0 - wy1
+    ring = np.empty((4, n), dtype=np.float64)
+    for layer in range(coeffs.shape[0]):
+        s = coeffs[layer]
+        wx0, wx1, wx2, wx3 = _bspline_w4(fx[layer])
+        wy0, wy1, wy2, wy3 = _bspline_w4(fy[layer])
         y0 = iy[layer]
         x0 = ix[layer]
-        row = s[y0]
-        for c in range(n):
-            prev[c] = wx0 * row[x0 + c] + wx1 * row[x0 + c + 1]
-        for r in range(n):
-            row = s[y0 + r + 1]
+        for r in range(-3, n):
+            row = s[y0 + r + 3]
+            h = ring[(r + 3) & 3]
+            for c in range(n):
+                h[c] = (wx0 * row[x0 + c] + wx1 * row[x0 + c + 1] + wx2 * row[x0 + c + 2]
+                        + wx3 * row[x0 + c + 3])
+            if r < 0:
+                continue
+            h0 = ring[r & 3]
+            h1 = ring[(r + 1) & 3]
+            h2 = ring[(r + 2) & 3]
             o = out[r]
             for c in range(n):
-                v = wx0 * row[x0 + c] + wx1 * row[x0 + c + 1]
-                o[c] += wy0 * prev[c] + wy1 * v
-                cur[c] = v
-            prev, cur = cur, prev
+                o[c] += wy0 * h0[c] + wy1 * h1[c] + wy2 * h2[c] + wy3 * h[c]
 
 
 def pupil_runs(mask: np.ndarray) -> np.ndarray:
@@ -500,42 +657,45 @@ def _frozen_flow_pupil_kernel(src, y0, x0, fy, fx, runs, out):
     """:func:`_frozen_flow_kernel` at the pixels of the row ``runs`` only
     (:func:`pupil_runs`), written in ``array[mask]`` order to the 1-D ``out``.
 
-    ``src`` holds the (padded) float32 screens or a copy of a region of each
+    ``src`` holds the (padded) float32 coefficient screens or a copy of a region of each
     (:class:`PupilWindow`); layer ``l``'s window starts at ``src[l, y0[l], x0[l]]``.
-    Same bilinear formula, factored the other way round (each screen column blended
-    between its two rows, then the columns): equal up to rounding.  The layers are the
+    Same cubic B-spline formula, factored the other way round (each screen column blended
+    over its four rows, then the columns): equal up to rounding.  The layers are the
     outer loop (each layer's rows are then read as one ascending stream, which the
     hardware prefetcher follows; each output pixel still sums its layers in order, so the
-    result does not depend on the loop order), and the row :data:`PREFETCH_ROWS` ahead is
-    prefetched (in the loop, whose other kernels evict the screens between two steps,
-    the reads of each new row otherwise wait for memory: 0.47 -> 0.29 ms per call, no
-    change with the data in cache).  Flat unsigned indices, so the run loops vectorise
-    (numba's negative-index wrap-around does not)."""
+    result does not depend on the loop order), and the row :data:`PREFETCH_ROWS` beyond
+    the last tap row is prefetched (in the loop, whose other kernels evict the screens
+    between two steps, the reads of each new row otherwise wait for memory).  Flat
+    unsigned indices, so the run loops vectorise (numba's negative-index wrap-around does
+    not)."""
     width = src.shape[2]
+    uw = uint64(width)
     tmp = np.empty(width)
     for i in range(out.size):
         out[i] = 0.0
     for layer in range(src.shape[0]):
         s = src[layer].ravel()
-        wx1 = fx[layer]
-        wx0 = 1.0 - wx1
-        wy1 = fy[layer]
-        wy0 = 1.0 - wy1
+        wx0, wx1, wx2, wx3 = _bspline_w4(fx[layer])
+        wy0, wy1, wy2, wy3 = _bspline_w4(fy[layer])
         base = y0[layer] * width + x0[layer]
         for q in range(runs.shape[0]):
             c0 = runs[q, 1]
             n_px = uint64(runs[q, 2] - c0)
             o = uint64(runs[q, 3])
             b0 = uint64(base + runs[q, 0] * width + c0)
-            b1 = b0 + uint64(width)
-            ahead = b1 + uint64(PREFETCH_ROWS * width)
-            if ahead + n_px < uint64(s.size):
-                for m in range(uint64(0), n_px + uint64(16), uint64(16)):
+            b1 = b0 + uw
+            b2 = b1 + uw
+            b3 = b2 + uw
+            ahead = b3 + uint64(PREFETCH_ROWS * width)
+            if ahead + n_px + uint64(3) < uint64(s.size):
+                for m in range(uint64(0), n_px + uint64(19), uint64(16)):
                     prefetch(s, ahead + m)           # 16 float32 per 64-byte line
-            for c in range(n_px + uint64(1)):
-                tmp[c] = wy0 * np.float64(s[b0 + c]) + wy1 * np.float64(s[b1 + c])
+            for c in range(n_px + uint64(3)):
+                tmp[c] = (wy0 * np.float64(s[b0 + c]) + wy1 * np.float64(s[b1 + c])
+                          + wy2 * np.float64(s[b2 + c]) + wy3 * np.float64(s[b3 + c]))
             for c in range(n_px):
-                out[o + c] += wx0 * tmp[c] + wx1 * tmp[c + uint64(1)]
+                out[o + c] += (wx0 * tmp[c] + wx1 * tmp[c + uint64(1)]
+                               + wx2 * tmp[c + uint64(2)] + wx3 * tmp[c + uint64(3)])
 
 
 @njit(cache=True)
@@ -559,11 +719,18 @@ def _refresh_windows(screens, iy, ix, span, window, origin):
         origin[layer, 1] = x
 
 
-def _pad_periodic(screen: np.ndarray, out: np.ndarray) -> None:
+def _pad_periodic(screen: np.ndarray, out: np.ndarray, offset: int = 1) -> None:
     """Write the periodic extension of the (N, N) ``screen`` into the (M, M) ``out``,
-    M >= N: ``out[i, j] = screen[i mod N, j mod N]``."""
-    idx = np.arange(out.shape[0]) % screen.shape[0]
+    M >= N: ``out[i, j] = screen[(i - offset) mod N, (j - offset) mod N]``."""
+    idx = (np.arange(out.shape[0]) - offset) % screen.shape[0]
     out[...] = screen[np.ix_(idx, idx)]
+
+
+def _padded_coefficients(screen_opd_m: np.ndarray, pupil_px: int, out: np.ndarray) -> None:
+    """The cubic B-spline coefficients of one periodic (N, N) OPD screen [m], rounded to
+    float32, periodically padded into ``out`` (N + pupil_px + 3 square; index p holds
+    coefficient p - 1)."""
+    _pad_periodic(bspline_prefilter(screen_opd_m).astype(np.float32), out)
 
 
 @dataclass(frozen=True)
@@ -578,12 +745,18 @@ class FrozenFlowAtmosphere:
     screen origin (rows/columns 0..pupil_px-1) at t = 0.  For an on-axis star the
     altitude does not change the phase, so ``altitude_m`` is carried only as metadata.
 
+    Sub-pixel positions are interpolated by the cardinal cubic B-spline through the
+    samples (Unser 1999): the screens are stored as their periodic B-spline coefficients
+    (:func:`bspline_prefilter`, once), evaluated with 4 x 4 taps; integer shifts give the
+    samples back (to float32 rounding).
+
     Build with :func:`make_atmosphere` or :meth:`from_screens`; arrays are read-only.
 
     Attributes
     ----------
-    screens_padded_opd_m : (n_layers, N + pupil_px + 1, N + pupil_px + 1) float32
-        Layer OPD screens [m], periodically extended so a window never wraps.
+    coeffs_padded_opd_m : (n_layers, N + pupil_px + 3, N + pupil_px + 3) float32
+        Cubic B-spline coefficients [m] of the layer OPD screens, periodically extended
+        (index p holds coefficient p - 1) so a window's taps never wrap.
     screen_px, pupil_px : int
         Periodic screen size N and window size [pixels].
     pixel_m : float
@@ -598,7 +771,7 @@ class FrozenFlowAtmosphere:
         Layer altitudes [m] (metadata; unused on axis).
     """
 
-    screens_padded_opd_m: np.ndarray
+    coeffs_padded_opd_m: np.ndarray
     screen_px: int
     pupil_px: int
     pixel_m: float
@@ -612,7 +785,8 @@ class FrozenFlowAtmosphere:
     def from_screens(cls, screens_opd_m: np.ndarray, pupil_px: int, pixel_m: float,
                      velocity_mps, r0_m: float = float("nan"), L0_m: float = float("nan"),
                      layer_weights=None, altitude_m=None) -> FrozenFlowAtmosphere:
-        """Wrap periodic (n_layers, N, N) OPD screens [m] (copied to float32, padded).
+        """Wrap periodic (n_layers, N, N) OPD screens [m] (their B-spline coefficients,
+        float32, padded).
 
         ``velocity_mps`` is (n_layers, 2) of (v_x, v_y) [m/s].
         """
@@ -630,27 +804,35 @@ class FrozenFlowAtmosphere:
         vel = np.array(velocity_mps, dtype=np.float64).reshape(n_layers, 2)
         if not np.all(np.isfinite(vel)):
             raise ConfigError("velocity_mps: must be finite")
-        padded = np.empty((n_layers, n + pupil_px + 1, n + pupil_px + 1), dtype=np.float32)
+        side = n + pupil_px + _PAD_EXTRA
+        padded = np.empty((n_layers, side, side), dtype=np.float32)
         for i in range(n_layers):
-            _pad_periodic(s[i], padded[i])
+            _padded_coefficients(s[i], pupil_px, padded[i])
         padded.setflags(write=False)
         vel.setflags(write=False)
         weights = (tuple(layer_weights) if layer_weights is not None
                    else (1.0 / n_layers,) * n_layers)
         alt = tuple(altitude_m) if altitude_m is not None else (0.0,) * n_layers
-        return cls(screens_padded_opd_m=padded, screen_px=n, pupil_px=pupil_px,
+        return cls(coeffs_padded_opd_m=padded, screen_px=n, pupil_px=pupil_px,
                    pixel_m=float(pixel_m), velocity_mps=vel, r0_m=float(r0_m),
                    L0_m=float(L0_m), layer_weights=weights, altitude_m=alt)
 
     @property
     def n_layers(self) -> int:
-        return self.screens_padded_opd_m.shape[0]
+        return self.coeffs_padded_opd_m.shape[0]
 
     @property
     def screens_opd_m(self) -> np.ndarray:
-        """The periodic (n_layers, N, N) float32 OPD screens [m] (a read-only view)."""
+        """The periodic (n_layers, N, N) float64 OPD screens [m]: the samples of the
+        spline, ``(c[i-1] + 4 c[i] + c[i+1]) / 6`` per axis from the stored float32
+        coefficients (a new array; equal to the drawn screens to float32 rounding)."""
         n = self.screen_px
-        return self.screens_padded_opd_m[:, :n, :n]
+        out = np.empty((self.n_layers, n, n))
+        for i, c in enumerate(self.coeffs_padded_opd_m):
+            c = c[:n + 2, :n + 2].astype(np.float64)
+            rows = (c[:-2] + 4.0 * c[1:-1] + c[2:]) / 6.0
+            out[i] = (rows[:, :-2] + 4.0 * rows[:, 1:-1] + rows[:, 2:]) / 6.0
+        return out
 
     @property
     def layer_r0_m(self) -> tuple[float, ...]:
@@ -684,7 +866,7 @@ class FrozenFlowAtmosphere:
     def opd_m(self, t_s: float, out: np.ndarray | None = None) -> np.ndarray:
         """Summed OPD [m] through the (pupil_px, pupil_px) window at time ``t_s`` [s].
 
-        Layer l is sampled at ``x - v_l t`` with bilinear interpolation and periodic
+        Layer l is sampled at ``x - v_l t`` with cubic B-spline interpolation and periodic
         wrap-around (numba kernel; :meth:`opd_m_reference` is the numpy reference).
         ``out``, if given, must be a C-contiguous (pupil_px, pupil_px) float64 array and
         is filled and returned.
@@ -695,7 +877,7 @@ class FrozenFlowAtmosphere:
         elif out.shape != (n, n) or out.dtype != np.float64 or not out.flags.c_contiguous:
             raise ValueError(f"out: must be a C-contiguous ({n}, {n}) float64 array")
         iy, ix, fy, fx = self._sampling(t_s)
-        _frozen_flow_kernel(self.screens_padded_opd_m, iy, ix, fy, fx, out)
+        _frozen_flow_kernel(self.coeffs_padded_opd_m, iy, ix, fy, fx, out)
         return out
 
     def opd_pupil_m(self, t_s: float, runs: np.ndarray,
@@ -717,7 +899,7 @@ class FrozenFlowAtmosphere:
         elif out.shape != (n_px,) or out.dtype != np.float64 or not out.flags.c_contiguous:
             raise ValueError(f"out: must be a C-contiguous ({n_px},) float64 array")
         iy, ix, fy, fx = self._sampling(t_s)
-        _frozen_flow_pupil_kernel(self.screens_padded_opd_m, iy, ix, fy, fx, runs, out)
+        _frozen_flow_pupil_kernel(self.coeffs_padded_opd_m, iy, ix, fy, fx, runs, out)
         return out
 
     def pupil_window(self, mask: np.ndarray, margin_px: int = WINDOW_MARGIN_PX
@@ -726,18 +908,20 @@ class FrozenFlowAtmosphere:
         return PupilWindow(self, mask, margin_px)
 
     def opd_m_reference(self, t_s: float) -> np.ndarray:
-        """Plain numpy reference of :meth:`opd_m` (modulo indexing, unpadded screens)."""
+        """Plain numpy reference of :meth:`opd_m` (modulo indexing on the unpadded
+        coefficients, the 16 taps summed as shifted blocks)."""
         n, big = self.pupil_px, self.screen_px
         iy, ix, fy, fx = self._sampling(t_s)
         out = np.zeros((n, n))
-        screens = self.screens_opd_m
+        coeffs = self.coeffs_padded_opd_m[:, 1:big + 1, 1:big + 1]
         for layer in range(self.n_layers):
-            rows = (iy[layer] + np.arange(n + 1)) % big
-            cols = (ix[layer] + np.arange(n + 1)) % big
-            sub = screens[layer][np.ix_(rows, cols)].astype(np.float64)
-            a, b = fy[layer], fx[layer]
-            out += ((1 - a) * (1 - b) * sub[:-1, :-1] + (1 - a) * b * sub[:-1, 1:]
-                    + a * (1 - b) * sub[1:, :-1] + a * b * sub[1:, 1:])
+            rows = (iy[layer] - 1 + np.arange(n + 3)) % big
+            cols = (ix[layer] - 1 + np.arange(n + 3)) % big
+            sub = coeffs[layer][np.ix_(rows, cols)].astype(np.float64)
+            wy, wx = bspline_weights(fy[layer]), bspline_weights(fx[layer])
+            for a in range(4):
+                for b in range(4):
+                    out += wy[a] * wx[b] * sub[a:a + n, b:b + n]
         return out
 
 
@@ -745,11 +929,11 @@ class PupilWindow:
     """:meth:`FrozenFlowAtmosphere.opd_pupil_m` step after step, from a contiguous copy of
     the screens around the pupil window (the loop's atmosphere).
 
-    The window ``(pupil_px + 1)^2`` of a layer is a block of rows 9 kB apart in its
-    2265-pixel padded screen: each row is a new short stream for the hardware
+    The window ``(pupil_px + 3)^2`` of a layer is a block of rows 9 kB apart in its
+    2267-pixel padded screen: each row is a new short stream for the hardware
     prefetcher, and in the loop, whose other work evicts the window from the caches
     between two steps, reading it cost ~2.5x its time in a hot cache.  This object keeps,
-    per layer, a contiguous copy of the ``(pupil_px + 1 + margin_px)^2`` screen region
+    per layer, a contiguous copy of the ``(pupil_px + 3 + margin_px)^2`` screen region
     around the window and copies it again once the window has moved out of it (every
     ~100 steps at the default winds).  The values are the screens' own, read by the same
     kernel: ``opd_m(t)`` equals ``atm.opd_pupil_m(t, pupil_runs(mask))`` bit for bit
@@ -764,8 +948,8 @@ class PupilWindow:
         self.atmosphere = atmosphere
         self.runs = pupil_runs(mask)
         self.n_valid = int(np.count_nonzero(mask))
-        self._span = n + 1
-        side = min(n + 1 + int(margin_px), atmosphere.screens_padded_opd_m.shape[1])
+        self._span = n + _PAD_EXTRA
+        side = min(n + _PAD_EXTRA + int(margin_px), atmosphere.coeffs_padded_opd_m.shape[1])
         self._window = np.empty((atmosphere.n_layers, side, side), dtype=np.float32)
         self._origin = np.full((atmosphere.n_layers, 2), -1, dtype=np.int64)
 
@@ -778,7 +962,7 @@ class PupilWindow:
                 or not out.flags.c_contiguous:
             raise ValueError(f"out: must be a C-contiguous ({self.n_valid},) float64 array")
         iy, ix, fy, fx = self.atmosphere._sampling(t_s)
-        _refresh_windows(self.atmosphere.screens_padded_opd_m, iy, ix, self._span,
+        _refresh_windows(self.atmosphere.coeffs_padded_opd_m, iy, ix, self._span,
                          self._window, self._origin)
         _frozen_flow_pupil_kernel(self._window, iy - self._origin[:, 0],
                                   ix - self._origin[:, 1], fy, fx, self.runs, out)
@@ -791,12 +975,14 @@ def make_atmosphere(cfg: AtmosphereConfig, pupil_px: int, pixel_m: float,
     """Frozen-flow atmosphere of ``cfg`` (paper, Table 1) sampled at the pupil scale.
 
     Layer l is an independent periodic FFT screen (:func:`fft_phase_screen` without
-    subharmonics, which would break periodicity) of ``cfg.screen_px`` pixels with Fried
+    subharmonics, which would break periodicity, with its default point-sampled, aliased
+    spectrum) of ``cfg.screen_px`` pixels with Fried
     parameter ``r0_l = r0 w_l^(-3/5)`` (w_l = ``cfg.layer_weights[l]``), i.e. a total-r0
     screen scaled by sqrt(w_l), so the sum has r0^(-5/3) = sum_l r0_l^(-5/3)
     (Roddier 1981, eq. 3.13).  It moves at ``wind_speed_mps[l] * wind_scale`` towards
-    ``wind_direction_deg[l]`` (0 = +x, 90 = +y).  Stored as OPD [m] in float32.
-    Layers are drawn in order from ``rng``.
+    ``wind_direction_deg[l]`` (0 = +x, 90 = +y).  Stored as the OPD's [m] cubic B-spline
+    coefficients in float32 (:class:`FrozenFlowAtmosphere`).  Layers are drawn in order
+    from ``rng``.
     """
     if int(pupil_px) != pupil_px or pupil_px < 1:
         raise ConfigError(f"pupil_px: must be a positive integer, got {pupil_px!r}")
@@ -806,20 +992,22 @@ def make_atmosphere(cfg: AtmosphereConfig, pupil_px: int, pixel_m: float,
     _check_positive("pixel_m", pixel_m)
     n, pupil_px = int(cfg.screen_px), int(pupil_px)
     weights = cfg.layer_weights
-    padded = np.empty((len(weights), n + pupil_px + 1, n + pupil_px + 1), dtype=np.float32)
+    side = n + pupil_px + _PAD_EXTRA
+    padded = np.empty((len(weights), side, side), dtype=np.float32)
     for i, w in enumerate(weights):
         phase = fft_phase_screen(n, pixel_m, cfg.r0_m, cfg.L0_m, rng, subharmonics=False)
-        _pad_periodic((phase * (math.sqrt(w) * OPD_PER_RAD_M)).astype(np.float32), padded[i])
+        _padded_coefficients(phase * (math.sqrt(w) * OPD_PER_RAD_M), pupil_px, padded[i])
     return atmosphere_from_padded_screens(cfg, padded, pupil_px, pixel_m)
 
 
 def atmosphere_from_padded_screens(cfg: AtmosphereConfig, padded: np.ndarray, pupil_px: int,
                                    pixel_m: float) -> FrozenFlowAtmosphere:
     """The frozen-flow atmosphere of ``cfg`` on already drawn, periodically padded
-    float32 OPD screens ``(n_layers, screen_px + pupil_px + 1, same)`` (as built by
-    :func:`make_atmosphere`; used to reload cached screens)."""
+    float32 B-spline coefficient screens ``(n_layers, screen_px + pupil_px + 3, same)``
+    (as built by :func:`make_atmosphere`; used to reload cached screens)."""
     n, pupil_px = int(cfg.screen_px), int(pupil_px)
-    expected = (len(cfg.layer_weights), n + pupil_px + 1, n + pupil_px + 1)
+    side = n + pupil_px + _PAD_EXTRA
+    expected = (len(cfg.layer_weights), side, side)
     if padded.shape != expected or padded.dtype != np.float32:
         raise ValueError(f"screens: expected float32 {expected}, got {padded.dtype} "
                          f"{padded.shape}")
@@ -830,6 +1018,6 @@ def atmosphere_from_padded_screens(cfg: AtmosphereConfig, padded: np.ndarray, pu
     vel = np.stack([speed * np.cos(theta), speed * np.sin(theta)], axis=1)
     vel.setflags(write=False)
     return FrozenFlowAtmosphere(
-        screens_padded_opd_m=padded, screen_px=n, pupil_px=pupil_px, pixel_m=float(pixel_m),
+        coeffs_padded_opd_m=padded, screen_px=n, pupil_px=pupil_px, pixel_m=float(pixel_m),
         velocity_mps=vel, r0_m=float(cfg.r0_m), L0_m=float(cfg.L0_m),
         layer_weights=tuple(weights), altitude_m=tuple(float(a) for a in cfg.altitude_m))

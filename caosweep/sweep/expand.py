@@ -39,6 +39,7 @@ import numpy as np
 
 from caosweep import __version__
 from caosweep.config import ConfigError, SystemConfig, apply_overrides
+from caosweep.engine import screens as _screens
 from caosweep.keys import content_key
 from caosweep.params import AXES, FLUX_POINT, JobParams, config_overrides, params_of_config
 from caosweep.sweep.spec import SpecError, SweepSpec
@@ -64,15 +65,22 @@ def job_seed(root_seed: int, stream: int = 0) -> int:
 
 
 def job_key(cfg: SystemConfig) -> str:
-    """Content key of a job: its resolved configuration and the package version (not its
-    kind: a grid job identical to a search job is the same simulation and runs once)."""
-    return content_key(f"{__version__}|{cfg.to_json()}", 20)
+    """Content key of a job: its resolved configuration, the package version and the
+    turbulence screen model (``caosweep.engine.screens.SCREENS_VERSION``: a result of
+    another screen model is never reused); not its kind: a grid job identical to a search
+    job is the same simulation and runs once."""
+    return content_key(f"{_code_version()}|{cfg.to_json()}", 20)
+
+
+def _code_version() -> str:
+    """The package version and the screen model, as the keys of jobs include them."""
+    return f"{__version__}|screens{_screens.SCREENS_VERSION}"
 
 
 def adaptive_key(cfg: SystemConfig, target_rel_stderr: float) -> str:
     """Content key of a grid job run to ``sweep.target_rel_stderr`` (its duration is that
     of ``cfg`` at most): distinct from the key of the plain job of the same configuration."""
-    return content_key(f"{__version__}|{cfg.to_json()}|target_rel_stderr="
+    return content_key(f"{_code_version()}|{cfg.to_json()}|target_rel_stderr="
                        f"{target_rel_stderr!r}", 20)
 
 
@@ -215,7 +223,7 @@ def n_grid_jobs(spec: SweepSpec) -> int:
 def budget_key(cfg: SystemConfig) -> str:
     """Content key of the error-budget job of ``cfg``: like :func:`job_key`, but distinct
     from the key of the simulation of the same configuration."""
-    return content_key(f"budget|{__version__}|{cfg.to_json()}", 20)
+    return content_key(f"budget|{_code_version()}|{cfg.to_json()}", 20)
 
 
 def budget_jobs(spec: SweepSpec, grid: list[Job], wfe_nm: dict[str, float],
