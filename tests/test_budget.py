@@ -56,32 +56,36 @@ def test_fitting_term_follows_the_fitting_law(default_budget):
     ideal DM of pitch d (Hudgin 1977; Rigaut et al. 1998).  Here d = 8/12 m, 6 pupil px per
     pitch.  The chain from the law to this system, each step a measured, isolated run
     (docs/physics/budget.md, "The fitting coefficient"): the von Karman power outside the
-    square |fx|, |fy| < 1/(2d) gives a = 0.231; the FFT grid at 6 px per pitch stops at
-    6 x that cutoff, 0.220; the Gaussian DM (coupling 0.2) fitting static screens in the
-    pupil, 0.20-0.22 (``test_fitting_of_static_screens_by_the_dm``); the bilinear sub-pixel
-    shifts of the moving screens smooth them, 0.171 (mean of seeds 0-7 along 0.04-0.12 s,
-    seed-to-seed SD 0.012).  Accepted: a within 3 SD of that mean, [0.135, 0.207]
-    (measured 0.148 for this seed, seed 1, the lowest of the eight).  The CAO's two DMs fit
-    at least as well as DM1 and DM2 adds little (coarser pitch): CAO fitting within
-    0.85-1.0 of stage 1's."""
+    square |fx|, |fy| < 1/(2d) gives a = 0.231; the point-sampled FFT grid folds all of it
+    onto the grid, 0.230; the Gaussian DM (coupling 0.2) fitting static screens in the
+    pupil, 0.229 (``test_fitting_of_static_screens_by_the_dm``); the 9-layer atmosphere at
+    t = 0, 0.215 (seeds 0-7); the cubic B-spline sub-pixel shifts of the moving screens
+    smooth them slightly, 0.212 (mean of seeds 0-7 along 0.04-0.12 s, seed-to-seed SD
+    0.0135; 0.171 with the band-limited screens and bilinear shifts of before).  Accepted:
+    a within 3 SD of that mean, [0.172, 0.253] (measured 0.186 for this seed, seed 1, the
+    lowest of the eight, as before: 0.148).  The CAO's two DMs fit at least as well as DM1
+    and DM2 adds little (coarser pitch): CAO fitting within 0.85-1.0 of stage 1's."""
     cfg, b = default_budget
     d = cfg.telescope.diameter_m / (cfg.stage1.n_act - 1)
     fit1 = b.sections["stage1"]["fitting"].wfe_nm * 1e-9 / OPD_PER_RAD_M
     a = fit1 ** 2 / (d / cfg.atmosphere.r0_m) ** (5 / 3)
-    assert 0.171 - 3 * 0.012 < a < 0.171 + 3 * 0.012, a
+    assert 0.212 - 3 * 0.0135 < a < 0.212 + 3 * 0.0135, a
     ratio = b.sections["cao"]["fitting"].wfe_nm / b.sections["stage1"]["fitting"].wfe_nm
     assert 0.85 < ratio <= 1.0 + 1e-9
 
 
 def test_fitting_of_static_screens_by_the_dm():
-    """The fitting law's ideal DM against this DM, without the moving screens' bilinear
+    """The fitting law's ideal DM against this DM, without the moving screens' sub-pixel
     interpolation: the power of a von Karman spectrum outside the square
-    |fx|, |fy| < 1/(2d) (the ideal DM's residual) integrated to 6 x the cutoff (the
-    Nyquist frequency of 6 px per pitch) is a = 0.220 (0.231 to infinity); the least-squares
-    fit by DM1's Gaussian influence functions (coupling 0.2) of static periodic screens at
-    integer offsets, inside the small system's pupil, must give a within 15 % of it
-    (measured 0.218 +- 0.006 over these 8 screens; coupling 0.1 gives 0.261, 0.4 gives
-    0.205: the influence functions' shape moves a by up to 20 %).
+    |fx|, |fy| < 1/(2d) (the ideal DM's residual) is a = 0.231 integrated to infinity, 0.220
+    to 6 x the cutoff (the Nyquist frequency of 6 px per pitch).  The screens are
+    point-sampled (their spectrum folded over the alias orders, atmosphere._fft_grid_power),
+    so the power they hold outside the square is the one to infinity: the grid's folded
+    sum gives 0.230.  The least-squares fit by DM1's Gaussian influence functions
+    (coupling 0.2) of static periodic screens at integer offsets, inside the small
+    system's pupil, must give a within 15 % of it (measured 0.229 +- 0.007 over these 8
+    screens; 0.218 +- 0.006 with the band-limited screens of before; coupling 0.1 gives
+    0.261, 0.4 gives 0.205 on those: the influence functions' shape moves a by up to 20 %).
     """
     from caosweep.engine.budget import DMFit
     from caosweep.optics.atmosphere import _fft_grid_power, fft_phase_screen
@@ -95,8 +99,10 @@ def test_fitting_of_static_screens_by_the_dm():
     px = d / ppp
     f = np.abs(np.fft.fftfreq(1024, px))
     out = (f[None, :] >= 1 / (2 * d)) | (f[:, None] >= 1 / (2 * d))
+    a_band = _fft_grid_power(1024, px, r0, L0, aliased=False)[out].sum() / law
+    assert a_band == pytest.approx(0.220, abs=0.003)
     a_grid = _fft_grid_power(1024, px, r0, L0)[out].sum() / law
-    assert a_grid == pytest.approx(0.220, abs=0.003)
+    assert a_grid == pytest.approx(0.231, abs=0.003)
     pupil = make_pupil(D, 1.16, n_px)
     fit = DMFit([make_dm(pupil, n_act, coupling=0.2)])
     a = [np.var(fit.residual(fft_phase_screen(4 * n_px, px, r0, L0, np.random.default_rng(s),
@@ -182,22 +188,29 @@ def test_spatial_filter_cuts_the_aliasing_term(cache_dir, small_cfg):
     for small phases the stopped field is 1 + i LP(phi) with LP the box |fx|, |fy| <
     1/(2 d), d = pitch: exactly the perfect anti-aliasing filter of the budget (Poyneer &
     Macintosh 2004), so theory predicts the aliasing term to vanish to first order in the
-    phase.  Required: the aliasing variance falls by at least 2x (measured
-    62.5 -> 41.9 nm, 2.2x, in 0.12 s; noise off, r0 = 0.3 m) with the CoG centroid; the
-    expected-flux centroid keeps only 1.5x.  Why not more, measured (docs/physics/budget.md,
-    "Spatially filtered SH"): the stop filters the field, and the product of the in-band
-    residual and the out-of-band phase lands inside the stop (second order: with the phase
-    x 0.3 the ratio is 11.5x); and the budget's reference has a floor (band-limited
-    turbulence, nothing to alias: 28.5 / 14.6 nm).  On high-pass turbulence the stop removes
-    the aliasing (``test_spatial_filter_suppresses_high_pass_aliasing``)."""
-    base = apply_overrides(small_cfg, {"run.noise": False, "atmosphere.r0_m": 0.3,
-                                       "stage1.sh.centroid": "cog",
-                                       "run.duration_s": 0.12, "run.burn_in_s": 0.04})
-    plain = run_budget(base, cache_dir=cache_dir, stages=(1,)).sections["stage1"]
-    stop = run_budget(apply_overrides(base, {"stage1.sh.spatial_filter_lambda_d": 1.0}),
-                      cache_dir=cache_dir, stages=(1,)).sections["stage1"]
-    assert stop["aliasing"].wfe_nm ** 2 < plain["aliasing"].wfe_nm ** 2 / 2
-    assert stop["fitting"].wfe_nm == plain["fitting"].wfe_nm       # same turbulence
+    phase.  Required, where first order applies (phase x 0.3: r0 = 0.3 x 0.3^(-6/5) =
+    1.27 m): the aliasing variance falls by at least 8x (measured 19.7 -> 5.5 nm, 12.7x, in
+    0.12 s; noise off) with the CoG centroid.  At r0 = 0.3 m (about 0.8 rad RMS on the SH)
+    it falls by at least 1.5x (measured 67.8 -> 50.2 nm, 1.8x; 2.2x on the screens before
+    the cubic B-spline shifts, whose bilinear smoothing removed part of the out-of-band
+    phase: band-limited screens with the cubic shifts give 1.76x, so the change is the
+    interpolation's, not the aliased spectrum's).  Why not more, measured
+    (docs/physics/budget.md, "Spatially filtered SH"): the stop filters the field, and the
+    product of the in-band residual and the out-of-band phase lands inside the stop
+    (second order, hence the 12.7x at phase x 0.3); and the budget's reference has a floor
+    (band-limited turbulence, nothing to alias).  The expected-flux centroid keeps less.
+    On high-pass turbulence the stop removes the aliasing
+    (``test_spatial_filter_suppresses_high_pass_aliasing``)."""
+    for r0, factor in ((1.27, 8.0), (0.3, 1.5)):
+        base = apply_overrides(small_cfg, {"run.noise": False, "atmosphere.r0_m": r0,
+                                           "stage1.sh.centroid": "cog",
+                                           "run.duration_s": 0.12, "run.burn_in_s": 0.04})
+        plain = run_budget(base, cache_dir=cache_dir, stages=(1,)).sections["stage1"]
+        stop = run_budget(apply_overrides(base, {"stage1.sh.spatial_filter_lambda_d": 1.0}),
+                          cache_dir=cache_dir, stages=(1,)).sections["stage1"]
+        assert stop["aliasing"].wfe_nm ** 2 < plain["aliasing"].wfe_nm ** 2 / factor, (
+            r0, plain["aliasing"].wfe_nm, stop["aliasing"].wfe_nm)
+        assert stop["fitting"].wfe_nm == plain["fitting"].wfe_nm       # same turbulence
 
 
 def test_spatial_filter_suppresses_high_pass_aliasing(small_cfg, monkeypatch, tmp_path):
