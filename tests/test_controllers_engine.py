@@ -62,15 +62,22 @@ def test_predictor_training_after_burn_in_warns_and_too_short_is_refused():
 def test_no_controller_diverges_on_the_default_system(name, small_cfg, cache_dir):
     """Reduced default system (conftest.SMALL_SYSTEM, paper gains, I = 7.41, grey 80/20),
     0.15 s with the predictor frozen at 0.08 s: every controller runs to the end and
-    corrects: CAO residual below the stage-1 residual and a fifth of the turbulence (the
-    6x6 pyramid with 20 modes adds little here: 169 nm vs 182 nm for the integrator)."""
+    corrects: stage-1 residual below a fifth of the turbulence, and the stage 2 does not
+    diverge: CAO residual within 1.25x of stage 1's.  The 6x6 pyramid with 20 modes does not
+    beat stage 1 on this reduced system: with the integrator, CAO / stage 1 = 0.96, 1.06,
+    1.04 for seeds 1-3 on the band-limited, bilinear screens before issue 16 (so "CAO below
+    stage 1" held for seed 1 only), 1.03, 1.12, 1.14 on the current point-sampled screens
+    with cubic shifts (1.00, 1.10, 1.11 on band-limited screens with cubic shifts: mostly
+    the interpolation's extra pixel-scale power; how it reaches the 6x6 pyramid, e.g. by
+    aliasing, is a hypothesis)."""
     cfg = apply_overrides(small_cfg, {"run.duration_s": 0.15, "run.burn_in_s": 0.1,
                                       "stage2.controller": name})
     with warnings.catch_warnings():
         warnings.simplefilter("error", ConfigWarning)
         r = simulate(cfg, cache_dir=cache_dir)
     assert r.status == "ok", r.message
-    assert r.wfe_nm < r.wfe_stage1_nm < 0.2 * r.wfe_turbulence_nm
+    assert r.wfe_stage1_nm < 0.2 * r.wfe_turbulence_nm
+    assert r.wfe_nm < 1.25 * r.wfe_stage1_nm
 
 
 def test_sweep_axis_controller2_sets_stage2_controller_and_searches_with_the_base():

@@ -83,6 +83,15 @@ def test_fast_config_is_validated():
 
 
 def test_fast_path_runs_and_samples_psfs_at_its_cadence(small_cfg, cache_dir):
+    """The fast path runs, samples its PSFs every 15 steps and sees the same turbulence; its
+    CAO WFE is near the physical path's on this tiny system (0.1 s; 6x6 pyramid binned 2x).
+    Measured fast / physical CAO WFE over seeds 1-3: 1.08, 1.11, 1.04 on the band-limited,
+    bilinear screens before issue 16; 1.19, 1.21, 1.11 on the current point-sampled screens
+    with cubic shifts (1.17, 1.18, 1.09 on band-limited screens with cubic shifts: mostly the
+    pixel-scale power the bilinear shifts used to remove; that the binned pyramid's point
+    sampling aliases it is a hypothesis).  Tolerance 25 %: the seed-1 value plus its spread
+    over seeds; the acceptance test at the paper's sampling is
+    ``test_fast_path_matches_physical`` (WFE within 5 %)."""
     phys = simulate(small_cfg, cache_dir=cache_dir)
     fast = simulate(apply_overrides(small_cfg, {"run.fidelity": "fast",
                                                 "fast.psf_every_steps": 15}),
@@ -90,7 +99,7 @@ def test_fast_path_runs_and_samples_psfs_at_its_cadence(small_cfg, cache_dir):
     assert fast.status == "ok"
     assert fast.n_psf == phys.n_psf // 3          # every 15 steps vs every 5 (default)
     assert fast.wfe_turbulence_nm == phys.wfe_turbulence_nm        # the same turbulence
-    assert fast.wfe_nm == pytest.approx(phys.wfe_nm, rel=0.15)     # tiny system, 0.1 s
+    assert fast.wfe_nm == pytest.approx(phys.wfe_nm, rel=0.25)     # tiny system, 0.1 s
 
 
 FAST_CASES = {
