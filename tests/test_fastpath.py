@@ -91,7 +91,7 @@ def test_fast_path_runs_and_samples_psfs_at_its_cadence(small_cfg, cache_dir):
     pixel-scale power the bilinear shifts used to remove; that the binned pyramid's point
     sampling aliases it is a hypothesis).  Tolerance 25 %: the seed-1 value plus its spread
     over seeds; the acceptance test at the paper's sampling is
-    ``test_fast_path_matches_physical`` (WFE within 5 %)."""
+    ``test_fast_path_matches_physical`` (WFE within 5 %; passes on the current screens)."""
     phys = simulate(small_cfg, cache_dir=cache_dir)
     fast = simulate(apply_overrides(small_cfg, {"run.fidelity": "fast",
                                                 "fast.psf_every_steps": 15}),
