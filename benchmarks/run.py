@@ -156,8 +156,10 @@ def floors(lim: dict, sh, pyr, cam, dms, n_layers: int, n_pupil_px: int, n_sh_px
               + min(lim["normal_s"], lim.get("lanes_normal_s", np.inf)))
     noise_s = lambda px: px * per_px   # noqa: E731
     return {
-        "atmosphere": 2 * 4 * n_layers * n * n / lim["dgemm_flops"],
-        "atmosphere_pupil": 2 * 4 * n_layers * n_pupil_px / lim["dgemm_flops"],
+        # separable cubic B-spline: 4 multiply-adds along x (each x-interpolated row reused
+        # by the 4 output rows it feeds) + 4 along y per layer and output pixel
+        "atmosphere": 2 * 8 * n_layers * n * n / lim["dgemm_flops"],
+        "atmosphere_pupil": 2 * 8 * n_layers * n_pupil_px / lim["dgemm_flops"],
         "sh_spots": sh_flops / lim["dgemm_flops"],
         "detector_noise": noise_s(n_sh_px),
         "pyramid_noise": noise_s(4 * pyr.n_subap ** 2),
