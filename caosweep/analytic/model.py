@@ -41,6 +41,13 @@ from caosweep.analytic import atmosphere as atm
 from caosweep.analytic import noise as nz
 from caosweep.analytic import psf as psfm
 from caosweep.analytic.aliasing import alias_weights, alias_weights_measured
+from caosweep.analytic.kernels import (
+    alias_sum,
+    interp_lines,
+    mean_last,
+    pyramid_layers,
+    scatter_lines,
+)
 from caosweep.analytic.setup import Geometry, geometry, lenslet_variance_m2, stage1_band
 from caosweep.analytic.temporal import Loops, Tables, make_tables, noise_gains
 from caosweep.config import BANDS_M, SystemConfig
@@ -79,10 +86,9 @@ class _Grid:
 #: kept between the configurations of a sweep (:func:`_memo`); cleared beyond this size.
 MEMO_SIZE = 128
 _MEMO: dict = {}
-#: Results of :func:`_lines` kept with the table they interpolate (shared: not modified
-#: by the callers), for tables that do not change between the passes of the fixed points
-#: (``m1`` at the SH aliases, ``h_stage1`` at the pyramid aliases).
-LINES_SIZE = 32
+#: Lines of a table kept with the table values they interpolate (:func:`_kept_lines`:
+#: ``m1``, which does not change with the gains, at the SH aliases; about 7 MB each).
+LINES_SIZE = 8
 _LINES: dict = {}
 #: Stage-1 parts kept (:func:`_stage1_key`; the most recently used, about 13 MB each at
 #: full size: a gain search runs the jobs of one flux point one after the other).
@@ -144,28 +150,18 @@ def _loops(cfg: SystemConfig, og: float, og1: float = 1.0) -> Loops:
                  delay1=s1.delay_frames, delay2=s2.delay_frames, stages=cfg.run.stages)
 
 
-def _lines(tab: Tables, name: str, fx, fy, vel, weights, key: tuple | None = None
-           ) -> np.ndarray:
-    """``w_l tab(name)(f . v_l)`` per layer, shape (L, ...).  With ``key`` (naming the
-    frequencies ``fx, fy``: a :func:`_memo` key) where each ``f . v_l`` falls on the
-    tables' grid is kept (:meth:`Tables.index`: the same for every table and pass of a
-    configuration with these winds and this grid); the numbers are the same."""
-    if key is None:
-        return np.stack([w * tab(name, fx * v[0] + fy * v[1]) for v, w in zip(vel, weights)])
-    grid = (float(tab.f_hz[0]), float(tab.f_hz[-1]), tab.f_hz.size)
-    key = key + ("lines", grid, np.asarray(vel, float).tobytes())
-    idx = _memo(key, lambda: [tab.index(fx * v[0] + fy * v[1]) for v in vel])
+def _kept_lines(key: tuple, tab: Tables, name: str, fx, fy, vel, weights) -> np.ndarray:
+    """:func:`kernels.interp_lines` of the table ``name`` at ``fx, fy`` (named by ``key``,
+    a :func:`_memo` key), kept with the table values it interpolated: the same numbers
+    while the table does not change (``m1`` between gains and passes)."""
     y = getattr(tab, name)
-    rkey = key + (name, np.asarray(weights, float).tobytes())
-    hit = _LINES.get(rkey)             # the same table values: the same lines
+    grid = (float(tab.f_hz[0]), float(tab.f_hz[-1]), tab.f_hz.size)
+    rkey = key + ("lines", grid, np.asarray(vel, float).tobytes(), name,
+                  np.asarray(weights, float).tobytes())
+    hit = _LINES.get(rkey)
     if hit is not None and (hit[0] is y or np.array_equal(hit[0], y)):
         return hit[1]
-    out = np.empty((len(idx),) + idx[0][0].shape)
-    for lay, (ix, w) in enumerate(zip(idx, weights)):
-        if w == 1.0:                    # w * x is x exactly
-            out[lay] = tab.at(name, ix)
-        else:
-            np.multiply(w, tab.at(name, ix), out=out[lay])
+    out = interp_lines(tab.f_hz, y, fx, fy, vel, weights)
     if len(_LINES) >= LINES_SIZE:
         _LINES.clear()
     _LINES[rkey] = (y, out)
@@ -223,22 +219,38 @@ def _stage1(cfg, geo, g: _Grid, tab: Tables, vel, wl, noise_psd1) -> _Stage1:
     w_sub = _von_karman(cfg, geo, "sub", lambda: np.hypot(g.sx, g.sy))
     c1s, c2s, c1, c2 = _regions(cfg, geo, g)
     res1 = wl[:, None, None, None] * w_sub[None]
-    res1[:, c1s] = _lines(tab, "h_stage1", g.sx[c1s], g.sy[c1s], vel, wl,
-                          key=_spatial_key(cfg, geo) + ("c1s",)) * w_sub[c1s]
+    pos, sx, sy, w_c1s = _points(_spatial_key(cfg, geo) + ("c1s",), c1s, g, w_sub,
+                                 cfg.atmosphere.r0_m, cfg.atmosphere.L0_m)
+    # res1[:, c1s] = _lines(h_stage1 at the sub-points of c1s) * w_sub[c1s], fused
+    scatter_lines(tab.f_hz, tab.h_stage1, sx, sy, vel, wl, w_c1s, pos, res1)
     alias1 = np.zeros(g.fx.shape)
     sh_alias = None
     if not cfg.run.anti_aliasing and cfg.stage1.wfs == "shack-hartmann":
         idx, gx, gy, wgt = _sh_alias_geometry(cfg, geo, g, c1)
         src = wgt * _von_karman(cfg, geo, "sh_alias", lambda: np.hypot(gx, gy))
-        key = _spatial_key(cfg, geo) + ("sh_alias",)
-        meas = _lines(tab, "m1", gx, gy, vel, wl, key=key) * _lines(
-            tab, "q1_alone", gx, gy, vel, np.ones_like(wl), key=key)
-        alias1.ravel()[idx] = np.sum(src[None] * meas, axis=(0, 1))
+        # np.sum(src * _lines(m1) * _lines(q1_alone), axis=(0, 1)), fused
+        m1 = _kept_lines(_spatial_key(cfg, geo) + ("sh_alias",), tab, "m1", gx, gy, vel, wl)
+        alias1.ravel()[idx] = alias_sum(tab.f_hz, m1, tab.q1_alone, np.ones_like(wl), gx, gy,
+                                        vel, src)
         sh_alias = (idx, gx, gy, src)
-    return _Stage1(c1=c1, c2=c2, w_turb=w_sub.mean(-1), res1_layers=res1.mean(-1),
+    w_turb, fitting = _memo(_spatial_key(cfg, geo) + ("vk_means", cfg.atmosphere.r0_m,
+                                                     cfg.atmosphere.L0_m),
+                            lambda: (w_sub.mean(-1), np.where(c1s, 0.0, w_sub).mean(-1)))
+    return _Stage1(c1=c1, c2=c2, w_turb=w_turb, res1_layers=mean_last(res1),
                    alias1=alias1, noise1=np.where(c1s, noise_psd1, 0.0).mean(-1), sub_c2=c2s,
-                   res1_sub=res1, sh_alias=sh_alias,
-                   fitting=np.where(c1s, 0.0, w_sub).mean(-1))
+                   res1_sub=res1, sh_alias=sh_alias, fitting=fitting)
+
+
+def _points(key: tuple, mask: np.ndarray, g: _Grid, w_sub: np.ndarray, r0_m: float,
+            L0_m: float) -> tuple:
+    """(flat positions, sx, sy, w_sub there) of the sub-points of ``mask`` in C order
+    (those of ``arr[mask]``), kept under ``key`` (naming the mask; the PSD ``w_sub`` also
+    by its ``r0_m``, ``L0_m``)."""
+    pos, sx, sy = _memo(key + ("points",), lambda: (
+        np.flatnonzero(mask), np.ascontiguousarray(g.sx[mask]),
+        np.ascontiguousarray(g.sy[mask])))
+    return pos, sx, sy, _memo(key + ("points_psd", r0_m, L0_m),
+                              lambda: np.ascontiguousarray(w_sub[mask]))
 
 
 def _sh_sigma_px(cfg, geo) -> float:
@@ -298,22 +310,29 @@ def _cao_terms(cfg, geo, g: _Grid, s1: _Stage1, loops: Loops, tab: Tables, vel, 
     # the whole crop's sub-points copied, replaced there and averaged)
     cells = _memo(key + ("cells",), lambda: np.flatnonzero(m.any(-1)))
     n_s = m.shape[-1]
-    sub = s1.res1_sub.reshape(len(wl), -1, n_s)[:, cells]
-    sub[:, m.reshape(-1, n_s)[cells]] = _lines(tab, "h_cao", g.sx[m], g.sy[m], vel, wl,
-                                               key=key) * _von_karman(
-        cfg, geo, "c2s", lambda: np.hypot(g.sx[m], g.sy[m]))
+    sub = np.ascontiguousarray(s1.res1_sub.reshape(len(wl), -1, n_s)[:, cells])
+    pos, sx, sy = _memo(key + ("sub_points",), lambda: (
+        np.flatnonzero(m.reshape(-1, n_s)[cells]), np.ascontiguousarray(g.sx[m]),
+        np.ascontiguousarray(g.sy[m])))
+    # sub[:, mask] = _lines(h_cao at the sub-points of c2s) * W there, fused
+    scatter_lines(tab.f_hz, tab.h_cao, sx, sy, vel, wl, _von_karman(
+        cfg, geo, "c2s", lambda: np.hypot(g.sx[m], g.sy[m])), pos, sub)
     res_layers = s1.res1_layers.copy()
-    res_layers.reshape(len(wl), -1)[:, cells] = sub.mean(-1)
+    res_layers.reshape(len(wl), -1)[:, cells] = mean_last(sub)
     # stage-1 aliasing through the cascade inside stage 2's region
     alias1 = s1.alias1.copy()
     if s1.sh_alias is not None:
         idx, gx, gy, src = s1.sh_alias
         in2 = s1.c2.ravel()[idx]
-        gx, gy, src = gx[:, in2], gy[:, in2], src[:, in2]
-        key = _spatial_key(cfg, geo) + ("sh_alias_c2",)
-        meas = _lines(tab, "m1", gx, gy, vel, wl, key=key) * _lines(
-            tab, "q1_cao", gx, gy, vel, np.ones_like(wl), key=key)
-        alias1.ravel()[idx[in2]] = np.sum(src[None] * meas, axis=(0, 1))
+        gx, gy, src = _memo(_spatial_key(cfg, geo) + ("sh_alias_c2", cfg.atmosphere.r0_m,
+                                                      cfg.atmosphere.L0_m), lambda: (
+            np.ascontiguousarray(gx[:, in2]), np.ascontiguousarray(gy[:, in2]),
+            np.ascontiguousarray(src[:, in2])))
+        # np.sum(src * _lines(m1) * _lines(q1_cao), axis=(0, 1)), fused
+        m1 = _kept_lines(_spatial_key(cfg, geo) + ("sh_alias_c2",), tab, "m1", gx, gy, vel,
+                         wl)
+        alias1.ravel()[idx[in2]] = alias_sum(tab.f_hz, m1, tab.q1_cao, np.ones_like(wl), gx,
+                                             gy, vel, src)
     noise1 = s1.noise1 * np.where(s1.c2, ng1_cao, ng1_alone)
     alias2 = _pyramid_aliasing(cfg, geo, g, s1, tab, vel, wl, ng1_alone, ng2)
     noise2 = np.where(s1.sub_c2, noise_psd2_sub / og ** 2, 0.0).mean(-1) * ng2
@@ -347,10 +366,8 @@ def _pyramid_aliasing(cfg, geo, g: _Grid, s1: _Stage1, tab, vel, wl, ng1_alone, 
         return out
     idx, gx, gy, wgt, in1, ix, iy, inside = _pyramid_alias_geometry(cfg, geo, g, s1.c2)
     w_g = _von_karman(cfg, geo, "pyr_alias", lambda: np.hypot(gx, gy))
-    key = _spatial_key(cfg, geo) + ("pyr_alias",)
-    h1 = _lines(tab, "h_stage1", gx, gy, vel, wl, key=key)
-    q2 = _lines(tab, "q2", gx, gy, vel, np.ones_like(wl), key=key)
-    turb = w_g * np.sum(np.where(in1[None], h1, wl[:, None, None]) * q2, axis=0)
+    # w_g * np.sum(np.where(in1, _lines(h_stage1), w_l) * _lines(q2), axis=0), fused
+    turb = w_g * pyramid_layers(tab.f_hz, tab.h_stage1, tab.q2, gx, gy, vel, wl, in1)
     # non-turbulent stage-1 residual at g: nearest crop cell (ix, iy)
     h = g.k[-1]
     fast1 = s1.alias1 + s1.noise1 * ng1_alone
