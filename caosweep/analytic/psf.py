@@ -43,6 +43,7 @@ structure plus the mean of ``kappa <I>^2`` over the annulus.
 from __future__ import annotations
 
 import numpy as np
+import scipy.fft as sfft
 
 from caosweep.optics.science import ANNULI_LAMBDA_D, annulus_mask, contrast_curve
 
@@ -62,9 +63,52 @@ def _pupil_transforms(geo) -> tuple:
     return _PUPIL_MEMO[key]
 
 
+def _pupil_half(geo) -> tuple:
+    """(rfft2 of A^2, the crop of DFT[A]) of the geometry's pupil, kept per geometry."""
+    key = (geo.key, id(geo), "half")
+    if key not in _PUPIL_MEMO:
+        if len(_PUPIL_MEMO) > 8:
+            _PUPIL_MEMO.clear()
+        a, a2, fa, _, _, _ = _pupil_transforms(geo)
+        idx = _crop_index(geo)
+        _PUPIL_MEMO[key] = (sfft.rfft2(a2), fa[np.ix_(idx, idx)])
+    return _PUPIL_MEMO[key]
+
+
+def _crop_index(geo) -> np.ndarray:
+    return np.arange(-geo.half_width_px, geo.half_width_px + 1) % geo.n_fft
+
+
+def _crop_of_half(r: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
+    """The crop ``F[np.ix_(idx, idx)]`` of the full 2-D DFT ``F`` of a real (n, n) array
+    from its ``rfft2`` half ``r`` (n, n // 2 + 1): ``F[ky, kx] = conj(F[-ky, -kx])``."""
+    pos = idx <= n // 2
+    out = np.empty((idx.size, idx.size), dtype=complex)
+    out[:, pos] = r[np.ix_(idx, idx[pos])]
+    out[:, ~pos] = np.conj(r[np.ix_((-idx) % n, (-idx[~pos]) % n)])
+    return out
+
+
+def _full_real_of_half(r: np.ndarray, n: int) -> np.ndarray:
+    """``Re F`` on the whole (n, n) grid from the ``rfft2`` half ``r`` of a real array:
+    ``Re F[ky, kx] = Re F[-ky, -kx]``."""
+    out = np.empty((n, n))
+    h = r.shape[1]
+    out[:, :h] = r.real
+    ky = (-np.arange(n)) % n
+    kx = (-np.arange(h, n)) % n
+    out[:, h:] = r.real[np.ix_(ky, kx)]
+    return out
+
+
 def images(w_opd: np.ndarray, df_cpm: float, wavelength_m: float, geo
            ) -> tuple[np.ndarray, np.ndarray, float]:
     """Long-exposure PSF and perfect-coronagraph image, cropped like the science camera.
+
+    The module docstring's formulas with real-input FFTs (``scipy.fft.rfft2``; every
+    transformed array is real) and the image transforms evaluated on the crop only: the
+    numbers of :func:`images_reference` (full complex FFTs) to rounding (tested), in about
+    a third of its time.
 
     Parameters
     ----------
@@ -76,6 +120,29 @@ def images(w_opd: np.ndarray, df_cpm: float, wavelength_m: float, geo
     psf, coro : (m, m) in units of the diffraction-limited peak; sigma2 : the residual
         phase variance B(0) [rad^2] at ``wavelength_m``.
     """
+    n = geo.n_fft
+    k2 = (2 * np.pi / wavelength_m) ** 2
+    # B = Re ifft2(W) n^2 df^2 k^2 = Re fft2(W) df^2 k^2 (cosine transform of a real W)
+    b = _full_real_of_half(sfft.rfft2(w_opd), n) * (df_cpm * df_cpm * k2)
+    b0 = float(b[0, 0])
+    e = np.exp(b - b0)
+    a, a2, fa, fa2, norm, s2 = _pupil_transforms(geo)
+    ra2, fa_crop = _pupil_half(geo)
+    idx = _crop_index(geo)
+    full = _crop_of_half(sfft.rfft2(geo.acorr * e), idx, n).real
+    psf = full / norm
+    u = sfft.irfft2(ra2 * sfft.rfft2(e), s=(n, n))                # (A^2 * G)(r)
+    v = _crop_of_half(sfft.rfft2(a * u), idx, n)
+    coro = (full - 2.0 * np.real(np.conj(v) * fa_crop) / s2
+            + float(np.sum(a2 * u)) / s2 ** 2 * np.abs(fa_crop) ** 2) / norm
+    return psf, np.maximum(coro, 0.0), b0
+
+
+def images_reference(w_opd: np.ndarray, df_cpm: float, wavelength_m: float, geo
+                     ) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`images` with full complex 2-D FFTs (numpy) and the crop taken at the end,
+    the form used before: the reference of the test of :func:`images` (equal to
+    rounding)."""
     n = geo.n_fft
     k2 = (2 * np.pi / wavelength_m) ** 2
     b = np.fft.ifft2(w_opd).real * (n * n * df_cpm * df_cpm * k2)
