@@ -506,10 +506,11 @@ def test_kept_responses_are_the_control_transfer_functions_bit_for_bit():
 
 
 def test_kept_lines_follow_the_table():
-    """model._lines with a key (interpolation points and results kept) equals the direct
+    """model._kept_lines (results kept with the table they interpolated) equals the direct
     interpolation bit for bit, and a table of other values (another gain) is not served
     the kept result."""
     from caosweep.analytic import model
+    from caosweep.analytic.kernels import interp_lines
 
     rng = np.random.default_rng(5)
     fx, fy = rng.uniform(-30, 30, (2, 500))
@@ -519,8 +520,9 @@ def test_kept_lines_follow_the_table():
     for gain2 in (0.3, 0.5, 0.3):
         tab = make_tables(Loops(1000.0, 4000.0, 0.4, gain2, 2, 2), 800.0)
         for name in ("h_cao", "q2", "m1"):
-            kept = model._lines(tab, name, fx, fy, vel, wl, key=key)
-            assert np.array_equal(kept, model._lines(tab, name, fx, fy, vel, wl))
+            kept = model._kept_lines(key, tab, name, fx, fy, vel, wl)
+            assert np.array_equal(kept, interp_lines(tab.f_hz, getattr(tab, name), fx, fy,
+                                                     vel, wl))
 
 
 def test_a_result_does_not_depend_on_what_ran_before(cache):
