@@ -348,13 +348,34 @@ def paper_sweep_jobs() -> dict:
     return out
 
 
+def cpu_with_workers_s() -> float:
+    """CPU seconds [user + system] of this process and of its child processes: those
+    reaped (``RUSAGE_CHILDREN``) and those alive (the loky workers, via psutil if
+    installed): on a shared machine the work done, whatever the load."""
+    me, ch = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
+        resource.RUSAGE_CHILDREN)
+    total = me.ru_utime + me.ru_stime + ch.ru_utime + ch.ru_stime
+    try:
+        import psutil
+    except ImportError:
+        return total
+    for p in psutil.Process().children(recursive=True):
+        try:
+            t = p.cpu_times()
+            total += t.user + t.system
+        except psutil.Error:
+            pass
+    return total
+
+
 def paper_sweeps(cache: str, n_jobs: int = 2) -> dict:
     """Every sweeps/paper-*.toml run for real under ``--fidelity analytic`` (without its
     ``outputs``, which the tier refuses) on ``n_jobs`` loky workers into a temporary
     folder, after the per-geometry set-ups (built first, timed apart: the issue's target
     is "after a one-off set-up per geometry"): wall time of each spec's
-    ``SweepRunner.run`` (gain searches, grid, HDF5 writes, worker start), its jobs, and
-    the load average before and after (the machine may be shared)."""
+    ``SweepRunner.run`` (gain searches, grid, HDF5 writes, worker start), its CPU time
+    (parent and workers, :func:`cpu_with_workers_s`), its jobs, and the load average
+    before and after (the machine may be shared)."""
     from dataclasses import replace
     from pathlib import Path
 
@@ -374,10 +395,11 @@ def paper_sweeps(cache: str, n_jobs: int = 2) -> dict:
            "specs": {}}
     with tempfile.TemporaryDirectory() as tmp:
         for name, spec in specs.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), cpu_with_workers_s()
             prog = SweepRunner(spec, Path(tmp) / f"{name}.h5", n_jobs=n_jobs,
                                cache_dir=cache).run()
-            out["specs"][name] = {"wall_s": time.perf_counter() - t0, "jobs": prog.done,
+            out["specs"][name] = {"wall_s": time.perf_counter() - t0,
+                                  "cpu_s": cpu_with_workers_s() - c0, "jobs": prog.done,
                                   "diverged": prog.diverged, "failed": prog.failed}
     out["load_after"] = os.getloadavg()[0]
     return out
@@ -476,12 +498,17 @@ def main() -> None:
                   f"{p['load_before']:.1f} -> {p['load_after']:.1f}; geometry set-ups "
                   f"{p['setup_s']:.0f} s before):")
             for name, r in p["specs"].items():
-                print(f"  {name:28s} {r['jobs']:4d} jobs: {r['wall_s']:5.0f} s wall "
-                      f"({r['diverged']} diverged, {r['failed']} failed)")
+                print(f"  {name:28s} {r['jobs']:4d} jobs: {r['wall_s']:5.0f} s wall, "
+                      f"{r['cpu_s']:5.0f} s CPU ({r['diverged']} diverged, "
+                      f"{r['failed']} failed)")
             wall = sum(r["wall_s"] for r in p["specs"].values())
-            print(f"  every paper sweep: {wall:.0f} s wall on two cores; issue 18 target "
-                  f"120 s: {'met' if wall <= 120 else 'NOT met'}"
-                  f"{' (machine loaded)' if p['load_before'] > 2.5 else ''}")
+            cpu = sum(r["cpu_s"] for r in p["specs"].values())
+            print(f"  every paper sweep: {wall:.0f} s wall on two cores"
+                  f"{' (machine loaded)' if p['load_before'] > 2.5 else ''}, {cpu:.0f} s "
+                  f"CPU (parent + workers); issue 18 target 120 s: "
+                  f"{'met' if wall <= 120 else 'NOT met'} by this wall time, "
+                  f"{'met' if cpu / 2 <= 120 else 'NOT met'} by the idle two-core "
+                  f"projection CPU / 2 = {cpu / 2:.0f} s (both workers busy)")
     print(f"(peak RSS of this driver: "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)")
 

@@ -77,15 +77,24 @@ _KEPT: dict = {}
 
 def _kept(kind: str, f: np.ndarray, build, *params):
     """``build()`` once per (``kind``, ``params``, the exact values of ``f``); the result
-    is shared: callers do not modify it."""
+    is shared: callers do not modify it.  Looked up by ``f``'s shape and three of its
+    values, then ``f``'s bytes compared in full with the kept ones (exact, as a key of its
+    bytes, without hashing them)."""
     if f.size > KEPT_MAX_POINTS:
         return build()
-    key = (kind, params, f.shape, f.tobytes())
-    if key not in _KEPT:
-        if len(_KEPT) >= KEPT_SIZE:
-            _KEPT.clear()
-        _KEPT[key] = build()
-    return _KEPT[key]
+    flat = f.reshape(-1)
+    n = flat.size
+    key = (kind, params, f.shape, f.dtype.str) + ((float(flat[0]), float(flat[n // 2]),
+                                                   float(flat[-1])) if n else ())
+    raw = f.tobytes()
+    for kept_raw, val in _KEPT.get(key, ()):
+        if kept_raw == raw:
+            return val
+    if len(_KEPT) >= KEPT_SIZE or len(_KEPT.get(key, ())) >= 8:
+        _KEPT.clear()
+    val = build()
+    _KEPT.setdefault(key, []).append((raw, val))
+    return val
 
 
 def _zi(f, rate_hz: float) -> np.ndarray:
