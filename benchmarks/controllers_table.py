@@ -5,13 +5,15 @@ one batch (same turbulence step for step), with the stage-2 modal data kept.
 Usage: python benchmarks/controllers_table.py OUT_PREFIX DURATION_S BURN_IN_S R0_M MAG_I
        G1:G2,G1:G2,... [CONTROLLERS]
 CONTROLLERS (default "predictive,lqg") run at the first pair's g1 (and its g2 before their
-switch); they train on [0.02 s, burn-in - 0.02 s).  Writes OUT_PREFIX.jsonl (one line per
-job: WFE, raw contrast in A1-A3 and at 40 mas) and OUT_PREFIX.npz: per job j the stage-2
-measurements ``meas_j`` and pseudo-open-loop data ``pol_j`` (measurement - applied command,
-float32, modes x frames after the burn-in) and, for an lqg job, its identified models
-(``lqg_ar_j``, ``lqg_noise_j``, ``lqg_innov_j``).  The data are taken by wrapping the
-stage-2 controller the engine builds (``caosweep.engine.stage.make_controller``): the loop
-itself is not changed.  ``benchmarks/controllers_bound.py`` computes the bound from them.
+switch); they train on [0.02 s, burn-in - 0.02 s). Writes OUT_PREFIX.jsonl (one line per
+job: WFE, raw contrast in A1-A3 and at 40 mas, and the per-segment sums of the engine's
+jackknife segments, :func:`segment_doc`, for standard errors and paired ratios) and
+OUT_PREFIX.npz: per job j the stage-2 measurements ``meas_j`` and pseudo-open-loop data
+``pol_j`` (measurement - applied command, float32, modes x frames after the burn-in) and,
+for an lqg job, its identified models (``lqg_ar_j``, ``lqg_noise_j``, ``lqg_innov_j``). The
+data are taken by wrapping the stage-2 controller the engine builds
+(``caosweep.engine.stage.make_controller``): the loop itself is not changed.
+``benchmarks/controllers_bound.py`` computes the bound from them.
 """
 
 from __future__ import annotations
@@ -22,10 +24,59 @@ import time
 
 import numpy as np
 
+import caosweep.engine.lockstep as lockstep_mod
 import caosweep.engine.stage as stage_mod
 from caosweep.config import SystemConfig, apply_overrides
 from caosweep.control import make_controller
 from caosweep.engine.loop import simulate_batch
+from caosweep.engine.stats import SegmentedExposure, jackknife_stderr
+from caosweep.optics.science import ANNULI_LAMBDA_D, annulus_mask
+
+EXPOSURES: list = []
+
+
+class RecordingExposure(SegmentedExposure):
+    """The engine's per-segment long exposures (engine.stats), kept with the job's camera
+    so that the annulus contrasts can be cut per segment after the run (read only)."""
+
+    @classmethod
+    def for_job(cls, cfg, cam, burn_steps, n_steps):
+        acc = super().for_job(cfg, cam, burn_steps, n_steps)
+        EXPOSURES.append((acc, cam))
+        return acc
+
+
+def segment_doc(acc, cam, result, burn_s: float, rate1_hz: float) -> dict:
+    """Per segment of the engine's jackknife (``acc``): the frame count, the sum of the
+    PSF at the peak pixel of the long exposure, the sums of the coronagraphic image's mean
+    over each annulus A1-A3, and the mean square final WFE [nm^2] of the segment's stage-1
+    frames (``result.wfe_series_nm``, last column).  A job's annulus contrast is
+    ``sum(coro_A) / sum(psf_peak)`` (the engine's: mean over the annulus of the mean
+    coronagraphic image divided by the peak of the mean PSF), so these sums give its
+    delete-one-segment jackknife error and that of paired ratios
+    (``benchmarks/controllers_paired.py``)."""
+    full = [i for i in range(acc.n_segments) if acc.count[i] > 0]
+    if not full or result.status != "ok":
+        return {}
+    psf_long = sum(acc.psf[i] for i in full)
+    peak = np.unravel_index(int(np.argmax(psf_long)), psf_long.shape)
+    masks = {n: annulus_mask(cam.radius_lambda_d, a, b) for n, (a, b) in ANNULI_LAMBDA_D.items()}
+    doc = {"segment_s": acc.segment_s, "count": [float(acc.count[i]) for i in full],
+           "psf_peak": [float(acc.psf[i][peak]) for i in full]}
+    for n, m in masks.items():
+        doc["coro_" + n] = [float(acc.coro[i][m].mean()) for i in full]
+    w = result.wfe_series_nm
+    if w is not None:
+        burn_frames = int(round(burn_s * rate1_hz))
+        seg_frames = int(round(acc.segment_s * rate1_hz))
+        v = w[burn_frames:, -1] ** 2
+        edges = [i * seg_frames for i in range(len(full))] + [len(v)]
+        doc["wfe_ms_nm2"] = [float(v[p:q].mean()) for p, q in zip(edges[:-1], edges[1:])]
+    sums = np.array([doc["psf_peak"]] + [doc["coro_" + n] for n in masks]).T
+    se = jackknife_stderr(sums * 1.0, np.array(doc["count"]), lambda x: x[1:] / x[0])
+    for n, e in zip(masks, se):
+        doc["stderr_" + n] = float(e)
+    return doc
 
 
 class Recorder:
@@ -48,6 +99,15 @@ class Recorder:
             self.pol[:, i] = m - self.inner.applied
         self.k += 1
         return self.inner.step(m)
+
+
+def safe_segment_doc(j: int, result, burn_s: float, rate1_hz: float) -> dict:
+    """:func:`segment_doc` of job j; an error there is recorded, not raised (the run's
+    other outputs are kept)."""
+    try:
+        return segment_doc(*EXPOSURES[j], result, burn_s, rate1_hz)
+    except Exception as exc:  # noqa: BLE001 (post-processing only)
+        return {"error": repr(exc)}
 
 
 def main() -> None:
@@ -76,6 +136,7 @@ def main() -> None:
         return rec
 
     stage_mod.make_controller = wrapped
+    lockstep_mod.SegmentedExposure = RecordingExposure
     t0 = time.perf_counter()
     results = simulate_batch(cfgs)
     wall = time.perf_counter() - t0
@@ -90,7 +151,9 @@ def main() -> None:
                    "contrast_A2": r.annulus_mean_contrast.get("A2"),
                    "contrast_A3": r.annulus_mean_contrast.get("A3"),
                    "contrast_40mas": r.contrast_40mas, "n_psf": r.n_psf,
-                   "batch_wall_s": wall}
+                   "batch_wall_s": wall, "seed": r.seed,
+                   "wfe_nm_stderr": r.wfe_nm_stderr, "n_segments": r.n_segments,
+                   "segments": safe_segment_doc(j, r, burn, cfgs[j].stage1.rate_hz)}
             arrays[f"meas_{j}"], arrays[f"pol_{j}"] = rec.meas, rec.pol
             designs = getattr(rec.inner, "designs", None)
             if designs:
