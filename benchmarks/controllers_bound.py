@@ -115,6 +115,15 @@ def main() -> None:
                 doc[label]["ratio_per_mode_A1_quantiles_50_90_100"] = \
                     np.percentile(ratio, [50, 90, 100]).tolist()
             doc[label]["noise_sum_A1"] = float(np.sum(sw[A1_MODES]))
+            # the arithmetic of the bound in the A1 modes: the POL variance Var(q), its
+            # best d-step prediction error e_q, and the fraction of the disturbance
+            # variance (Var(q) - sigma_w^2) that the best predictor removes
+            var_q = q[A1_MODES].var(axis=1).sum()
+            dist = var_q - np.sum(sw[A1_MODES])
+            doc[label]["pol_var_sum_A1"] = float(var_q)
+            doc[label]["pol_pred_error_sum_A1"] = float(np.sum(e_q[A1_MODES]))
+            doc[label]["predictable_fraction_A1"] = float(
+                (var_q - np.sum(e_q[A1_MODES])) / dist) if dist > 0 else None
         out["g1"][str(g1)] = doc
     out["A1"] = {label: a1_of_bound(jobs, out["g1"], label) for label in
                  out["g1"][next(iter(out["g1"]))]}
