@@ -3,16 +3,17 @@ small grid of (g1, g2) and the predictive and lqg controllers at the first pair'
 one batch (same turbulence step for step), with the stage-2 modal data kept.
 
 Usage: python benchmarks/controllers_table.py OUT_PREFIX DURATION_S BURN_IN_S R0_M MAG_I
-       G1:G2,G1:G2,... [CONTROLLERS]
-CONTROLLERS (default "predictive,lqg"; "none": the integrators only) run at the first pair's
-g1 (and its g2 before their switch); they train on [0.02 s, burn-in - 0.02 s). Writes
-OUT_PREFIX.jsonl (one line per job: WFE, raw contrast in A1-A3 and at 40 mas, and the per-
-segment sums of the engine's jackknife segments, :func:`segment_doc`, for standard errors
-and paired ratios) and OUT_PREFIX.npz: per job j the stage-2 measurements ``meas_j`` and
-pseudo-open-loop data ``pol_j`` (measurement - applied command, float32, modes x frames
-after the burn-in) and, for an lqg job, its identified models (``lqg_ar_j``,
-``lqg_noise_j``, ``lqg_innov_j``). The data are taken by wrapping the stage-2 controller the
-engine builds (``caosweep.engine.stage.make_controller``): the loop itself is not changed.
+       G1:G2,G1:G2,... [CONTROLLERS [SEED]]
+SEED: run.seed (default 1). CONTROLLERS (default "predictive,lqg"; "none": the integrators
+only) run at the first pair's g1 (and its g2 before their switch); they train on [0.02 s,
+burn-in - 0.02 s). Writes OUT_PREFIX.jsonl (one line per job: WFE, raw contrast in A1-A3 and
+at 40 mas, and the per- segment sums of the engine's jackknife segments,
+:func:`segment_doc`, for standard errors and paired ratios) and OUT_PREFIX.npz: per job j
+the stage-2 measurements ``meas_j`` and pseudo-open-loop data ``pol_j`` (measurement -
+applied command, float32, modes x frames after the burn-in) and, for an lqg job, its
+identified models (``lqg_ar_j``, ``lqg_noise_j``, ``lqg_innov_j``). The data are taken by
+wrapping the stage-2 controller the engine builds
+(``caosweep.engine.stage.make_controller``): the loop itself is not changed.
 ``benchmarks/controllers_bound.py`` computes the bound from them.
 """
 
@@ -117,8 +118,9 @@ def main() -> None:
     others = sys.argv[7].split(",") if len(sys.argv) > 7 and sys.argv[7] else \
         ["predictive", "lqg"]
     others = [] if others == ["none"] else others
+    seed = int(sys.argv[8]) if len(sys.argv) > 8 else 1
     base = {"beam.mode": "dichroic", "star.mag_I": mag, "atmosphere.r0_m": r0,
-            "run.duration_s": duration, "run.burn_in_s": burn,
+            "run.duration_s": duration, "run.burn_in_s": burn, "run.seed": seed,
             "stage2.predictor_train_start_s": 0.02, "stage2.predictor_train_s": burn - 0.04}
     variants = [("integrator", {"stage1.gain": g1, "stage2.gain": g2}) for g1, g2 in pairs]
     variants += [(n, {"stage1.gain": pairs[0][0], "stage2.gain": pairs[0][1]})
