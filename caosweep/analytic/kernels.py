@@ -15,19 +15,26 @@ import numba
 import numpy as np
 
 
+@numba.njit(inline="always")
+def _cell(fx, fy, ux, uy, f0, step, x_max):   # pragma: no cover
+    """:meth:`Tables.index` at the line ``f . v``: the table position clipped to
+    ``[0, x_max]`` as (cell ``i``, weight ``t`` of cell ``i + 1``)."""
+    x = (fx * ux + fy * uy - f0) / step
+    if x < 0.0:
+        x = 0.0
+    if x > x_max:
+        x = x_max
+    i = int(x)
+    return i, x - i
+
+
 @numba.njit(cache=True, nogil=True)
 def _interp_lines(fx, fy, vx, vy, weights, y, f0, step, x_max, out):   # pragma: no cover
     n = fx.size
     for lay in range(vx.size):
         w, ux, uy = weights[lay], vx[lay], vy[lay]
         for p in range(n):
-            x = (fx[p] * ux + fy[p] * uy - f0) / step
-            if x < 0.0:
-                x = 0.0
-            if x > x_max:
-                x = x_max
-            i = int(x)
-            t = x - i
+            i, t = _cell(fx[p], fy[p], ux, uy, f0, step, x_max)
             v = y[i] * (1.0 - t) + y[i + 1] * t
             out[lay, p] = v if w == 1.0 else w * v
 
@@ -73,13 +80,7 @@ def _scatter_lines(fx, fy, vx, vy, weights, y, f0, step, x_max, scale, pos, out
     for lay in range(vx.size):
         w, ux, uy = weights[lay], vx[lay], vy[lay]
         for p in range(fx.size):
-            x = (fx[p] * ux + fy[p] * uy - f0) / step      # Tables.index
-            if x < 0.0:
-                x = 0.0
-            if x > x_max:
-                x = x_max
-            i = int(x)
-            t = x - i
+            i, t = _cell(fx[p], fy[p], ux, uy, f0, step, x_max)
             v = y[i] * (1.0 - t) + y[i + 1] * t              # Tables.at
             if w != 1.0:
                 v = w * v
@@ -115,13 +116,7 @@ def _alias_sum(gx, gy, vx, vy, lines_a, yb, wb, f0, step, x_max, src, out
         ux, uy, w = vx[lay], vy[lay], wb[lay]
         for a in range(n_a):
             for c in range(n_c):
-                x = (gx[a, c] * ux + gy[a, c] * uy - f0) / step
-                if x < 0.0:
-                    x = 0.0
-                if x > x_max:
-                    x = x_max
-                i = int(x)
-                t = x - i
+                i, t = _cell(gx[a, c], gy[a, c], ux, uy, f0, step, x_max)
                 vb = yb[i] * (1.0 - t) + yb[i + 1] * t
                 if w != 1.0:
                     vb = w * vb
@@ -152,13 +147,7 @@ def _pyramid_layers(gx, gy, vx, vy, wl, h1, q2, f0, step, x_max, in1, out
         ux, uy, w = vx[lay], vy[lay], wl[lay]
         for a in range(n_a):
             for c in range(n_c):
-                x = (gx[a, c] * ux + gy[a, c] * uy - f0) / step
-                if x < 0.0:
-                    x = 0.0
-                if x > x_max:
-                    x = x_max
-                i = int(x)
-                t = x - i
+                i, t = _cell(gx[a, c], gy[a, c], ux, uy, f0, step, x_max)
                 s = 1.0 - t
                 h = h1[i] * s + h1[i + 1] * t
                 if w != 1.0:

@@ -99,9 +99,13 @@ def _poisson_ptrs(rng, lam):
 
 
 @njit(inline="always")
-def _poisson_ptrs_buffer(u, pos, lam):
-    """:func:`_poisson_ptrs` taking its uniforms from ``u[pos:]``: returns ``(k, pos)``
-    after the draw, or ``(-1, pos)`` if ``u`` ran out."""
+def _poisson_ptrs_buffer(u, pos, lam, offset):
+    """:func:`_poisson_ptrs` taking its uniforms from ``u[pos:] - offset``: returns
+    ``(k, pos)`` after the draw, or ``(-1, pos)`` if ``u`` ran out.  ``offset`` 0 for
+    uniforms in [0, 1) (numpy's), 1 for the ``[1, 2)`` lane doubles of ``lanes.py``; both
+    subtractions are exact (Sterbenz), so ``u - 1 - 0.5`` is ``u - 1.5`` bit for bit.
+    ``uu = -0.5`` exactly (probability 2^-52, where the hat's ``a / us`` divides by
+    zero) is rejected and redrawn."""
     slam = np.sqrt(lam)
     b = 0.931 + 2.53 * slam
     a = -0.059 + 0.02483 * b
@@ -109,10 +113,12 @@ def _poisson_ptrs_buffer(u, pos, lam):
     while True:
         if pos + 2 > u.size:
             return -1, pos
-        uu = u[pos] - 0.5
-        v = u[pos + 1]
+        uu = (u[pos] - offset) - 0.5
+        v = u[pos + 1] - offset
         pos += 2
         us = 0.5 - abs(uu)
+        if us == 0.0:
+            continue
         k = np.int64(np.floor((2 * a / us + b) * uu + lam + 0.43))
         if us >= 0.07 and v <= vr:
             return k, pos
@@ -167,7 +173,7 @@ def poisson_buffer_numba(lam, exp_neg_lam, u, out):
             out[i] = _inverse_cdf_draw(u[pos], v, exp_neg_lam[i], inv_k, k_max)
             pos += 1
         else:
-            k, pos = _poisson_ptrs_buffer(u, pos, v)
+            k, pos = _poisson_ptrs_buffer(u, pos, v, 0.0)
             if k < 0:
                 return -1
             out[i] = k
@@ -318,7 +324,7 @@ def poisson_normal_lanes(lam, ron_e, state, out, gaussian_above_e=0.0):
             out[i] = k
         else:
             while True:                         # PTRS, refilling the buffer if it runs out
-                k, pos = _poisson_ptrs_unit(e, pos, v)
+                k, pos = _poisson_ptrs_buffer(e, pos, v, 1.0)
                 if k >= 0:
                     break
                 fill_unit_doubles(state, e)
@@ -329,34 +335,6 @@ def poisson_normal_lanes(lam, ron_e, state, out, gaussian_above_e=0.0):
         fill_unit_doubles(state, dn)
         add_box_muller(dn, ron_e, out)
     return 0
-
-
-@njit(inline="always")
-def _poisson_ptrs_unit(d, pos, lam):
-    """:func:`_poisson_ptrs_buffer` on the ``[1, 2)`` lane doubles ``d`` (uniform
-    ``d - 1``)."""
-    slam = np.sqrt(lam)
-    b = 0.931 + 2.53 * slam
-    a = -0.059 + 0.02483 * b
-    vr = 0.9277 - 3.6224 / (b - 2)
-    while True:
-        if pos + 2 > d.size:
-            return -1, pos
-        uu = d[pos] - 1.5
-        v = d[pos + 1] - 1.0
-        pos += 2
-        us = 0.5 - abs(uu)
-        if us == 0.0:                       # uu = -0.5 exactly (probability 2^-52)
-            continue
-        k = np.int64(np.floor((2 * a / us + b) * uu + lam + 0.43))
-        if us >= 0.07 and v <= vr:
-            return k, pos
-        if k < 0 or (us < 0.013 and v > us):
-            continue
-        inv_alpha = 1.1239 + 1.1328 / (b - 3.4)
-        if (np.log(v) + np.log(inv_alpha) - np.log(a / (us * us) + b)
-                <= -lam + k * np.log(lam) - _loggam(k + 1.0)):
-            return k, pos
 
 
 def add_detector_noise(photons: np.ndarray, ron_e: float,
