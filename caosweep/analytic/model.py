@@ -628,18 +628,19 @@ def residual(cfg: SystemConfig, geo: Geometry) -> Residual | None:
     og, terms, w_full, ogv = 1.0, terms1, w1_full, None
     if cfg.run.stages == 2:
         lam2 = BANDS_M[cfg.beam.band(2)][0]
+        def band_variances(w):
+            """The residual's phase variances [rad^2 at the pyramid's wavelength]
+            inside stage 1's band and beyond: the OG tables' arguments."""
+            band = _memo((geo.key, "stage1_band"), lambda: stage1_band(cfg, geo.freq_cpm))
+            k = (2 * np.pi / lam2) ** 2 * g.df ** 2
+            wp = w * piston_w
+            return float(np.sum(wp[band])) * k, float(np.sum(wp[~band])) * k
+
         def pyramid_og(w):
-            band = _memo((geo.key, "stage1_band"), lambda: stage1_band(cfg, geo.freq_cpm))
-            k = (2 * np.pi / lam2) ** 2 * g.df ** 2
-            wp = w * piston_w
-            return geo.pyramid_optical_gain(float(np.sum(wp[band])) * k,
-                                            float(np.sum(wp[~band])) * k)
+            return geo.pyramid_optical_gain(*band_variances(w))
+
         def pyramid_og_bands(w):
-            band = _memo((geo.key, "stage1_band"), lambda: stage1_band(cfg, geo.freq_cpm))
-            k = (2 * np.pi / lam2) ** 2 * g.df ** 2
-            wp = w * piston_w
-            return geo.pyramid_optical_gain_bands(float(np.sum(wp[band])) * k,
-                                                  float(np.sum(wp[~band])) * k)
+            return geo.pyramid_optical_gain_bands(*band_variances(w))
         if cfg.stage2.wfs == "pyramid":   # start from the OG around the stage-1 residual
             og = pyramid_og(w1_full)
         n_psd2 = np.zeros_like(g.sx)
