@@ -80,6 +80,25 @@ class PeerStage:
     photons_per_subap_frame: float
     interaction_all: np.ndarray | None = None   # (n_signal, n_kl) every KL mode
 
+    def set_noise(self, noisy: bool, ron_e: float) -> None:
+        """OOPAO's detector noise of this stage: photon + read noise ``ron_e`` [e-], or
+        none."""
+        self.wfs.cam.photonNoise = bool(noisy)
+        self.wfs.cam.readoutNoise = ron_e if noisy else 0.0
+
+    def measure_fn(self, ron_e: float):
+        """``measure(opd2d, noisy)``: this stage's WFS signal of an OPD map [m], with or
+        without its detector noise."""
+        def measure(opd2d, noisy):
+            self.set_noise(noisy, ron_e)
+            return _measure(self.src, self.tel, self.wfs, opd2d)
+        return measure
+
+    def mode_surfaces(self, mask: np.ndarray) -> np.ndarray:
+        """The DM surface of each controlled mode at the pupil pixels ``mask`` (columns)."""
+        return np.column_stack([self.surf.matrix @ self.m2c[:, i]
+                                for i in range(self.m2c.shape[1])])[mask.ravel()]
+
 
 def _measure(src, tel, wfs, opd_map):
     """WFS signal of an arbitrary OPD map (OOPAO's source reset, then its WFS)."""
@@ -305,8 +324,7 @@ def run_peer(cfg, cache_dir: Path, noise: bool = True, seed: int = 1,
         if two else None
     for s, st in ((s1, cfg.stage1), (s2, cfg.stage2)):
         if s is not None:
-            s.wfs.cam.photonNoise = bool(noise)
-            s.wfs.cam.readoutNoise = st.ron_e if noise else 0.0
+            s.set_noise(noise, st.ron_e)
     cam = make_science_camera(pupil, cfg.science.wavelength_m,
                               cfg.science.sampling_px_per_lambda_d,
                               cfg.science.field_lambda_d)

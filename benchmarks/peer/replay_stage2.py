@@ -65,8 +65,7 @@ def record_peer_stage1(cfg, pupil, duration_s, burn_s, seed):
     atm, atm_src = om.build_atmosphere(cfg, atm_tel, seed)
     s1 = om.build_stage(cfg, 1, pupil, HERE.parents[1] / ".cache" / "peer", PUSH_PULL_RAD,
                         photons_per_subap_frame(cfg, 1), "all")
-    s1.wfs.cam.photonNoise = bool(cfg.run.noise)
-    s1.wfs.cam.readoutNoise = cfg.stage1.ron_e if cfg.run.noise else 0.0
+    s1.set_noise(cfg.run.noise, cfg.stage1.ron_e)
     n_sub = cfg.rate_ratio
     n_steps = int(round((burn_s + duration_s) / cfg.step_s))
     burn = int(round(burn_s / cfg.step_s))
@@ -232,14 +231,7 @@ def main(argv=None) -> int:
         np.random.seed(args.seed + 200)          # OOPAO's detector noise uses numpy's global
         peer = om.build_stage(cfg, 2, pupil, HERE.parents[1] / ".cache" / "peer",
                               PUSH_PULL_RAD, ph2, "all", args.edge)
-
-        def peer_measure(opd2d, noisy):
-            peer.wfs.cam.photonNoise = bool(noisy)
-            peer.wfs.cam.readoutNoise = ron if noisy else 0.0
-            return om._measure(peer.src, peer.tel, peer.wfs, opd2d)
-
-        peer_surf = np.column_stack([peer.surf.matrix @ peer.m2c[:, i]
-                                     for i in range(peer.m2c.shape[1])])[mask.ravel()]
+        peer_measure, peer_surf = peer.measure_fn(ron), peer.mode_surfaces(mask)
         print(f"peer stage 2 ({time.perf_counter() - t0:.0f} s): {peer.dm.nValidAct} valid "
               f"actuators (ours {s2.dm.n_valid}), {peer.wfs.nSignal} signals (ours "
               f"{s2.wfs.n_meas}), {peer.photons_per_subap_frame:.1f} photons/subap/frame "

@@ -71,9 +71,7 @@ def main() -> int:
                           lambda sig, s=s1: s.reconstructor @ sig,
                           lambda c, s=s1: s.surf.surface(s.m2c @ c), phi, s1.m2c.shape[1])
         print(f"OOPAO, reconstructor of the {rec} KL modes: {res[mask].std() * 1e9:.1f} nm")
-    surf_p = np.column_stack([np.ones(mask.sum())] +
-                             [s1.surf.surface(s1.m2c[:, i])[mask]
-                              for i in range(s1.m2c.shape[1])])
+    surf_p = np.column_stack([np.ones(mask.sum()), s1.mode_surfaces(mask)])
     st = cal.stage1
 
     def ours_measure(r):

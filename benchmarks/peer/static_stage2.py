@@ -207,13 +207,7 @@ def main(argv=None) -> int:
           f"(ours {s2.wfs.n_meas}), {peer.photons_per_subap_frame:.1f} photons/subap/frame",
           flush=True)
 
-    def peer_measure(opd2d, noisy):
-        peer.wfs.cam.photonNoise = bool(noisy)
-        peer.wfs.cam.readoutNoise = ron if noisy else 0.0
-        return om._measure(peer.src, peer.tel, peer.wfs, opd2d)
-
-    peer_surf = np.column_stack([peer.surf.matrix @ peer.m2c[:, i]
-                                 for i in range(peer.m2c.shape[1])])[mask.ravel()]
+    peer_measure, peer_surf = peer.measure_fn(ron), peer.mode_surfaces(mask)
     sides.append(Side("peer", peer_measure, peer.reconstructor, peer_surf))
     if args.hybrids:
         D_op = interaction(peer_measure, ours_surf, mask, amp_m)
