@@ -139,21 +139,29 @@ def edge_noise():
           f"{v.mean() / v[full].mean():.3f}")
 
 
+def _cao_pyramid(r0, mag):
+    """The CAO at gains 0.5 / 0.5: (config, analytic geometry, analytic residual, pupil,
+    our physical stage-2 pyramid)."""
+    from caosweep.analytic.model import residual
+    from caosweep.analytic.setup import geometry
+    from caosweep.engine.calibration import _build_wfs
+    from caosweep.optics.pupil import make_pupil
+    cfg = _cfg(r0, mag, **{"run.stages": 2, "stage1.gain": 0.5, "stage2.gain": 0.5})
+    geo = geometry(cfg)
+    tel = cfg.telescope
+    pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px)
+    pyr, _ = _build_wfs(cfg, pupil, 2)
+    return cfg, geo, residual(cfg, geo), pupil, pyr
+
+
 def og_frequency(r0=0.10, mag=7.0):
     """The pyramid's optical gain per probe frequency (the table's 4 x 2 probes) around
     screens of the model's final CAO residual (g 0.5 / 0.5) and on the flat wavefront."""
     import numpy as np
 
-    from caosweep.analytic.model import residual
-    from caosweep.analytic.setup import PYRAMID_GAIN_PROBES, PYRAMID_PROBE_RAD, geometry
-    from caosweep.engine.calibration import _build_wfs
-    from caosweep.optics.pupil import make_pupil
-    cfg = _cfg(r0, mag, **{"run.stages": 2, "stage1.gain": 0.5, "stage2.gain": 0.5})
-    geo = geometry(cfg)
-    res = residual(cfg, geo)
+    from caosweep.analytic.setup import PYRAMID_GAIN_PROBES, PYRAMID_PROBE_RAD
+    cfg, geo, res, pupil, pyr = _cao_pyramid(r0, mag)
     tel = cfg.telescope
-    pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px)
-    pyr, _ = _build_wfs(cfg, pupil, 2)
     n, nf, df = pupil.n, geo.n_fft, res.df_cpm
     x = (np.arange(n) - (n - 1) / 2.0) * pupil.pixel_m
     xx, yy = np.meshgrid(x, x)
@@ -187,22 +195,14 @@ def og_shape(r0=0.157, mag=7.41):  # noqa: C901
     import numpy as np
 
     from caosweep.analytic import atmosphere as atm
-    from caosweep.analytic.model import residual
     from caosweep.analytic.setup import (
         PYRAMID_GAIN_PROBES,
         PYRAMID_PROBE_RAD,
-        geometry,
         residual_reference_psds,
         stage1_band,
     )
-    from caosweep.engine.calibration import _build_wfs
-    from caosweep.optics.pupil import make_pupil
-    cfg = _cfg(r0, mag, **{"run.stages": 2, "stage1.gain": 0.5, "stage2.gain": 0.5})
-    geo = geometry(cfg)
-    res = residual(cfg, geo)
+    cfg, geo, res, pupil, pyr = _cao_pyramid(r0, mag)
     tel = cfg.telescope
-    pupil = make_pupil(tel.diameter_m, tel.obstruction_m, tel.pupil_px)
-    pyr, _ = _build_wfs(cfg, pupil, 2)
     lam = pyr.wavelength_m
     f, df = geo.freq_cpm, res.df_cpm
     nf, n = f.size, pupil.n
